@@ -1,0 +1,125 @@
+"""The ``corral`` command line: run, reference, bench.
+
+    corral run [--scenario PATH|NAME] [--engine inprocess] [--seed N] [--duration S] [--out DIR]
+    corral reference [same flags]
+    corral bench [--duration S]
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import sys
+from pathlib import Path
+
+from launch.metrics import write_outputs
+from protocol.scenario import ScenarioError, load_scenario
+
+__all__ = ["main", "execute"]
+
+ENGINES = ("inprocess",)
+
+
+def _add_run_flags(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scenario", default="paper-tuned", help="a TOML path or a bundled name (paper, paper-tuned)")
+    p.add_argument("--seed", type=int, default=None, help="overrides the scenario's seed")
+    p.add_argument("--duration", type=float, default=None, help="overrides run.duration_s [s]")
+    p.add_argument("--out", type=Path, default=None, help="output folder (default: a fresh one under runs/)")
+    p.add_argument("--quiet", action="store_true", help="no progress line")
+
+
+def _parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="corral", description="Distributed containment control (Bechlioulis 2024).")
+    sub = ap.add_subparsers(dest="command", required=True)
+    run = sub.add_parser("run", help="the sampled closed loop: each follower's own step code")
+    _add_run_flags(run)
+    run.add_argument("--engine", choices=ENGINES, default="inprocess")
+    ref = sub.add_parser("reference", help="the continuous-time closed loop, solved to tight tolerances")
+    _add_run_flags(ref)
+    bench = sub.add_parser("bench", help="benchmarks that print numbers (docs/performance.md)")
+    bench.add_argument("--duration", type=float, default=2.0, help="simulated seconds per measurement")
+    bench.add_argument("--repeats", type=int, default=3)
+    return ap
+
+
+def _fresh_out(scenario: str, engine: str, seed: int) -> Path:
+    stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
+    base = Path("runs") / f"{stamp}-{scenario}-{engine}-s{seed}"
+    out, n = base, 1
+    while out.exists():
+        n += 1
+        out = base.with_name(f"{base.name}-{n}")
+    return out
+
+
+class _Progress:
+    """One terminal line, refreshed a few times per simulated second."""
+
+    def __init__(self, sc, quiet: bool):
+        self.quiet = quiet or not sys.stderr.isatty()
+        self.every = max(1, int(sc.run.control_rate_hz // 4))
+        self.total = sc.run.duration_s
+
+    def __call__(self, k, t, statuses):
+        if self.quiet or k % self.every:
+            return
+        worst_d = max(s.distance_error / s.distance_funnel for s in statuses)
+        worst_v = max(s.velocity_error / s.velocity_funnel for s in statuses)
+        sys.stderr.write(f"\r  t = {t:6.2f} / {self.total:.2f} s   e_d/rho_d <= {worst_d:.3f}   e_v/rho_v <= {worst_v:.3f}")
+        sys.stderr.flush()
+
+    def close(self):
+        if not self.quiet:
+            sys.stderr.write("\n")
+
+
+def execute(*, command: str, scenario: str, engine: str = "inprocess", seed: int | None = None,
+            duration: float | None = None, out: Path | None = None, quiet: bool = True) -> tuple[int, Path, dict]:
+    """Run one engine on one scenario and write its outputs; returns (exit code, out dir, summary)."""
+    sc = load_scenario(scenario)
+    if duration is not None:
+        sc = sc.replace(**{"run.duration_s": duration})
+    seed = sc.seed if seed is None else seed
+    engine_name = "reference" if command == "reference" else engine
+    out = out or _fresh_out(sc.name, engine_name, seed)
+    progress = _Progress(sc, quiet)
+    if command == "reference":
+        from launch.reference import run_reference as runner
+    else:
+        from launch.inprocess import run_inprocess as runner
+    rec, counters, wall, error = runner(sc, seed=seed, progress=progress)
+    progress.close()
+    summary = rec.summary(wall_s=wall, counters=counters, status="failed" if error else "ok", error=error,
+                          extra={"scenario_file": scenario})
+    write_outputs(out, summary, rec.timeseries())
+    return (1 if error else 0), out, summary
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    if args.command == "bench":
+        from launch.bench import run_bench
+
+        return run_bench(duration=args.duration, repeats=args.repeats)
+    try:
+        code, out, summary = execute(
+            command=args.command, scenario=args.scenario, engine=getattr(args, "engine", "inprocess"),
+            seed=args.seed, duration=args.duration, out=args.out, quiet=args.quiet,
+        )
+    except ScenarioError as err:
+        print(f"corral: scenario refused: {err}", file=sys.stderr)
+        return 2
+    if code:
+        print(f"corral: run failed: {summary['error']}", file=sys.stderr)
+    keys = ("engine", "seed", "duration_s", "rtf", "min_distance_m", "collisions", "contained_from_s",
+            "estimate_error_tail_m", "theorem1_bound_m", "consensus_breaches", "distance_breaches",
+            "velocity_breaches", "peak_accel_mps2", "finite")
+    for k in keys:
+        v = summary[k]
+        print(f"  {k:24s} {v:.6g}" if isinstance(v, float) else f"  {k:24s} {v}")
+    print(f"outputs: {out}/summary.json, {out}/timeseries.npz")
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,57 @@
+"""Message schemas between the world, the followers and the network (pure data).
+
+Every vector is in the shared world frame (x, y, z; z up) and SI units unless a
+field says otherwise. The wire encodings live beside this module in protocol/.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["FollowerObservation", "ConsensusMessage", "mavlink_float"]
+
+
+def mavlink_float(x: np.ndarray) -> np.ndarray:
+    """Round to float32 and back, as a MAVLink float field does.
+
+    LOCAL_POSITION_NED and SET_POSITION_TARGET_LOCAL_NED carry float32; every
+    engine rounds at exactly these places so their trajectories agree bit for bit.
+    """
+    return np.asarray(x, dtype=np.float64).astype(np.float32).astype(np.float64)
+
+
+@dataclass(frozen=True, slots=True)
+class FollowerObservation:
+    """What follower i knows from its own sensors at step k (sample time t)."""
+
+    follower: int
+    """0-based follower id."""
+    step: int
+    t: float
+    """Sample time [s]."""
+    position: np.ndarray
+    """p_i^f, shape (3,) [m; world], float32-rounded (it travels as LOCAL_POSITION_NED)."""
+    velocity: np.ndarray
+    """v_i^f, shape (3,) [m/s; world], float32-rounded."""
+    detections: np.ndarray
+    """Centres of the agents (followers and leaders) within d_r, shape (K, 3) [m; world]."""
+    leader_positions: np.ndarray
+    """Noisy positions of the leaders in N_i^l, shape (|N_i^l|, 3) [m; world], held at the sensor rate."""
+    leader_velocities: np.ndarray
+    """Their velocities, shape (|N_i^l|, 3) [m/s; world]; shape (0, 3) when not measured."""
+
+
+@dataclass(frozen=True, slots=True)
+class ConsensusMessage:
+    """What follower j tells its G^f neighbours at step k (see docs/discretization.md)."""
+
+    follower: int
+    step: int
+    estimate: np.ndarray
+    """p_j^d[k], shape (3,) [m; world]."""
+    drift: np.ndarray
+    """D_j: p_j^d's own (uncoupled) increment over the coming exchange period, shape (3,) [m]."""
+    degree: int
+    """|N_j^f|, which sets the edge weight 1/max(deg i, deg j)."""

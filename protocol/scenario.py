@@ -1,0 +1,356 @@
+"""Scenario: the one data file that fixes a run (team, graphs, gains, rates, seed).
+
+A scenario is TOML, validated at load by :func:`load_scenario`. Every error names
+the offending field (``graphs.follower_neighbors``, ``cyber.k_r`` ...). Indices
+in the file are 1-based, as printed in the paper; in memory they are 0-based.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from collections import deque
+from pathlib import Path
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+__all__ = [
+    "Scenario",
+    "ScenarioError",
+    "load_scenario",
+    "parse_scenario",
+    "bundled_scenarios",
+    "graph_diameter",
+    "SCHEMA",
+]
+
+SCHEMA = "corral.scenario/1"
+_SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
+
+PosFloat = Annotated[float, Field(gt=0, allow_inf_nan=False)]
+NonNegFloat = Annotated[float, Field(ge=0, allow_inf_nan=False)]
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+
+
+class ScenarioError(ValueError):
+    """A scenario was refused; the message names the field."""
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True, frozen=True)
+
+
+class Team(_Section):
+    followers: Annotated[int, Field(ge=1)]
+    """N, the number of followers."""
+    leaders: Annotated[int, Field(ge=1)]
+    """M, the number of leaders."""
+    radius_m: PosFloat
+    """R, every agent's radius [m]."""
+
+
+class Graphs(_Section):
+    follower_neighbors: list[list[int]]
+    """N_i^f for i = 1..N (1-based follower ids); G^f is undirected."""
+    observed_leaders: list[list[int]]
+    """N_i^l for i = 1..N (1-based leader ids): the leaders follower i observes (G^l)."""
+
+
+class Leaders(_Section):
+    formation: Literal["regular_tetrahedron"]
+    edge_m: PosFloat
+    """Edge of the rigid formation [m]."""
+    waypoints: Annotated[int, Field(ge=3)]
+    """Random points the formation centre's periodic cubic spline passes through."""
+    waypoint_box_m: PosFloat
+    """Waypoints are uniform in [-b, b]^3 [m]."""
+    period_s: PosFloat
+    """Time for the centre to go once round the closed spline [s]."""
+
+
+class Followers(_Section):
+    start_box_m: PosFloat
+    """Followers start uniform in [-b, b]^3 [m]."""
+    start_clearance_m: NonNegFloat
+    """Minimum gap between two agents' surfaces at t = 0 [m] (centre distance > 2R + gap)."""
+
+
+class Disturbance(_Section):
+    amplitude_mps2: tuple[NonNegFloat, NonNegFloat]
+    frequency_radps: tuple[PosFloat, PosFloat]
+    phase_rad: tuple[Finite, Finite]
+
+
+class LeaderFilter(_Section):
+    kind: Literal["none", "tracking_differentiator", "complementary"]
+    """How noisy leader positions y are smoothed before eq. (2) sees them:
+    "tracking_differentiator" (Remark 2, [30]): x1' = x2, x2' = -r^2 (x1 - y) - 2 r x2, x2 also
+    reconstructs the velocity; "complementary": x1' = v_measured + r (y - x1), no lag when the
+    leader velocity is measured; "none": raw samples (the paper)."""
+    bandwidth_radps: PosFloat
+    """r above [rad/s]."""
+
+
+class Sensing(_Section):
+    detection_radius_m: PosFloat
+    """d_r: agents within this centre distance are detected [m] (needs d_r > 2R)."""
+    leader_noise_m: NonNegFloat
+    """Leader position noise, uniform in [-a, a] per axis [m]."""
+    leader_sensor_rate_hz: PosFloat
+    """Rate of new leader position samples; held between samples."""
+    leader_velocity: Literal["measured", "differentiator"]
+    """Where v_j^l in eq. (2) comes from: the sensor, or the tracking differentiator."""
+    leader_filter: LeaderFilter
+
+
+class Cyber(_Section):
+    """Eq. (2) and its consensus funnels rho_ij (Table 1)."""
+
+    k: PosFloat
+    k_r: PosFloat
+    lambda_: PosFloat = Field(alias="lambda")
+    rho_inf: PosFloat
+    rho0_gain: Annotated[float, Field(ge=1, allow_inf_nan=False)]
+    """rho_ij^{0,m} = gain * |p_i^{d,m}(0) - p_j^{d,m}(0)| + offset."""
+    rho0_offset: PosFloat
+
+
+class Physical(_Section):
+    """Eqs. (7)-(10): distance funnel (9), velocity funnel, gains (Table 1)."""
+
+    k_d: PosFloat
+    eta: PosFloat
+    gamma: NonNegFloat
+    """0 disables the funnel adaptation of eq. (9) (an ablation)."""
+    k_v: PosFloat
+    lambda_d: PosFloat
+    rho_d_inf: PosFloat
+    rho_d0_gain: Annotated[float, Field(ge=1, allow_inf_nan=False)]
+    rho_d0_offset: PosFloat
+    lambda_v: PosFloat
+    rho_v_inf: PosFloat
+    rho_v0_gain: Annotated[float, Field(ge=1, allow_inf_nan=False)]
+    rho_v0_offset: PosFloat
+
+
+class Numerics(_Section):
+    funnel_ratio_max: Annotated[float, Field(gt=0.5, lt=1.0, allow_inf_nan=False)]
+    """A normalised error e/rho at or past this is a breach: recovered and counted."""
+    breach_recovery: Literal["reinitialise", "widen"]
+    """After a breach: "reinitialise" the funnel as Table 1 does at t = 0 (rho = gain |e| + offset),
+    or "widen" it just enough that e/rho = recovery_ratio (keeps the control effort high)."""
+    recovery_ratio: Annotated[float, Field(gt=0.0, lt=1.0, allow_inf_nan=False)]
+    repulsion_gap_floor_m: PosFloat
+    """Smallest surface gap ||p_i - p_j|| - 2R that eq. (8) divides by; closer is a contact, counted."""
+    consensus_substeps: Annotated[int, Field(ge=1, le=1000)]
+    """Estimator sub-steps per control step (each one a neighbour exchange)."""
+    reference_rtol: PosFloat
+    reference_atol: PosFloat
+    reference_method: Literal["LSODA", "Radau", "BDF", "RK45", "DOP853"]
+
+
+class Run(_Section):
+    duration_s: PosFloat
+    control_rate_hz: PosFloat
+    """Follower control and communication rate; the plant holds u between samples."""
+    record_rate_hz: PosFloat
+    """Rate of the stored time series (timeseries.npz); never changes the trajectory."""
+
+
+class Validation(_Section):
+    accept: list[Literal["theorem1_kr_gt_lambda"]] = []
+    """Theorem conditions this scenario knowingly violates (e.g. Table 1 has k_r = lambda)."""
+
+
+class Scenario(_Section):
+    schema_: Literal["corral.scenario/1"] = Field(alias="schema")
+    name: str
+    seed: Annotated[int, Field(ge=0)]
+    team: Team
+    graphs: Graphs
+    leaders: Leaders
+    followers: Followers
+    disturbance: Disturbance
+    sensing: Sensing
+    cyber: Cyber
+    physical: Physical
+    numerics: Numerics
+    run: Run
+    validation: Validation = Validation()
+
+    @model_validator(mode="after")
+    def _check(self) -> "Scenario":
+        n, m = self.team.followers, self.team.leaders
+        nb = self.graphs.follower_neighbors
+        if len(nb) != n:
+            raise ValueError(f"graphs.follower_neighbors: has {len(nb)} rows, team.followers is {n}")
+        for i, row in enumerate(nb, start=1):
+            for j in row:
+                if not 1 <= j <= n:
+                    raise ValueError(f"graphs.follower_neighbors[{i}]: follower {j} is not in 1..{n}")
+                if j == i:
+                    raise ValueError(f"graphs.follower_neighbors[{i}]: a follower cannot neighbour itself")
+                if i not in nb[j - 1]:
+                    raise ValueError(
+                        f"graphs.follower_neighbors: G^f must be undirected, {j} is a neighbour of {i} but not {i} of {j}"
+                    )
+            if len(set(row)) != len(row):
+                raise ValueError(f"graphs.follower_neighbors[{i}]: repeated neighbour")
+        if n > 1 and graph_diameter(self.neighbors) is None:
+            raise ValueError("graphs.follower_neighbors: G^f is not connected (Assumption 1)")
+        ol = self.graphs.observed_leaders
+        if len(ol) != n:
+            raise ValueError(f"graphs.observed_leaders: has {len(ol)} rows, team.followers is {n}")
+        for i, row in enumerate(ol, start=1):
+            if not row:
+                raise ValueError(f"graphs.observed_leaders[{i}]: follower {i} observes no leader (Assumption 2)")
+            for j in row:
+                if not 1 <= j <= m:
+                    raise ValueError(f"graphs.observed_leaders[{i}]: leader {j} is not in 1..{m}")
+            if len(set(row)) != len(row):
+                raise ValueError(f"graphs.observed_leaders[{i}]: repeated leader")
+        if self.leaders.formation == "regular_tetrahedron" and m != 4:
+            raise ValueError(f"team.leaders: a regular_tetrahedron formation has 4 leaders, not {m}")
+        if self.cyber.k_r <= self.cyber.lambda_ and "theorem1_kr_gt_lambda" not in self.validation.accept:
+            raise ValueError(
+                f"cyber.k_r: Theorem 1 needs k_r > lambda, got k_r = {self.cyber.k_r} <= lambda = {self.cyber.lambda_}"
+                " (list 'theorem1_kr_gt_lambda' in validation.accept to run it anyway)"
+            )
+        if self.sensing.detection_radius_m <= 2 * self.team.radius_m:
+            raise ValueError(
+                f"sensing.detection_radius_m: d_r must exceed 2R = {2 * self.team.radius_m}, got {self.sensing.detection_radius_m}"
+            )
+        for name in ("amplitude_mps2", "frequency_radps", "phase_rad"):
+            lo, hi = getattr(self.disturbance, name)
+            if lo > hi:
+                raise ValueError(f"disturbance.{name}: lower bound {lo} exceeds upper bound {hi}")
+        if self.numerics.recovery_ratio >= self.numerics.funnel_ratio_max:
+            raise ValueError("numerics.recovery_ratio: must be below numerics.funnel_ratio_max")
+        steps = self.run.duration_s * self.run.control_rate_hz
+        if abs(steps - round(steps)) > 1e-6 * max(1.0, steps):
+            raise ValueError("run.duration_s: must be a whole number of control periods")
+        if self.run.record_rate_hz > self.run.control_rate_hz:
+            raise ValueError("run.record_rate_hz: cannot exceed run.control_rate_hz")
+        if self.sensing.leader_velocity == "differentiator" and self.sensing.leader_filter.kind != "tracking_differentiator":
+            raise ValueError("sensing.leader_velocity: 'differentiator' needs sensing.leader_filter.kind = 'tracking_differentiator'")
+        if self.sensing.leader_filter.kind == "complementary" and self.sensing.leader_velocity != "measured":
+            raise ValueError("sensing.leader_filter.kind: 'complementary' needs sensing.leader_velocity = 'measured'")
+        return self
+
+    # ---- derived, 0-based -------------------------------------------------
+    @property
+    def neighbors(self) -> list[list[int]]:
+        """N_i^f, 0-based."""
+        return [sorted(j - 1 for j in row) for row in self.graphs.follower_neighbors]
+
+    @property
+    def leader_sets(self) -> list[list[int]]:
+        """N_i^l, 0-based."""
+        return [sorted(j - 1 for j in row) for row in self.graphs.observed_leaders]
+
+    @property
+    def edges(self) -> list[tuple[int, int]]:
+        """Distinct edges (i, j), i < j, 0-based, in a fixed order."""
+        return sorted({(min(i, j), max(i, j)) for i, row in enumerate(self.neighbors) for j in row})
+
+    @property
+    def dt(self) -> float:
+        return 1.0 / self.run.control_rate_hz
+
+    @property
+    def steps(self) -> int:
+        return int(round(self.run.duration_s * self.run.control_rate_hz))
+
+    @property
+    def diameter(self) -> int:
+        d = graph_diameter(self.neighbors)
+        return 0 if d is None else d
+
+    @property
+    def theorem1_bound_m(self) -> float:
+        """sqrt(3)/2 rho_inf Diam(G^f), Theorem 1."""
+        return math.sqrt(3) / 2 * self.cyber.rho_inf * self.diameter
+
+    def replace(self, **changes) -> "Scenario":
+        """A copy with dotted-path changes, validated again: replace(**{"run.duration_s": 5.0})."""
+        data = self.model_dump(by_alias=True)
+        for dotted, value in changes.items():
+            node = data
+            *parents, leaf = dotted.split(".")
+            for p in parents:
+                if p not in node:
+                    raise ScenarioError(f"{dotted}: no such field")
+                node = node[p]
+            if leaf not in node:
+                raise ScenarioError(f"{dotted}: no such field")
+            node[leaf] = value
+        return parse_scenario(data)
+
+
+def graph_diameter(neighbors: list[list[int]]) -> int | None:
+    """Longest shortest path (in edges) of an undirected graph; None if disconnected."""
+    n = len(neighbors)
+    best = 0
+    for s in range(n):
+        dist = [-1] * n
+        dist[s] = 0
+        q = deque([s])
+        while q:
+            a = q.popleft()
+            for b in neighbors[a]:
+                if dist[b] < 0:
+                    dist[b] = dist[a] + 1
+                    q.append(b)
+        if min(dist) < 0:
+            return None
+        best = max(best, max(dist))
+    return best
+
+
+def _format(err: ValidationError) -> str:
+    lines = []
+    for e in err.errors():
+        loc = ".".join(str(x) for x in e["loc"] if x != "__root__")
+        msg = e["msg"].removeprefix("Value error, ")
+        if e["type"] == "extra_forbidden":
+            msg = "unknown key"
+        lines.append(f"{loc}: {msg}" if loc and not msg.startswith(loc) else msg)
+    return "; ".join(lines)
+
+
+def parse_scenario(data: dict) -> Scenario:
+    """Validate a scenario given as plain data (as read from TOML)."""
+    if not isinstance(data, dict):
+        raise ScenarioError("scenario: expected a table")
+    data = dict(data)
+    # TOML has arrays only; strict mode wants tuples for the [lo, hi] ranges.
+    dist = data.get("disturbance")
+    if isinstance(dist, dict):
+        data["disturbance"] = {k: tuple(v) if isinstance(v, list) else v for k, v in dist.items()}
+    try:
+        return Scenario.model_validate(data)
+    except ValidationError as err:
+        raise ScenarioError(_format(err)) from None
+
+
+def bundled_scenarios() -> dict[str, Path]:
+    return {p.stem: p for p in sorted(_SCENARIO_DIR.glob("*.toml"))}
+
+
+def load_scenario(path_or_name: str | Path) -> Scenario:
+    """Load a scenario from a TOML path, or by bundled name (``paper``, ``paper-tuned``)."""
+    p = Path(path_or_name)
+    if not p.exists():
+        bundled = bundled_scenarios()
+        if str(path_or_name) in bundled:
+            p = bundled[str(path_or_name)]
+        else:
+            raise ScenarioError(
+                f"scenario: {path_or_name!r} is neither a file nor a bundled scenario ({', '.join(bundled)})"
+            )
+    try:
+        data = tomllib.loads(p.read_text())
+    except tomllib.TOMLDecodeError as err:
+        raise ScenarioError(f"scenario {p}: not valid TOML: {err}") from None
+    return parse_scenario(data)

@@ -1,0 +1,398 @@
+"""The simulated world of section 4: leaders, disturbed followers, sensors.
+
+Pure numpy/scipy, no I/O. Every vector is in the world frame (x, y, z; z up),
+SI units. Indices are 0-based. Time is t = step * dt, recomputed from the
+integer step so it never drifts.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy.interpolate import CubicSpline
+
+from protocol.messages import FollowerObservation, mavlink_float
+from protocol.scenario import Scenario
+
+__all__ = [
+    "LeaderTrajectory",
+    "Disturbance",
+    "World",
+    "initial_follower_positions",
+    "tetrahedron_offsets",
+    "pairwise_min_distance",
+    "inside_hull",
+    "hull_inradius",
+    "hull_centre",
+]
+
+_START_ATTEMPTS = 100_000
+_NOISE_BLOCK = 1024  # leader-noise samples drawn per follower per refill
+
+
+def tetrahedron_offsets(edge: float) -> np.ndarray:
+    """Vertices of a regular tetrahedron of edge `edge` [m] about its centroid, (4, 3) [m; world].
+
+    Fixed orientation: leader 0 is the apex straight up (+z), leaders 1..3 the
+    horizontal base, leader 1 on +x. Circumradius edge*sqrt(6)/4.
+    """
+    r = edge * math.sqrt(6.0) / 4.0
+    rho = edge / math.sqrt(3.0)  # base circumradius
+    ang = np.array([0.0, 2.0 * math.pi / 3.0, 4.0 * math.pi / 3.0])
+    base = np.column_stack([rho * np.cos(ang), rho * np.sin(ang), np.full(3, -r / 3.0)])
+    off = np.vstack([[0.0, 0.0, r], base])
+    # Remove the ~1e-16 rounding residue so the centroid is the centre exactly.
+    return off - off.mean(axis=0)
+
+
+class LeaderTrajectory:
+    """The leaders: a rigid regular tetrahedron whose centre follows a closed cubic spline.
+
+    The centre passes through `leaders.waypoints` points uniform in [-b, b]^3
+    (b = leaders.waypoint_box_m) at equally spaced times over one period
+    `leaders.period_s`, and repeats with that period.
+    """
+
+    def __init__(self, scenario: Scenario, rng: np.random.Generator):
+        lc = scenario.leaders
+        b = lc.waypoint_box_m
+        pts = rng.uniform(-b, b, size=(lc.waypoints, 3))
+        self.period = float(lc.period_s)
+        self.waypoints = pts
+        """The random points, (W, 3) [m; world]; waypoint k is reached at t = k * period / W."""
+        knots = np.linspace(0.0, self.period, lc.waypoints + 1)
+        # Periodic boundary conditions need the first point repeated at the end.
+        self.spline = CubicSpline(knots, np.vstack([pts, pts[:1]]), axis=0, bc_type="periodic")
+        self.offsets = tetrahedron_offsets(lc.edge_m)
+        """Leader j's position minus the centre, (M, 3) [m; world]; constant (no rotation)."""
+        self.count = self.offsets.shape[0]
+
+    def centre(self, t: float) -> np.ndarray:
+        """Formation centre at time t [s], (3,) [m; world]."""
+        return self.spline(float(t))
+
+    def centre_velocity(self, t: float) -> np.ndarray:
+        """d/dt of the centre (the exact spline derivative), (3,) [m/s; world]."""
+        return self.spline(float(t), 1)
+
+    def positions(self, t: float) -> np.ndarray:
+        """Leader positions at time t [s], (M, 3) [m; world]."""
+        return self.spline(float(t)) + self.offsets
+
+    def velocities(self, t: float) -> np.ndarray:
+        """Leader velocities at time t [s], (M, 3) [m/s; world]; all equal (rigid translation)."""
+        return np.repeat(self.spline(float(t), 1)[None, :], self.count, axis=0)
+
+    def centre_many(self, ts) -> np.ndarray:
+        """Centre at each of K times [s], (K, 3) [m; world]."""
+        return self.spline(np.asarray(ts, dtype=np.float64).reshape(-1))
+
+    def positions_many(self, ts) -> np.ndarray:
+        """Leader positions at each of K times [s], (K, M, 3) [m; world]."""
+        return self.centre_many(ts)[:, None, :] + self.offsets[None, :, :]
+
+
+class Disturbance:
+    """d_i(t): per follower and axis, a sin(w t + phi) [m/s^2; world].
+
+    a, w, phi are drawn uniform in the scenario's disturbance ranges, in that
+    order, each as an (N, 3) array.
+    """
+
+    def __init__(self, scenario: Scenario, rng: np.random.Generator):
+        dc = scenario.disturbance
+        n = scenario.team.followers
+        self.amplitude = rng.uniform(*dc.amplitude_mps2, size=(n, 3))
+        """a [m/s^2], (N, 3)."""
+        self.frequency = rng.uniform(*dc.frequency_radps, size=(n, 3))
+        """w [rad/s], (N, 3)."""
+        self.phase = rng.uniform(*dc.phase_rad, size=(n, 3))
+        """phi [rad], (N, 3)."""
+        self._h = math.nan  # step length the cached factors below belong to
+
+    def accel(self, t: float) -> np.ndarray:
+        """d(t), (N, 3) [m/s^2; world]."""
+        return self.amplitude * np.sin(self.frequency * t + self.phase)
+
+    def increments(self, t: float, h: float) -> tuple[np.ndarray, np.ndarray]:
+        """Exact contribution of d over [t, t+h] [s]: (dv (N,3) [m/s], dp (N,3) [m]).
+
+        dv = int_t^{t+h} d, dp = int_t^{t+h} int_t^s d. Written with half-angle
+        identities rather than as differences of cosines/sines, which cancel
+        badly when w h is small (h = 1 ms): same values, full precision.
+        """
+        if h != self._h:
+            # The plant always steps by dt: the h-only factors are computed once.
+            a, w = self.amplitude, self.frequency
+            x = w * h
+            s_half = np.sin(0.5 * x)
+            self._half_x = 0.5 * x
+            self._kv = (a / w) * 2.0 * s_half
+            self._kp_cos = (a / (w * w)) * _x_minus_sin(x)
+            self._kp_sin = (a / (w * w)) * 2.0 * s_half * s_half
+            self._h = h
+        th0 = self.frequency * t + self.phase
+        # cos(th0) - cos(th0 + x) = 2 sin(th0 + x/2) sin(x/2),  x = w h
+        dv = self._kv * np.sin(th0 + self._half_x)
+        # w h cos(th0) - (sin(th0 + x) - sin(th0)) = cos(th0)(x - sin x) + sin(th0)(1 - cos x)
+        dp = self._kp_cos * np.cos(th0) + self._kp_sin * np.sin(th0)
+        return dv, dp
+
+
+# (-1)^k / (2k+3)!, k = 0..8: the Taylor series of x - sin(x) through x^19.
+_XMS_COEF = tuple((-1) ** k / math.factorial(2 * k + 3) for k in range(9))
+
+
+def _x_minus_sin(x: np.ndarray) -> np.ndarray:
+    """x - sin(x) to full relative precision (the difference cancels for small x)."""
+    x2 = x * x
+    # Series for |x| < 1 (truncation < 1e-16 relative); above, the difference no longer cancels.
+    acc = np.full_like(x, _XMS_COEF[-1])
+    for c in _XMS_COEF[-2::-1]:
+        acc = acc * x2 + c
+    return np.where(np.abs(x) < 1.0, x * x2 * acc, x - np.sin(x))
+
+
+def initial_follower_positions(
+    scenario: Scenario, rng: np.random.Generator, leader_positions_t0: np.ndarray
+) -> np.ndarray:
+    """Follower starts uniform in [-b, b]^3 (b = followers.start_box_m), (N, 3) [m; world].
+
+    Rejection sampling, one follower at a time: every follower-follower and
+    follower-leader centre distance exceeds 2R + followers.start_clearance_m.
+    """
+    n = scenario.team.followers
+    b = scenario.followers.start_box_m
+    dmin = 2.0 * scenario.team.radius_m + scenario.followers.start_clearance_m
+    leaders = np.asarray(leader_positions_t0, dtype=np.float64).reshape(-1, 3)
+    placed = np.empty((n, 3))
+    k = 0
+    for _ in range(_START_ATTEMPTS):
+        if k == n:
+            break
+        c = rng.uniform(-b, b, size=3)
+        others = np.vstack([leaders, placed[:k]])
+        if others.shape[0] == 0 or np.min(np.linalg.norm(others - c, axis=1)) > dmin:
+            placed[k] = c
+            k += 1
+    if k < n:
+        raise ValueError(
+            f"followers.start_box_m: could not place {n} followers with centre distance > {dmin:g} m"
+            f" from each other and the leaders in [-{b:g}, {b:g}]^3 after {_START_ATTEMPTS} attempts"
+        )
+    return placed
+
+
+def pairwise_min_distance(followers: np.ndarray, leaders: np.ndarray) -> tuple[float, float]:
+    """(min follower-follower, min follower-leader) centre distance [m]; inf if no such pair."""
+    f = np.asarray(followers, dtype=np.float64).reshape(-1, 3)
+    l = np.asarray(leaders, dtype=np.float64).reshape(-1, 3)
+    ff = math.inf
+    if f.shape[0] > 1:
+        d = np.linalg.norm(f[:, None, :] - f[None, :, :], axis=-1)
+        ff = float(d[np.triu_indices(f.shape[0], 1)].min())
+    fl = math.inf
+    if f.shape[0] and l.shape[0]:
+        fl = float(np.linalg.norm(f[:, None, :] - l[None, :, :], axis=-1).min())
+    return ff, fl
+
+
+def inside_hull(points: np.ndarray, vertices: np.ndarray) -> np.ndarray:
+    """Which points lie strictly inside the tetrahedron `vertices` (4, 3): bool (K,).
+
+    Barycentric coordinates, all > 0. Points on a face count as outside.
+    """
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    v = np.asarray(vertices, dtype=np.float64)
+    if v.shape != (4, 3):
+        raise ValueError(f"inside_hull: vertices must be (4, 3), got {v.shape}")
+    basis = (v[:3] - v[3]).T  # columns v0-v3, v1-v3, v2-v3
+    lam = np.linalg.solve(basis, (p - v[3]).T).T  # (K, 3)
+    lam4 = 1.0 - lam.sum(axis=1)
+    return np.all(lam > 0.0, axis=1) & (lam4 > 0.0)
+
+
+def hull_inradius(edge: float) -> float:
+    """Inradius of a regular tetrahedron of edge `edge` [m]: edge / (2 sqrt 6) [m]."""
+    return edge / (2.0 * math.sqrt(6.0))
+
+
+def hull_centre(vertices: np.ndarray) -> np.ndarray:
+    """Centroid of the hull's vertices, (3,) [m; world] (the formation centre)."""
+    return np.asarray(vertices, dtype=np.float64).mean(axis=0)
+
+
+class World:
+    """Plant, leaders and sensors for one run; advance with :meth:`step_plant`.
+
+    Randomness: SeedSequence(seed).spawn(4) feeds, independently, the waypoints,
+    the follower starts, the disturbances and the leader-sensor noise, so a
+    change in one consumer never shifts another. Leader noise for follower i is
+    one stream per follower (spawned from the 4th child), drawn in blocks and
+    indexed by sensor sample number, so it depends on neither call order nor
+    which steps were observed.
+    """
+
+    def __init__(self, scenario: Scenario, seed: int | None = None):
+        self.scenario = scenario
+        self.seed = scenario.seed if seed is None else int(seed)
+        ss_wp, ss_start, ss_dist, ss_noise = np.random.SeedSequence(self.seed).spawn(4)
+        self.leaders = LeaderTrajectory(scenario, np.random.default_rng(ss_wp))
+        self.disturbance = Disturbance(scenario, np.random.default_rng(ss_dist))
+        self.n = scenario.team.followers
+        self.m = scenario.team.leaders
+        if self.leaders.count != self.m:
+            raise ValueError(f"team.leaders: the formation has {self.leaders.count} leaders, not {self.m}")
+        self.dt = scenario.dt
+        self._step = 0
+
+        sens = scenario.sensing
+        self._d_r = float(sens.detection_radius_m)
+        self._noise_a = float(sens.leader_noise_m)
+        self._sensor_rate = float(sens.leader_sensor_rate_hz)
+        self._measured_vel = sens.leader_velocity == "measured"
+        self._leader_sets = [np.asarray(s, dtype=np.intp) for s in scenario.leader_sets]
+        self._noise_rng = [np.random.default_rng(s) for s in ss_noise.spawn(self.n)]
+        self._noise_block = [np.empty((0, len(s), 3)) for s in self._leader_sets]
+        self._noise_block_idx = [-1] * self.n
+        self._noise_s = [-1] * self.n
+        self._noise_cur = [np.zeros((len(s), 3)) for s in self._leader_sets]
+        self._no_vel = np.zeros((0, 3))
+
+        self._cache_step = -1
+        pos0 = initial_follower_positions(scenario, np.random.default_rng(ss_start), self.leaders.positions(0.0))
+        self._set_state(pos0, np.zeros((self.n, 3)))
+
+    # ---- state ------------------------------------------------------------
+    @property
+    def step(self) -> int:
+        """Control steps taken so far."""
+        return self._step
+
+    @property
+    def t(self) -> float:
+        """Current time, step * dt [s]."""
+        return self._step * self.dt
+
+    @property
+    def positions(self) -> np.ndarray:
+        """Follower positions p_i^f, (N, 3) [m; world]; read-only, assign to change."""
+        return self._pos
+
+    @positions.setter
+    def positions(self, value) -> None:
+        self._set_state(value, self._vel)
+
+    @property
+    def velocities(self) -> np.ndarray:
+        """Follower velocities v_i^f, (N, 3) [m/s; world]; read-only, assign to change."""
+        return self._vel
+
+    @velocities.setter
+    def velocities(self, value) -> None:
+        self._set_state(self._pos, value)
+
+    def _set_state(self, pos, vel) -> None:
+        pos = np.array(pos, dtype=np.float64)
+        vel = np.array(vel, dtype=np.float64)
+        if pos.shape != (self.n, 3) or vel.shape != (self.n, 3):
+            raise ValueError(f"world state must be ({self.n}, 3), got {pos.shape} and {vel.shape}")
+        # Read-only so nobody mutates in place behind the per-step cache.
+        pos.flags.writeable = False
+        vel.flags.writeable = False
+        self._pos, self._vel = pos, vel
+        self._cache_step = -1
+
+    def _refresh(self) -> None:
+        """Evaluate everything shared by the step's observations once."""
+        t = self.t
+        c = self.leaders.spline(t)
+        cv = self.leaders.spline(t, 1)
+        self._lp = c + self.leaders.offsets
+        self._lv = np.repeat(cv[None, :], self.m, axis=0)
+        self._lp.flags.writeable = False
+        self._lv.flags.writeable = False
+        self._pos32 = mavlink_float(self._pos)
+        self._vel32 = mavlink_float(self._vel)
+        self._centres = np.vstack([self._pos, self._lp])  # followers by id, then leaders by id
+        diff = self._pos[:, None, :] - self._centres[None, :, :]
+        within = np.sqrt(np.einsum("ijk,ijk->ij", diff, diff)) <= self._d_r
+        within[np.arange(self.n), np.arange(self.n)] = False
+        self._within = within
+        self._sensor_s = math.floor(t * self._sensor_rate + 1e-9)
+        self._cache_step = self._step
+
+    def _noise(self, i: int, s: int) -> np.ndarray:
+        """Follower i's held leader-noise sample number s, (|N_i^l|, 3) [m]."""
+        if s != self._noise_s[i]:
+            blk = s // _NOISE_BLOCK
+            if blk < self._noise_block_idx[i]:
+                raise RuntimeError("leader noise: time went backwards")
+            rng = self._noise_rng[i]
+            shape = (_NOISE_BLOCK, len(self._leader_sets[i]), 3)
+            while self._noise_block_idx[i] < blk:
+                # Skipped blocks are still drawn so sample s is always the same number.
+                self._noise_block[i] = rng.uniform(-self._noise_a, self._noise_a, size=shape)
+                self._noise_block_idx[i] += 1
+            self._noise_cur[i] = self._noise_block[i][s % _NOISE_BLOCK]
+            self._noise_s[i] = s
+        return self._noise_cur[i]
+
+    # ---- sensors ----------------------------------------------------------
+    def observe(self, i: int) -> FollowerObservation:
+        """What follower i (0-based) senses at the current step."""
+        if not 0 <= i < self.n:
+            raise IndexError(f"observe: follower {i} is not in 0..{self.n - 1}")
+        if self._cache_step != self._step:
+            self._refresh()
+        ls = self._leader_sets[i]
+        return FollowerObservation(
+            follower=i,
+            step=self._step,
+            t=self.t,
+            position=self._pos32[i].copy(),
+            velocity=self._vel32[i].copy(),
+            detections=self._centres[self._within[i]],
+            leader_positions=self._lp[ls] + self._noise(i, self._sensor_s),
+            leader_velocities=self._lv[ls] if self._measured_vel else self._no_vel,
+        )
+
+    def observe_all(self) -> list[FollowerObservation]:
+        """observe(i) for i = 0..N-1."""
+        return [self.observe(i) for i in range(self.n)]
+
+    def leader_positions_true(self) -> np.ndarray:
+        """True leader positions at the current t, (M, 3) [m; world]."""
+        if self._cache_step != self._step:
+            self._refresh()
+        return self._lp.copy()
+
+    def leader_velocities_true(self) -> np.ndarray:
+        """True leader velocities at the current t, (M, 3) [m/s; world]."""
+        if self._cache_step != self._step:
+            self._refresh()
+        return self._lv.copy()
+
+    def leader_centre(self) -> np.ndarray:
+        """Formation centre at the current t, (3,) [m; world]."""
+        return self.leaders.centre(self.t)
+
+    # ---- plant ------------------------------------------------------------
+    def step_plant(self, u: np.ndarray) -> None:
+        """Advance one dt with u held: p' = v, v' = u + d(t), integrated exactly.
+
+        u: (N, 3) [m/s^2; world]. Non-finite u is refused (ValueError).
+        """
+        u = np.asarray(u, dtype=np.float64)
+        if u.shape != (self.n, 3):
+            raise ValueError(f"step_plant: u must be ({self.n}, 3), got {u.shape}")
+        if not np.all(np.isfinite(u)):
+            bad = sorted({int(r) for r in np.argwhere(~np.isfinite(u))[:, 0]})
+            raise ValueError(f"step_plant: non-finite control for follower(s) {bad} at step {self._step}")
+        h = self.dt
+        dv, dp = self.disturbance.increments(self.t, h)
+        pos = self._pos + h * self._vel + (0.5 * h * h) * u + dp
+        vel = self._vel + h * u + dv
+        self._step += 1
+        self._set_state(pos, vel)
