@@ -22,13 +22,7 @@ import numpy as np
 from agents.consensus import ConsensusEstimator
 from agents.funnels import initial_funnel, recovered_funnel, transformed_distance
 from agents.leader_filter import make_leader_filter
-from agents.tracking import (
-    acceleration_command,
-    distance_funnel_rate,
-    reference_velocity,
-    repulsive_velocity,
-    unit,
-)
+from agents.tracking import _reference3, _repulsive, _unit3
 from protocol.messages import ConsensusMessage, FollowerObservation
 
 __all__ = ["Follower", "FollowerStatus"]
@@ -58,8 +52,30 @@ class FollowerStatus:
     """max |p_i^d - p_j^d| / rho_ij over edges and axes at this sample."""
 
 
+_isfinite = math.isfinite
+_exp = math.exp
+
+
+def _mean_rows(flat: list) -> list:
+    """Mean over the rows of a flat (K, 3) list exactly as numpy's mean(axis=0): 0 + rows in order, / K."""
+    k = len(flat) // 3
+    if k == 0:
+        return [math.nan, math.nan, math.nan]
+    s0 = s1 = s2 = 0.0
+    for r in range(0, 3 * k, 3):
+        s0 += flat[r]
+        s1 += flat[r + 1]
+        s2 += flat[r + 2]
+    return [s0 / k, s1 / k, s2 / k]
+
+
 class Follower:
-    """Follower ``follower`` of ``scenario``: the whole per-agent controller."""
+    """Follower ``follower`` of ``scenario``: the whole per-agent controller.
+
+    The step runs on Python floats (3-vectors as lists): the observation's arrays
+    are read once in :meth:`begin`, and numpy arrays are built only for what
+    leaves the follower (messages, command, status).
+    """
 
     def __init__(self, *, scenario, follower: int):
         self.i = follower
@@ -79,7 +95,8 @@ class Follower:
             dt=self.h / self.substeps,
             numerics=sc.numerics,
         )
-        self.recovery = (sc.numerics.breach_recovery, sc.numerics.recovery_ratio)
+        self.recovery_d = (sc.numerics.distance_recovery, sc.numerics.recovery_ratio)
+        self.recovery_v = (sc.numerics.velocity_recovery, sc.numerics.recovery_ratio)
         self.filter = make_leader_filter(sc.sensing.leader_filter, self.h)
         self.rho_d = 0.0
         self.rho_v0 = 0.0
@@ -88,8 +105,11 @@ class Follower:
         self.obs: FollowerObservation | None = None
         self.exchanges_done = 0
         self.estimate_k = np.zeros(3)
-        self.z = np.zeros(3)
-        self.zdot = np.zeros(3)
+        self._pd_k = [0.0, 0.0, 0.0]
+        self._z = [0.0, 0.0, 0.0]
+        self._zdot = [0.0, 0.0, 0.0]
+        self._pos = self._vel = [0.0, 0.0, 0.0]
+        self._det: list = []
         self.counters = {
             "distance_breaches": 0,
             "velocity_breaches": 0,
@@ -98,6 +118,12 @@ class Follower:
             "rejected_observations": 0,
         }
         self.peak_ratio = {"distance": 0.0, "velocity": 0.0}
+        # step constants, each the value the formula it belongs to would compute
+        self._hs = self.h / self.substeps
+        self._two_r = 2.0 * self.radius
+        self._far_gain = 1.0 / (self.detection_radius - 2.0 * self.radius)  # eq. (8)'s 1/(d_r - 2R)
+        self._decay_d = math.exp(-self.ph.lambda_d * self.h)  # eq. (9)'s linear decay over one step
+        self._measured = self.velocity_source == "measured"
 
     # -- counters shared with the estimator -------------------------------------------
     @property
@@ -110,31 +136,40 @@ class Follower:
                 "worst_distance_ratio": self.peak_ratio["distance"],
                 "worst_velocity_ratio": self.peak_ratio["velocity"]}
 
+    @property
+    def z(self) -> np.ndarray:
+        """z_i(t_k): filtered average of the observed leaders, (3,) [m; world]."""
+        return np.array(self._z, dtype=np.float64)
+
+    @property
+    def zdot(self) -> np.ndarray:
+        """Its velocity, (3,) [m/s; world]."""
+        return np.array(self._zdot, dtype=np.float64)
+
     # -- tick ------------------------------------------------------------------------
-    def _leader_average(self, obs: FollowerObservation):
-        y = obs.leader_positions
-        if self.filter is not None:
+    def _leader_average(self, obs: FollowerObservation, lp: list, lv: list):
+        y = lp
+        filt = self.filter
+        if filt is not None:
             if obs.step == 0:
-                self.filter.reset(y, obs.leader_velocities)
+                filt._reset_flat(lp, lv)
             else:
-                self.filter.update(y, obs.leader_velocities)
-            y = self.filter.position
-        if self.velocity_source == "measured":
-            v = obs.leader_velocities
-        else:
-            v = self.filter.velocity
-        return y.mean(axis=0), v.mean(axis=0)
+                filt._update_flat(lp, lv)
+            y = filt._x1
+        v = lv if self._measured else filt._x2
+        return _mean_rows(y), _mean_rows(v)
 
     def begin(self, obs: FollowerObservation) -> ConsensusMessage:
         """Take step k's observation; return exchange 0's message for the G^f neighbours."""
-        finite = (
-            np.isfinite(obs.position).all()
-            and np.isfinite(obs.velocity).all()
-            and np.isfinite(obs.leader_positions).all()
-            and np.isfinite(obs.leader_velocities).all()
-            and np.isfinite(obs.detections).all()
-        )
-        if not finite:
+        pos = obs.position.tolist()
+        vel = obs.velocity.tolist()
+        det = obs.detections.ravel().tolist()
+        lp = obs.leader_positions.ravel().tolist()
+        lv = obs.leader_velocities.ravel().tolist()
+        if all(map(_isfinite, pos + vel + lp + lv + det)):
+            self._pos, self._vel, self._det = pos, vel, det
+            self._z, self._zdot = self._leader_average(obs, lp, lv)
+        else:
             # a broken sensor sample must not reach the estimator's state; keep the last good one
             self.counters["rejected_observations"] += 1
             if self.obs is None:
@@ -144,80 +179,90 @@ class Follower:
                 velocity=self.obs.velocity, detections=self.obs.detections,
                 leader_positions=self.obs.leader_positions, leader_velocities=self.obs.leader_velocities,
             )
-        else:
-            self.z, self.zdot = self._leader_average(obs)
         self.obs = obs
         self.step_index = obs.step
+        est = self.estimator
         if obs.step == 0:
-            self.estimator.reset(self.z)
-        self.estimate_k = self.estimator.estimate.copy()
+            est.reset(self._z)
+        self._pd_k = est._p  # the estimator replaces its list on update, never mutates it
         self.exchanges_done = 0
-        return self.estimator.message(obs.step, self.z, self.zdot)
+        msg = est._message(obs.step, self._z, self._zdot)
+        self.estimate_k = msg.estimate  # p_i^d(t_k): the array exchange 0 publishes
+        return msg
 
     def exchange(self, received: list[ConsensusMessage]) -> ConsensusMessage | None:
         """Apply one exchange's neighbour messages (ordered as ``estimator.neighbors``)."""
-        hs = self.h / self.substeps
+        hs = self._hs
         t = self.obs.t + self.exchanges_done * hs
-        for msg, j in zip(received, self.estimator.neighbors):
-            if msg.follower != j or msg.step != self.step_index:
-                raise ValueError(f"follower {self.i}: expected step {self.step_index} from {j}, got {msg.step} from {msg.follower}")
-        self.estimator.update(t, received)
+        est = self.estimator
+        step = self.step_index
+        for msg, j in zip(received, est.neighbors):
+            if msg.follower != j or msg.step != step:
+                raise ValueError(f"follower {self.i}: expected step {step} from {j}, got {msg.step} from {msg.follower}")
+        est._update(t, received)
         self.exchanges_done += 1
         if self.exchanges_done == self.substeps:
             return None
-        z_sub = self.z + self.zdot * (self.exchanges_done * hs)
-        return self.estimator.message(self.step_index, z_sub, self.zdot)
+        z, zdot = self._z, self._zdot
+        tau = self.exchanges_done * hs
+        z_sub = [z[0] + zdot[0] * tau, z[1] + zdot[1] * tau, z[2] + zdot[2] * tau]
+        return est._message(step, z_sub, zdot)
 
     def command(self):
         """u_k from eqs. (7)-(10), and the funnel update (9) over the coming step."""
         ph, obs, h = self.ph, self.obs, self.h
         t = obs.t
-        pd = self.estimate_k
-        pd_rate = (self.estimator.estimate - pd) / h
-        ud, e_d = unit(pd - obs.position)
-        v_col, _, contacts = repulsive_velocity(
-            obs.position, obs.detections, radius=self.radius,
-            detection_radius=self.detection_radius, gap_floor=self.gap_floor,
-        )
-        self.counters["contacts"] += contacts
+        pd = self._pd_k
+        pn = self.estimator._p
+        pd_rate = [(pn[0] - pd[0]) / h, (pn[1] - pd[1]) / h, (pn[2] - pd[2]) / h]
+        p0, p1, p2 = self._pos
+        ud, e_d = _unit3(pd[0] - p0, pd[1] - p1, pd[2] - p2)
+        v_col, _, contacts = _repulsive(p0, p1, p2, self._det, self._two_r, self.gap_floor, self._far_gain)
+        counters, peak = self.counters, self.peak_ratio
+        ratio_max = self.ratio_max
+        counters["contacts"] += contacts
         if obs.step == 0:
             self.rho_d = float(initial_funnel(e_d, ph.rho_d0_gain, ph.rho_d0_offset))
-        r_d = e_d / self.rho_d
-        self.peak_ratio["distance"] = max(self.peak_ratio["distance"], r_d)
-        if r_d >= self.ratio_max:
-            self.counters["distance_breaches"] += 1
-            self.rho_d = float(recovered_funnel(e_d, ph.rho_d0_gain, ph.rho_d0_offset, *self.recovery))
-            r_d = e_d / self.rho_d
-        eps_d = float(transformed_distance(r_d))
-        v_r = reference_velocity(
-            eps_d, ud, r_d, self.rho_d, pd_rate, v_col,
-            k_d=ph.k_d, lam=ph.lambda_d, rho_d_inf=ph.rho_d_inf, eta=ph.eta,
-        )
-        uv, e_v = unit(v_r - obs.velocity)
+        rho_d = self.rho_d
+        r_d = e_d / rho_d
+        if r_d > peak["distance"]:
+            peak["distance"] = r_d
+        if r_d >= ratio_max:
+            counters["distance_breaches"] += 1
+            self.rho_d = rho_d = float(recovered_funnel(e_d, ph.rho_d0_gain, ph.rho_d0_offset, *self.recovery_d))
+            r_d = e_d / rho_d
+        eps_d = transformed_distance(r_d)
+        v_r = _reference3(eps_d, ud, r_d, rho_d, pd_rate, v_col, ph.k_d, ph.lambda_d, ph.rho_d_inf, ph.eta)
+        v0, v1, v2 = self._vel
+        uv, e_v = _unit3(v_r[0] - v0, v_r[1] - v1, v_r[2] - v2)
         if obs.step == 0:
             self.rho_v0 = float(initial_funnel(e_v, ph.rho_v0_gain, ph.rho_v0_offset))
             self.t_v0 = t
-        rho_v = (self.rho_v0 - ph.rho_v_inf) * math.exp(-ph.lambda_v * (t - self.t_v0)) + ph.rho_v_inf
+        rho_v = (self.rho_v0 - ph.rho_v_inf) * _exp(-ph.lambda_v * (t - self.t_v0)) + ph.rho_v_inf
         r_v = e_v / rho_v
-        self.peak_ratio["velocity"] = max(self.peak_ratio["velocity"], r_v)
-        if r_v >= self.ratio_max:
-            self.counters["velocity_breaches"] += 1
-            self.rho_v0 = float(recovered_funnel(e_v, ph.rho_v0_gain, ph.rho_v0_offset, *self.recovery))
+        if r_v > peak["velocity"]:
+            peak["velocity"] = r_v
+        if r_v >= ratio_max:
+            counters["velocity_breaches"] += 1
+            self.rho_v0 = float(recovered_funnel(e_v, ph.rho_v0_gain, ph.rho_v0_offset, *self.recovery_v))
             self.t_v0 = t
             rho_v = self.rho_v0
             r_v = e_v / rho_v
-        eps_v = float(transformed_distance(r_v))
-        u = acceleration_command(eps_v, uv, k_v=ph.k_v)
-        if not np.isfinite(u).all():
-            self.counters["nonfinite_commands"] += 1
-            u = np.zeros(3)
+        eps_v = transformed_distance(r_v)
+        g = ph.k_v * eps_v  # eq. (10): u = k_v eps_v e_v
+        u = [g * uv[0], g * uv[1], g * uv[2]]
+        if not (_isfinite(u[0]) and _isfinite(u[1]) and _isfinite(u[2])):
+            counters["nonfinite_commands"] += 1
+            u = [0.0, 0.0, 0.0]
+        u = np.array(u, dtype=np.float64)
         status = FollowerStatus(
-            estimate=pd, leader_average=self.z, distance_error=e_d, distance_funnel=self.rho_d,
-            velocity_error=e_v, velocity_funnel=rho_v, command=u, repulsive_velocity=v_col,
-            consensus_ratio=float(self.estimator.last_ratio.max()) if self.estimator.last_ratio.size else 0.0,
+            estimate=self.estimate_k, leader_average=np.array(self._z, dtype=np.float64), distance_error=e_d,
+            distance_funnel=rho_d, velocity_error=e_v, velocity_funnel=rho_v, command=u,
+            repulsive_velocity=np.array(v_col, dtype=np.float64),
+            consensus_ratio=float(self.estimator.last_ratio_max),
         )
         # eq. (9) over [t, t + h): the linear decay exactly, the relaxation input held
-        decay = math.exp(-ph.lambda_d * h)
-        relax = -ph.gamma * min(0.0, eps_d * float(ud @ v_col))
-        self.rho_d = ph.rho_d_inf + (self.rho_d - ph.rho_d_inf) * decay + relax * (1.0 - decay) / ph.lambda_d
+        decay = self._decay_d
+        relax = -ph.gamma * min(0.0, eps_d * (ud[0] * v_col[0] + ud[1] * v_col[1] + ud[2] * v_col[2]))
+        self.rho_d = ph.rho_d_inf + (rho_d - ph.rho_d_inf) * decay + relax * (1.0 - decay) / ph.lambda_d
         return u, status

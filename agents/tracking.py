@@ -1,6 +1,11 @@
 """Physical layer: local prescribed-performance tracking with collision avoidance (eqs. 7-10).
 
-Pure functions over (3,) numpy arrays; all vectors in the world frame, SI units.
+Pure functions; all vectors in the world frame, SI units. The public functions
+take and return (3,) numpy arrays; each is a thin wrapper over a private kernel
+on Python floats (3-lists), which is what the follower's step code calls: for
+three components, plain float arithmetic is far cheaper than numpy calls. Sums
+run in numpy's order (left to right over axes and over rows), so wrapper and
+kernel give the same numbers (numpy's reductions start from 0 and add in order; so do these).
 """
 
 from __future__ import annotations
@@ -17,13 +22,55 @@ __all__ = [
     "unit",
 ]
 
+_sqrt = math.sqrt
+
+
+def _vec(v) -> list:
+    return np.asarray(v, dtype=np.float64).reshape(3).tolist()
+
+
+def _unit3(v0: float, v1: float, v2: float) -> tuple[list, float]:
+    """:func:`unit` on three floats: ([v / |v|], |v|)."""
+    n = _sqrt(v0 * v0 + v1 * v1 + v2 * v2)
+    if n == 0.0:
+        return [0.0, 0.0, 0.0], 0.0
+    return [v0 / n, v1 / n, v2 / n], n
+
 
 def unit(v):
     """(v / |v|, |v|); the zero vector maps to itself (the unit vector is then undefined and unused)."""
-    n = math.sqrt(float(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]))
-    if n == 0.0:
-        return np.zeros(3), 0.0
-    return v / n, n
+    u, n = _unit3(*_vec(v))
+    return np.array(u, dtype=np.float64), n
+
+
+def _repulsive(p0: float, p1: float, p2: float, det: list, two_r: float, floor: float, far_gain: float):
+    """:func:`repulsive_velocity` on floats: ``det`` flat [x0, y0, z0, x1, ...]; far_gain = 1/(d_r - 2R).
+
+    Returns ([v_col], smallest gap or inf, contacts).
+    """
+    if not det:
+        return [0.0, 0.0, 0.0], math.inf, 0
+    contacts = 0
+    gmin = math.inf
+    s0 = s1 = s2 = 0.0
+    for r in range(0, len(det), 3):
+        d0 = p0 - det[r]
+        d1 = p1 - det[r + 1]
+        d2 = p2 - det[r + 2]
+        gap = _sqrt(d0 * d0 + d1 * d1 + d2 * d2) - two_r
+        if gap < floor:
+            contacts += 1
+        if (gap < gmin or gap != gap) and gmin == gmin:
+            gmin = gap  # NaN-propagating, as numpy's min
+        # a gap below the floor (contact, where (8) is singular) is evaluated at the floor
+        gain = 1.0 / (floor if gap < floor else gap) - far_gain
+        # beyond d_r the term would turn attractive; detections are within d_r by definition, clamp anyway
+        if gain < 0.0:
+            gain = 0.0
+        s0 += gain * d0
+        s1 += gain * d1
+        s2 += gain * d2
+    return [s0, s1, s2], gmin, contacts
 
 
 def repulsive_velocity(position, detections, *, radius, detection_radius, gap_floor):
@@ -32,29 +79,37 @@ def repulsive_velocity(position, detections, *, radius, detection_radius, gap_fl
     ``detections`` is (K, 3). Returns (v_col (3,), smallest surface gap [m] or inf, contacts):
     a gap below ``gap_floor`` (contact, where (8) is singular) is evaluated at the floor and counted.
     """
-    if len(detections) == 0:
-        return np.zeros(3), math.inf, 0
-    diff = position - detections
-    dist = np.sqrt((diff * diff).sum(axis=1))
-    gap = dist - 2.0 * radius
-    contacts = int((gap < gap_floor).sum())
-    gain = 1.0 / np.maximum(gap, gap_floor) - 1.0 / (detection_radius - 2.0 * radius)
-    # beyond d_r the term would turn attractive; detections are within d_r by definition, clamp anyway
-    gain = np.maximum(gain, 0.0)
-    return (gain[:, None] * diff).sum(axis=0), float(gap.min()), contacts
+    det = np.asarray(detections, dtype=np.float64).reshape(-1).tolist()
+    v, gmin, contacts = _repulsive(*_vec(position), det, 2.0 * radius, gap_floor,
+                                   1.0 / (detection_radius - 2.0 * radius))
+    return np.array(v, dtype=np.float64), float(gmin), contacts
+
+
+def _reference3(eps_d, ud, ratio_d, rho_d, rate, v_col, k_d, lam, rho_d_inf, eta) -> list:
+    """:func:`reference_velocity` on floats (ud, rate, v_col 3-lists)."""
+    s = k_d * eps_d + lam * (rho_d - rho_d_inf) * ratio_d
+    return [s * ud[0] + rate[0] + eta * v_col[0],
+            s * ud[1] + rate[1] + eta * v_col[1],
+            s * ud[2] + rate[2] + eta * v_col[2]]
 
 
 def reference_velocity(eps_d, unit_d, ratio_d, rho_d, estimate_rate, v_col, *, k_d, lam, rho_d_inf, eta):
     """v_i^r of eq. (7): k_d eps_d e_d + p_dot^d + lam (rho_d - rho_inf) (e_d/rho_d) e_d + eta v_col."""
-    return (k_d * eps_d + lam * (rho_d - rho_d_inf) * ratio_d) * unit_d + estimate_rate + eta * v_col
+    return np.array(_reference3(eps_d, _vec(unit_d), ratio_d, rho_d, _vec(estimate_rate), _vec(v_col),
+                                k_d, lam, rho_d_inf, eta), dtype=np.float64)
+
+
+def _dot3(a: list, b: list) -> float:
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 
 
 def distance_funnel_rate(rho_d, eps_d, unit_d, v_col, *, lam, rho_d_inf, gamma):
     """rho_dot^d of eq. (9): -lam (rho_d - rho_inf) - gamma min(0, eps_d e_d^T v_col)."""
-    push = eps_d * float(unit_d @ v_col)
+    push = eps_d * _dot3(_vec(unit_d), _vec(v_col))
     return -lam * (rho_d - rho_d_inf) - gamma * min(0.0, push)
 
 
 def acceleration_command(eps_v, unit_v, *, k_v):
     """u_i^f of eq. (10): k_v eps_v e_v."""
-    return k_v * eps_v * unit_v
+    g = k_v * eps_v
+    return np.array([g * c for c in _vec(unit_v)], dtype=np.float64)

@@ -9,6 +9,7 @@ the same trajectory bit for bit.
 
 from __future__ import annotations
 
+import math
 import time
 
 import numpy as np
@@ -22,8 +23,30 @@ __all__ = ["run_inprocess", "true_estimate_target"]
 
 
 def true_estimate_target(scenario, leaders: np.ndarray) -> np.ndarray:
-    """(1/N) sum_i (1/|N_i^l|) sum_{j in N_i^l} p_j^l: the point Theorem 1 says every p_i^d reaches."""
-    return np.mean([leaders[s].mean(axis=0) for s in scenario.leader_sets], axis=0)
+    """(1/N) sum_i (1/|N_i^l|) sum_{j in N_i^l} p_j^l: the point Theorem 1 says every p_i^d reaches.
+
+    On Python floats, summed in numpy's order (from 0, rows in turn, then divided by the count),
+    so it equals ``np.mean([leaders[s].mean(axis=0) for s in leader_sets], axis=0)`` bit for bit.
+    """
+    return _estimate_target(scenario.leader_sets, np.asarray(leaders, dtype=np.float64).tolist())
+
+
+def _estimate_target(leader_sets: list[list[int]], rows: list) -> np.ndarray:
+    """:func:`true_estimate_target` from the 0-based leader sets and the leaders as lists of rows."""
+    a0 = a1 = a2 = 0.0
+    for s in leader_sets:
+        x = y = z = 0.0
+        for j in s:
+            r = rows[j]
+            x += r[0]
+            y += r[1]
+            z += r[2]
+        k = len(s) or math.nan  # an empty set has no mean (numpy: NaN)
+        a0 += x / k
+        a1 += y / k
+        a2 += z / k
+    n = len(leader_sets)
+    return np.array([a0 / n, a1 / n, a2 / n], dtype=np.float64)
 
 
 def run_inprocess(scenario, *, seed: int, progress=None) -> tuple[Recorder, dict, float, str | None]:
@@ -37,16 +60,20 @@ def run_inprocess(scenario, *, seed: int, progress=None) -> tuple[Recorder, dict
     n = sc.team.followers
     followers = [Follower(scenario=sc, follower=i) for i in range(n)]
     neighbors = sc.neighbors
-    rec = Recorder(sc, engine="inprocess", seed=seed, steps=sc.steps, dt=sc.dt)
+    leader_sets = sc.leader_sets
+    steps = sc.steps
+    rec = Recorder(sc, engine="inprocess", seed=seed, steps=steps, dt=sc.dt)
     error = None
     t0 = time.perf_counter()
     u = np.zeros((n, 3))
+    # (follower, its neighbours' ids) in id order: each follower gets only its neighbours' messages
+    wiring = [(f, neighbors[i]) for i, f in enumerate(followers)]
     try:
-        for k in range(sc.steps + 1):
+        for k in range(steps + 1):
             obs = world.observe_all()
             msgs = [f.begin(o) for f, o in zip(followers, obs)]
             while msgs[0] is not None:
-                msgs = [f.exchange([msgs[j] for j in neighbors[i]]) for i, f in enumerate(followers)]
+                msgs = [f.exchange([msgs[j] for j in nb]) for f, nb in wiring]
             results = [f.command() for f in followers]
             statuses = [r[1] for r in results]
             u = mavlink_float(np.array([r[0] for r in results]))
@@ -54,11 +81,11 @@ def run_inprocess(scenario, *, seed: int, progress=None) -> tuple[Recorder, dict
             rec.record(
                 k, world.t, world.positions, leaders,
                 estimates=np.array([s.estimate for s in statuses]),
-                target=true_estimate_target(sc, leaders), statuses=statuses, accel=u,
+                target=_estimate_target(leader_sets, leaders.tolist()), statuses=statuses, accel=u,
             )
             if progress is not None:
                 progress(k, world.t, statuses)
-            if k < sc.steps:
+            if k < steps:
                 world.step_plant(u)
     except Exception as exc:  # noqa: BLE001 - the run's partial outputs must survive any failure
         error = f"{type(exc).__name__}: {exc}"

@@ -74,6 +74,8 @@ class Followers(_Section):
     """Followers start uniform in [-b, b]^3 [m]."""
     start_clearance_m: NonNegFloat
     """Minimum gap between two agents' surfaces at t = 0 [m] (centre distance > 2R + gap)."""
+    initial_positions_m: list[tuple[Finite, Finite, Finite]] | None = None
+    """Explicit p_i^f(0) [m; world], one per follower; random in the start box when absent."""
 
 
 class Disturbance(_Section):
@@ -137,9 +139,13 @@ class Physical(_Section):
 class Numerics(_Section):
     funnel_ratio_max: Annotated[float, Field(gt=0.5, lt=1.0, allow_inf_nan=False)]
     """A normalised error e/rho at or past this is a breach: recovered and counted."""
-    breach_recovery: Literal["reinitialise", "widen"]
-    """After a breach: "reinitialise" the funnel as Table 1 does at t = 0 (rho = gain |e| + offset),
-    or "widen" it just enough that e/rho = recovery_ratio (keeps the control effort high)."""
+    consensus_recovery: Literal["reinitialise", "widen"]
+    """After a breach of rho_ij: "reinitialise" it as Table 1 does at t = 0 (rho = gain |e| + offset),
+    or "widen" it just enough that e/rho = recovery_ratio (keeps the barrier's effort high)."""
+    distance_recovery: Literal["reinitialise", "widen"]
+    """The same for rho_i^d (eq. 9)."""
+    velocity_recovery: Literal["reinitialise", "widen"]
+    """The same for rho_i^v."""
     recovery_ratio: Annotated[float, Field(gt=0.0, lt=1.0, allow_inf_nan=False)]
     repulsion_gap_floor_m: PosFloat
     """Smallest surface gap ||p_i - p_j|| - 2R that eq. (8) divides by; closer is a contact, counted."""
@@ -199,6 +205,18 @@ class Scenario(_Section):
                 raise ValueError(f"graphs.follower_neighbors[{i}]: repeated neighbour")
         if n > 1 and graph_diameter(self.neighbors) is None:
             raise ValueError("graphs.follower_neighbors: G^f is not connected (Assumption 1)")
+        init = self.followers.initial_positions_m
+        if init is not None:
+            if len(init) != n:
+                raise ValueError(f"followers.initial_positions_m: has {len(init)} rows, team.followers is {n}")
+            for a in range(n):
+                for b in range(a + 1, n):
+                    gap = math.dist(init[a], init[b])
+                    if gap <= 2 * self.team.radius_m + self.followers.start_clearance_m:
+                        raise ValueError(
+                            f"followers.initial_positions_m: followers {a + 1} and {b + 1} overlap at t = 0 "
+                            f"(centre distance {gap:.3f} m <= 2R + clearance)"
+                        )
         ol = self.graphs.observed_leaders
         if len(ol) != n:
             raise ValueError(f"graphs.observed_leaders: has {len(ol)} rows, team.followers is {n}")
@@ -328,6 +346,11 @@ def parse_scenario(data: dict) -> Scenario:
     dist = data.get("disturbance")
     if isinstance(dist, dict):
         data["disturbance"] = {k: tuple(v) if isinstance(v, list) else v for k, v in dist.items()}
+    fol = data.get("followers")
+    if isinstance(fol, dict) and isinstance(fol.get("initial_positions_m"), list):
+        fol = dict(fol)
+        fol["initial_positions_m"] = [tuple(r) if isinstance(r, list) else r for r in fol["initial_positions_m"]]
+        data["followers"] = fol
     try:
         return Scenario.model_validate(data)
     except ValidationError as err:

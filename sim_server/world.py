@@ -29,6 +29,10 @@ __all__ = [
 
 _START_ATTEMPTS = 100_000
 _NOISE_BLOCK = 1024  # leader-noise samples drawn per follower per refill
+# Control steps whose leader centre and velocity one spline call evaluates: a scipy call costs
+# tens of microseconds, nearly all of it overhead, and the points are evaluated one by one
+# either way, so a block gives the same numbers as per-step calls.
+_LEADER_BLOCK = 1024
 
 
 def tetrahedron_offsets(edge: float) -> np.ndarray:
@@ -253,12 +257,18 @@ class World:
         self._sensor_rate = float(sens.leader_sensor_rate_hz)
         self._measured_vel = sens.leader_velocity == "measured"
         self._leader_sets = [np.asarray(s, dtype=np.intp) for s in scenario.leader_sets]
+        # rows of the leaders follower i observes: a slice where the ids are consecutive (a view, no gather)
+        self._leader_index = [slice(int(s[0]), int(s[-1]) + 1) if len(s) and (np.diff(s) == 1).all() else s
+                              for s in self._leader_sets]
         self._noise_rng = [np.random.default_rng(s) for s in ss_noise.spawn(self.n)]
         self._noise_block = [np.empty((0, len(s), 3)) for s in self._leader_sets]
         self._noise_block_idx = [-1] * self.n
         self._noise_s = [-1] * self.n
         self._noise_cur = [np.zeros((len(s), 3)) for s in self._leader_sets]
         self._no_vel = np.zeros((0, 3))
+
+        self._not_self = ~np.eye(self.n, self.n + self.m, dtype=bool)  # follower i never detects itself
+        self._leader_blk = -1
 
         self._cache_step = -1
         pos0 = initial_follower_positions(scenario, np.random.default_rng(ss_start), self.leaders.positions(0.0))
@@ -304,21 +314,39 @@ class World:
         self._pos, self._vel = pos, vel
         self._cache_step = -1
 
+    def _leader_sample(self, step: int) -> tuple[np.ndarray, np.ndarray]:
+        """Formation centre and its velocity at t = step * dt, (3,) each, from the block cache."""
+        blk = step // _LEADER_BLOCK
+        if blk != self._leader_blk:
+            k0 = blk * _LEADER_BLOCK
+            ts = np.arange(k0, k0 + _LEADER_BLOCK, dtype=np.float64) * self.dt  # = step * dt, as self.t
+            spline = self.leaders.spline
+            self._leader_c = spline(ts)
+            self._leader_v = spline(ts, 1)
+            self._leader_blk = blk
+        r = step - blk * _LEADER_BLOCK
+        return self._leader_c[r], self._leader_v[r]
+
     def _refresh(self) -> None:
         """Evaluate everything shared by the step's observations once."""
-        t = self.t
-        c = self.leaders.spline(t)
-        cv = self.leaders.spline(t, 1)
+        self._t = t = self.t
+        n = self.n
+        c, cv = self._leader_sample(self._step)
         self._lp = c + self.leaders.offsets
-        self._lv = np.repeat(cv[None, :], self.m, axis=0)
+        lv = np.empty((self.m, 3))
+        lv[:] = cv
+        self._lv = lv
         self._lp.flags.writeable = False
         self._lv.flags.writeable = False
         self._pos32 = mavlink_float(self._pos)
         self._vel32 = mavlink_float(self._vel)
-        self._centres = np.vstack([self._pos, self._lp])  # followers by id, then leaders by id
-        diff = self._pos[:, None, :] - self._centres[None, :, :]
+        centres = np.empty((n + self.m, 3))  # followers by id, then leaders by id
+        centres[:n] = self._pos
+        centres[n:] = self._lp
+        self._centres = centres
+        diff = self._pos[:, None, :] - centres[None, :, :]
         within = np.sqrt(np.einsum("ijk,ijk->ij", diff, diff)) <= self._d_r
-        within[np.arange(self.n), np.arange(self.n)] = False
+        within &= self._not_self
         self._within = within
         self._sensor_s = math.floor(t * self._sensor_rate + 1e-9)
         self._cache_step = self._step
@@ -346,16 +374,18 @@ class World:
             raise IndexError(f"observe: follower {i} is not in 0..{self.n - 1}")
         if self._cache_step != self._step:
             self._refresh()
-        ls = self._leader_sets[i]
+        s = self._sensor_s
+        noise = self._noise_cur[i] if self._noise_s[i] == s else self._noise(i, s)
         return FollowerObservation(
             follower=i,
             step=self._step,
-            t=self.t,
+            t=self._t,
             position=self._pos32[i].copy(),
             velocity=self._vel32[i].copy(),
             detections=self._centres[self._within[i]],
-            leader_positions=self._lp[ls] + self._noise(i, self._sensor_s),
-            leader_velocities=self._lv[ls] if self._measured_vel else self._no_vel,
+            leader_positions=self._lp[self._leader_index[i]] + noise,
+            # every leader has the same velocity (rigid translation): any |N_i^l| rows of it
+            leader_velocities=self._lv[:len(self._leader_sets[i])].copy() if self._measured_vel else self._no_vel,
         )
 
     def observe_all(self) -> list[FollowerObservation]:
@@ -387,7 +417,7 @@ class World:
         u = np.asarray(u, dtype=np.float64)
         if u.shape != (self.n, 3):
             raise ValueError(f"step_plant: u must be ({self.n}, 3), got {u.shape}")
-        if not np.all(np.isfinite(u)):
+        if not np.isfinite(u).all():
             bad = sorted({int(r) for r in np.argwhere(~np.isfinite(u))[:, 0]})
             raise ValueError(f"step_plant: non-finite control for follower(s) {bad} at step {self._step}")
         h = self.dt
@@ -395,4 +425,8 @@ class World:
         pos = self._pos + h * self._vel + (0.5 * h * h) * u + dp
         vel = self._vel + h * u + dv
         self._step += 1
-        self._set_state(pos, vel)
+        # pos and vel are fresh (N, 3) float64 arrays owned here: no copy or check needed
+        pos.flags.writeable = False
+        vel.flags.writeable = False
+        self._pos, self._vel = pos, vel
+        self._cache_step = -1
