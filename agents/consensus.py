@@ -144,8 +144,8 @@ class ConsensusEstimator:
         self.worst_ratio = 0.0
         """max |xi_ij| seen at a sample so far (after the first)."""
         # step constants of update(), in the order the formulas of eq. (2) use them
-        self._a_num = 2.0 * dt * self.k  # a = 2 h k / rho+
-        self._flow_num = dt * self.k  # F = w h k / rho+ J_T T
+        self._a_num = 2.0 * dt * self.k  # a = m * (2 h k) / rho+
+        self._flow_num = dt * self.k  # F = (h k) / rho+ * J_T T
         self._drift_decay = math.expm1(-self.k_r * dt)
         self._tol = _EDGE_TOL
 

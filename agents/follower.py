@@ -262,6 +262,7 @@ class Follower:
             consensus_ratio=float(self.estimator.last_ratio_max),
         )
         # eq. (9) over [t, t + h): the linear decay exactly, the relaxation input held
+        # (e_d^T v_col summed left to right: numpy's BLAS dot may fuse or reorder, so this differs by rounding)
         decay = self._decay_d
         relax = -ph.gamma * min(0.0, eps_d * (ud[0] * v_col[0] + ud[1] * v_col[1] + ud[2] * v_col[2]))
         self.rho_d = ph.rho_d_inf + (rho_d - ph.rho_d_inf) * decay + relax * (1.0 - decay) / ph.lambda_d
