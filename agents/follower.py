@@ -220,7 +220,8 @@ class Follower:
         v_col, _, contacts = _repulsive(p0, p1, p2, self._det, self._two_r, self.gap_floor, self._far_gain)
         counters, peak = self.counters, self.peak_ratio
         ratio_max = self.ratio_max
-        counters["contacts"] += contacts
+        if contacts:
+            counters["contacts"] += contacts
         if obs.step == 0:
             self.rho_d = float(initial_funnel(e_d, ph.rho_d0_gain, ph.rho_d0_offset))
         rho_d = self.rho_d

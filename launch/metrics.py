@@ -9,6 +9,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+from itertools import chain as _chain
 from pathlib import Path
 
 import numpy as np
@@ -156,11 +157,11 @@ class Recorder:
         lead = np.asarray(leaders, dtype=np.float64)
         P = pos.tolist()
         L = lead.tolist()
-        pos_finite = all(map(_isfinite, pos.ravel().tolist()))
+        pos_finite = all(map(_isfinite, _chain(*P)))
         if not pos_finite:
             self.finite = False
         inside = None
-        if pos_finite and all(map(_isfinite, lead.ravel().tolist())):
+        if pos_finite and all(map(_isfinite, _chain(*L))):
             mff, mfl = _min_distances(P, L)
             if lead.shape == (4, 3):
                 inside = _inside_tetrahedron(P, L)

@@ -271,7 +271,14 @@ class World:
         self._leader_blk = -1
 
         self._cache_step = -1
-        pos0 = initial_follower_positions(scenario, np.random.default_rng(ss_start), self.leaders.positions(0.0))
+        given = scenario.followers.initial_positions_m
+        if given is None:
+            pos0 = initial_follower_positions(scenario, np.random.default_rng(ss_start), self.leaders.positions(0.0))
+        else:
+            pos0 = np.array(given, dtype=np.float64)
+            gap = np.linalg.norm(pos0[:, None, :] - self.leaders.positions(0.0)[None, :, :], axis=2).min()
+            if gap <= 2.0 * scenario.team.radius_m + scenario.followers.start_clearance_m:
+                raise ValueError(f"followers.initial_positions_m: a follower overlaps a leader at t = 0 ({gap:.3f} m)")
         self._set_state(pos0, np.zeros((self.n, 3)))
 
     # ---- state ------------------------------------------------------------
@@ -374,6 +381,10 @@ class World:
             raise IndexError(f"observe: follower {i} is not in 0..{self.n - 1}")
         if self._cache_step != self._step:
             self._refresh()
+        return self._observe(i)
+
+    def _observe(self, i: int) -> FollowerObservation:
+        """:meth:`observe` for a valid i with the step's cache fresh."""
         s = self._sensor_s
         noise = self._noise_cur[i] if self._noise_s[i] == s else self._noise(i, s)
         return FollowerObservation(
@@ -390,7 +401,9 @@ class World:
 
     def observe_all(self) -> list[FollowerObservation]:
         """observe(i) for i = 0..N-1."""
-        return [self.observe(i) for i in range(self.n)]
+        if self._cache_step != self._step:
+            self._refresh()
+        return [self._observe(i) for i in range(self.n)]
 
     def leader_positions_true(self) -> np.ndarray:
         """True leader positions at the current t, (M, 3) [m; world]."""

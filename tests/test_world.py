@@ -348,3 +348,14 @@ def test_inside_hull(sc):
     assert inside_hull(c + 0.999 * r * dirs, v).all()
     opposite = v[0]  # face 1-2-3 is opposite vertex 0
     assert not inside_hull(c + 1.001 * r * (c - opposite) / np.linalg.norm(c - opposite), v)[0]
+
+
+def test_explicit_initial_positions_are_used_and_checked_against_leaders():
+    sc = load_scenario("paper")
+    leaders0 = World(sc, 1).leader_positions_true()
+    pts = [[4.0, 4.0, 4.0], [-4.0, 4.0, 4.0], [4.0, -4.0, 4.0], [4.0, 4.0, -4.0], [-4.0, -4.0, -4.0]]
+    w = World(sc.replace(**{"followers.initial_positions_m": pts}), 1)
+    np.testing.assert_array_equal(w.positions, np.array(pts))
+    pts[0] = list(leaders0[0] + [0.1, 0.0, 0.0])
+    with pytest.raises(ValueError, match="followers.initial_positions_m"):
+        World(sc.replace(**{"followers.initial_positions_m": pts}), 1)
