@@ -125,11 +125,7 @@ class Follower:
         self._decay_d = math.exp(-self.ph.lambda_d * self.h)  # eq. (9)'s linear decay over one step
         self._measured = self.velocity_source == "measured"
 
-    # -- counters shared with the estimator -------------------------------------------
-    @property
-    def consensus_breaches(self) -> int:
-        return self.estimator.breaches
-
+    # -- counters, with the estimator's -----------------------------------------------
     def report(self) -> dict:
         return {**self.counters, "consensus_breaches": self.estimator.breaches,
                 "worst_consensus_ratio": self.estimator.worst_ratio,
