@@ -26,6 +26,12 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--run-id", required=True, help="the run's namespace: corral/<run-id>/...")
     ap.add_argument("--server", action="append", default=[], metavar="ENDPOINT",
                     help="peer mode: the sim server's endpoint (this process listens on an ephemeral loopback port)")
+    ap.add_argument("--listen", default=None, metavar="ENDPOINT",
+                    help="peer mode: listen here (default: an ephemeral loopback port)")
+    ap.add_argument("--peer", action="append", default=[], metavar="ENDPOINT",
+                    help="peer mode: also link to this G^f neighbour's endpoint (repeatable)")
+    ap.add_argument("--no-gossip", action="store_true",
+                    help="peer mode: no gossip scouting; the links are exactly --server and --peer")
     ap.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
                     help="client mode: a Zenoh router's endpoint (repeatable)")
     ap.add_argument("--zenoh-config", default=None, metavar="FILE", help="a full Zenoh configuration (JSON5)")
@@ -83,8 +89,9 @@ def main(argv: list[str] | None = None) -> int:
     from agents.runtime import FollowerProcess, FollowerStopped
     from protocol.transport import zenoh_config
 
-    cfg = zenoh_config(listen=["tcp/127.0.0.1:0"], connect=args.connect or args.server,
-                       client=bool(args.connect), config_file=args.zenoh_config)
+    cfg = zenoh_config(listen=[args.listen or "tcp/127.0.0.1:0"],
+                       connect=args.connect or (args.server + args.peer),
+                       client=bool(args.connect), config_file=args.zenoh_config, gossip=not args.no_gossip)
     with zenoh.open(cfg) as session:
         proc = FollowerProcess(sc, follower=i, session=session, keys=keys, timeout_s=args.timeout,
                                hello_period_s=args.hello_period)

@@ -55,8 +55,9 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--rerun-url", default=None, metavar="URL",
                      help="with --rerun connect: e.g. rerun+http://127.0.0.1:9876/proxy")
     run.add_argument("--no-figures", action="store_true", help="skip OUT/figures/")
-    run.add_argument("--topology", choices=("mesh", "router"), default="mesh",
-                     help="processes on one machine: a peer mesh, or every process a client of a local router")
+    run.add_argument("--topology", choices=("graph", "mesh", "router"), default="graph",
+                     help="processes on one machine: graph (peers linked along G^f and to the server), "
+                          "mesh (every pair of peers linked) or router (every process a client of a local router)")
     run.add_argument("--run-id", default=None, help="processes: the run's key namespace (default: fresh)")
     ref = sub.add_parser("reference", help="the continuous-time closed loop, solved to tight tolerances")
     _add_run_flags(ref)

@@ -35,6 +35,9 @@ def new_run_id(scenario_name: str) -> str:
     return f"{time.strftime('%Y%m%d-%H%M%S')}-{scenario_name}-{secrets.token_hex(3)}"
 
 
+TOPOLOGIES = ("graph", "mesh", "router")
+
+
 @dataclass
 class LaunchOptions:
     """How to wire the processes; the defaults are the embedded single-machine ones."""
@@ -48,9 +51,11 @@ class LaunchOptions:
     run_id: str | None = None
     listen: str | None = None
     """The sim server's endpoint in the embedded peer mode (default: a free loopback port)."""
-    topology: str = "mesh"
-    """Embedded wiring: ``mesh`` (peers; followers meet through gossip and talk directly) or
-    ``router`` (a router process of the run's own on loopback; every process is its client)."""
+    topology: str = "graph"
+    """Embedded wiring (one of TOPOLOGIES): ``graph`` (peers linked exactly where the lockstep needs:
+    each follower to the server and to its G^f neighbours; the fastest, docs/performance.md),
+    ``mesh`` (peers; followers meet through gossip, every pair linked) or ``router`` (a router
+    process of the run's own on loopback; every process is its client)."""
     env: dict | None = None
     rerun_dir: str | None = None
     """Every process saves its part of the Rerun recording under this folder's rerun/."""
@@ -155,8 +160,9 @@ def run_processes(sc, *, scenario_arg: str, seed: int, duration: float | None, o
     if duration is not None:
         common += ["--duration", repr(float(duration))]
     router_cmd = None
-    if opt.topology not in ("mesh", "router"):
-        raise ValueError(f"topology: {opt.topology!r} is not one of mesh, router")
+    if opt.topology not in TOPOLOGIES:
+        raise ValueError(f"topology: {opt.topology!r} is not one of {', '.join(TOPOLOGIES)}")
+    per_follower: list[list[str]] = [[] for _ in range(n)]
     if opt.zenoh_config:
         net_server = net_follower = ["--zenoh-config", opt.zenoh_config]
     elif opt.connect:
@@ -168,6 +174,12 @@ def run_processes(sc, *, scenario_arg: str, seed: int, duration: float | None, o
     else:
         endpoint = opt.listen or free_loopback_endpoint()
         net_server, net_follower = ["--listen", endpoint], ["--server", endpoint]
+        if opt.topology == "graph":
+            # one link per G^f edge, opened by its higher id, plus each follower's link to the server
+            net_server, net_follower = net_server + ["--no-gossip"], net_follower + ["--no-gossip"]
+            own = [free_loopback_endpoint() for _ in range(n)]
+            per_follower = [["--listen", own[i]] + [a for j in sc.neighbors[i] if j < i for a in ("--peer", own[j])]
+                            for i in range(n)]
     env = dict(os.environ if opt.env is None else opt.env)
     env["PYTHONUNBUFFERED"] = "1"
     root = str(Path(__file__).resolve().parent.parent)
@@ -193,7 +205,8 @@ def run_processes(sc, *, scenario_arg: str, seed: int, duration: float | None, o
                                    env, log, lock, progress))
             for i in range(n):
                 children.append(_Child(follower_name(i), [py, "-m", "agents", *common, "--follower", follower_name(i),
-                                                          "--timeout", repr(opt.follower_timeout_s), *net_follower],
+                                                          "--timeout", repr(opt.follower_timeout_s), *net_follower,
+                                                          *per_follower[i]],
                                        env, log, lock, progress))
             server = next(c for c in children if c.role == SERVER_ROLE)
             followers = [c for c in children if c.role not in (SERVER_ROLE, "router")]

@@ -28,6 +28,8 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--out", type=Path, required=True, help="where summary.json and timeseries.npz go")
     ap.add_argument("--listen", action="append", default=[], metavar="ENDPOINT", help="peer mode: listen here")
     ap.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help="client of a Zenoh router")
+    ap.add_argument("--no-gossip", action="store_true",
+                    help="peer mode: no gossip scouting (the followers link to their G^f neighbours themselves)")
     ap.add_argument("--zenoh-config", default=None, metavar="FILE")
     ap.add_argument("--stall-timeout", type=float, default=2.0,
                     help="a follower with no setpoint for this long has stalled [s]")
@@ -150,7 +152,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     seed = sc.seed if args.seed is None else args.seed
     cfg = zenoh_config(listen=args.listen, connect=args.connect, client=bool(args.connect),
-                       config_file=args.zenoh_config)
+                       config_file=args.zenoh_config, gossip=not args.no_gossip)
     print(f"up: pid {os.getpid()}, run {args.run_id}, seed {seed}", flush=True)
     code, summary = serve(sc, seed=seed, run_id=args.run_id, out=args.out, zenoh_cfg=cfg,
                           stall_timeout_s=args.stall_timeout, startup_timeout_s=args.startup_timeout,

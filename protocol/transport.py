@@ -1,10 +1,18 @@
 """Zenoh sessions for corral processes: the embedded defaults and the ways to override them.
 
 Defaults (every process of a run on one machine): peer mode, multicast scouting
-off, explicit TCP endpoints on loopback. The sim server listens on the run's
-endpoint; every follower listens on an ephemeral loopback port and connects to
-the server, and gossip scouting (on by default in peer mode) introduces the
-followers to one another so estimates travel follower to follower directly.
+off, explicit TCP endpoints on loopback, and Zenoh's low-latency unicast
+transport (no batching stage, so a put is written to the socket by the thread
+that makes it, instead of waking Zenoh's I/O thread: measured, a third fewer
+context switches per lockstep step and RTF 0.36 -> 0.5 at N = 5, 0.62 -> 1.19
+at N = 20; docs/performance.md). It carries no priorities (QoS off), which a
+lockstep run, one message in flight per link, does not use.
+
+Links, peer mode: the sim server listens on the run's endpoint and every
+follower connects to it. Then either gossip scouting introduces the followers
+to one another (topology "mesh": every pair linked), or gossip is off and a
+follower links exactly to the G^f neighbours given to it (topology "graph":
+a link per G^f edge, opened by the edge's higher id).
 
 Across machines: ``connect`` (one or more router endpoints) makes the process a
 client of a Zenoh router, or ``config_file`` gives a whole Zenoh configuration
@@ -33,8 +41,13 @@ dozen steps (reproduced twice)."""
 
 
 def zenoh_config(*, listen: list[str] | None = None, connect: list[str] | None = None,
-                 client: bool = False, config_file: str | None = None) -> zenoh.Config:
-    """A zenoh.Config: ``config_file`` as is, else peer (or client) mode with the given endpoints."""
+                 client: bool = False, config_file: str | None = None, gossip: bool = True) -> zenoh.Config:
+    """A zenoh.Config: ``config_file`` as is, else peer (or client) mode with the given endpoints.
+
+    Peer mode uses the low-latency transport, so every peer of a run must (Zenoh refuses a link
+    between the two kinds); ``gossip=False`` links a peer to its ``connect`` endpoints only.
+    Client mode keeps Zenoh's defaults, to match whatever router it is given.
+    """
     if config_file:
         return zenoh.Config.from_file(str(config_file))
     cfg = zenoh.Config()
@@ -42,7 +55,17 @@ def zenoh_config(*, listen: list[str] | None = None, connect: list[str] | None =
     cfg.insert_json5("scouting/multicast/enabled", "false")
     cfg.insert_json5("listen/endpoints", json.dumps([] if client else list(listen or [])))
     cfg.insert_json5("connect/endpoints", json.dumps(list(connect or [])))
+    if not client:
+        cfg.insert_json5("transport/unicast/lowlatency", "true")
+        cfg.insert_json5("transport/unicast/qos/enabled", "false")
+        # a neighbour's listener may come up a moment after this peer: retry soon, not after 1 s
+        cfg.insert_json5("connect/retry", json.dumps(_PEER_CONNECT_RETRY))
+        if not gossip:
+            cfg.insert_json5("scouting/gossip/enabled", "false")
     return cfg
+
+
+_PEER_CONNECT_RETRY = {"period_init_ms": 50, "period_max_ms": 500, "period_increase_factor": 2}
 
 
 def undeclare_all(declared: list) -> None:

@@ -196,16 +196,23 @@ class LockstepServer:
         pubs = self._pubs
         enc = wire.encode_sensors
         walls = self.stats.step_wall_s
+        # The sample of step k is handed out after the sensors of step k + 1 are sent: recording is
+        # then done while the followers compute, off the lockstep's critical path.
+        t0 = time.perf_counter()
+        for pub, obs in zip(pubs, world.observe_all()):
+            pub.put(enc(obs, ep))
         for k in range(steps + 1):
-            t0 = time.perf_counter()
-            for pub, obs in zip(pubs, world.observe_all()):
-                pub.put(enc(obs, ep))
+            t, positions, leaders = world.t, world.positions, world.leader_positions_true()
             us, statuses = self._collect(k)
-            walls.append(time.perf_counter() - t0)
             u = np.array(us)
-            on_sample(k, world.t, world.positions, world.leader_positions_true(), statuses, u)
+            t1 = time.perf_counter()
+            walls.append(t1 - t0)
+            t0 = t1
             if k < steps:
                 world.step_plant(u)
+                for pub, obs in zip(pubs, world.observe_all()):
+                    pub.put(enc(obs, ep))
+            on_sample(k, t, positions, leaders, statuses, u)
 
     def merged_counters(self) -> dict:
         """The followers' last reported counters: sums, and maxima for the worst_* ratios."""
