@@ -181,6 +181,10 @@ class PrescribedTimeContainment:
         }
         self.worst_ratio = 0.0
 
+    cyber_ahead = False
+    """Its message is the follower's own state (p_i, v_i), so it cannot be prepared before the
+    step's sensors arrive (see agents.follower.Follower.cyber_ahead)."""
+
     def report(self) -> dict:
         return {**self.counters, "worst_distance_ratio": self.worst_ratio}
 

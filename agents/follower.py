@@ -5,7 +5,11 @@ own observation (state, detections, observed leaders) and its G^f neighbours'
 consensus messages. No I/O here; engines and transports carry the numbers.
 
 One control step k, in this order (the tick order of every engine):
-  1. ``begin(obs)``       -> the ConsensusMessage of exchange 0 to publish;
+  1. ``begin(obs)``       -> the ConsensusMessage of exchange 0 to publish
+                             (= ``sense(obs)``, own state and detections, then
+                             ``prepare(k, t, leaders)``, the cyber layer's input; the
+                             lockstep runtime calls ``prepare`` for step k + 1 as soon as
+                             step k's command is out, from the leaders' sample sent ahead);
   2. ``exchange(msgs)``   -> the next exchange's message, or None when the step's
                              ``consensus_substeps`` exchanges are done;
   3. ``command()``        -> (u_k, FollowerStatus): the acceleration to hold over
@@ -81,6 +85,8 @@ class Follower:
         self.step_index = -1
         self.obs: FollowerObservation | None = None
         self.exchanges_done = 0
+        self._t_cyber = 0.0
+        self._leaders_seen = False
         self.estimate_k = np.zeros(3)
         self._pd_k = [0.0, 0.0, 0.0]
         self._z = [0.0, 0.0, 0.0]
@@ -121,11 +127,11 @@ class Follower:
         return np.array(self._zdot, dtype=np.float64)
 
     # -- tick ------------------------------------------------------------------------
-    def _leader_average(self, obs: FollowerObservation, lp: list, lv: list):
+    def _leader_average(self, step: int, lp: list, lv: list):
         y = lp
         filt = self.filter
         if filt is not None:
-            if obs.step == 0:
+            if step == 0:
                 filt._reset_flat(lp, lv)
             else:
                 filt._update_flat(lp, lv)
@@ -134,40 +140,62 @@ class Follower:
         return _mean_rows(y), _mean_rows(v)
 
     def begin(self, obs: FollowerObservation) -> ConsensusMessage:
-        """Take step k's observation; return exchange 0's message for the G^f neighbours."""
+        """Take step k's observation; return exchange 0's message for the G^f neighbours.
+
+        The same as :meth:`sense` then :meth:`prepare` with the observation's leaders.
+        """
+        self.sense(obs)
+        return self.prepare(obs.step, obs.t, obs.leader_positions, obs.leader_velocities)
+
+    def sense(self, obs: FollowerObservation) -> None:
+        """The physical layer's inputs of step k: own state and detections.
+
+        A sample that is not finite must not reach the controller: the last good one is kept
+        and the rejection counted.
+        """
         pos = obs.position.tolist()
         vel = obs.velocity.tolist()
         det = obs.detections.ravel().tolist()
-        lp = obs.leader_positions.ravel().tolist()
-        lv = obs.leader_velocities.ravel().tolist()
-        if all(map(_isfinite, pos + vel + lp + lv + det)):
+        if all(map(_isfinite, pos + vel + det)):
             self._pos, self._vel, self._det = pos, vel, det
-            self._z, self._zdot = self._leader_average(obs, lp, lv)
         else:
-            # a broken sensor sample must not reach the estimator's state; keep the last good one
             self.counters["rejected_observations"] += 1
             if self.obs is None:
                 raise ValueError(f"follower {self.i}: first observation is not finite")
-            obs = FollowerObservation(
-                follower=obs.follower, step=obs.step, t=obs.t, position=self.obs.position,
-                velocity=self.obs.velocity, detections=self.obs.detections,
-                leader_positions=self.obs.leader_positions, leader_velocities=self.obs.leader_velocities,
-            )
         self.obs = obs
-        self.step_index = obs.step
+
+    cyber_ahead = True
+    """The message of step k depends on the observed leaders and this follower's estimate only
+    (not on its own state), so a lockstep transport may :meth:`prepare` it as soon as step
+    k - 1's command is out and the leaders' sample of step k is known."""
+
+    def prepare(self, step: int, t: float, leader_positions: np.ndarray,
+                leader_velocities: np.ndarray) -> ConsensusMessage:
+        """The cyber layer's inputs of step k (the observed leaders); exchange 0's message (eq. 2)."""
+        lp = leader_positions.ravel().tolist()
+        lv = leader_velocities.ravel().tolist()
+        if all(map(_isfinite, lp + lv)):
+            self._z, self._zdot = self._leader_average(step, lp, lv)
+            self._leaders_seen = True
+        else:
+            self.counters["rejected_observations"] += 1
+            if not self._leaders_seen:
+                raise ValueError(f"follower {self.i}: first leader observation is not finite")
+        self.step_index = step
+        self._t_cyber = t
         est = self.estimator
-        if obs.step == 0:
+        if step == 0:
             est.reset(self._z)
         self._pd_k = est._p  # the estimator replaces its list on update, never mutates it
         self.exchanges_done = 0
-        msg = est._message(obs.step, self._z, self._zdot)
+        msg = est._message(step, self._z, self._zdot)
         self.estimate_k = msg.estimate  # p_i^d(t_k): the array exchange 0 publishes
         return msg
 
     def exchange(self, received: list[ConsensusMessage]) -> ConsensusMessage | None:
         """Apply one exchange's neighbour messages (ordered as ``estimator.neighbors``)."""
         hs = self._hs
-        t = self.obs.t + self.exchanges_done * hs
+        t = self._t_cyber + self.exchanges_done * hs
         est = self.estimator
         step = self.step_index
         for msg, j in zip(received, est.neighbors):
@@ -191,6 +219,8 @@ class Follower:
         funnel, however stiff the barrier is there. As h -> 0 this is eq. (10) at t_k.
         """
         ph, obs, h = self.ph, self.obs, self.h
+        if obs is None or obs.step != self.step_index:
+            raise RuntimeError(f"follower {self.i}: command() needs sense() and prepare() of the same step")
         t = obs.t
         pd = self._pd_k
         pn = self.estimator._p

@@ -217,6 +217,12 @@ class FollowerProcess:
         answered = 0
         neighbors = self.neighbors
         timeout = self.timeout_s
+        # A controller whose message of step k needs only the observed leaders (cyber_ahead)
+        # publishes it right after its setpoint of step k - 1, from the leaders' sample the
+        # sensors carry ahead: the neighbours' messages then travel while the server integrates,
+        # and the step's critical path is one hop shorter. Same numbers, earlier.
+        ahead = getattr(ctrl, "cyber_ahead", False)
+        prepared = -1  # the step whose exchange-0 message is out already
         while True:
             self._deadline = time.monotonic() + timeout
             try:
@@ -226,8 +232,13 @@ class FollowerProcess:
                 buf = self._recv(self._sub_sensors)
                 continue
             k = obs.step
-            msg = ctrl.begin(obs)
-            exchange = 0
+            if prepared == k:
+                ctrl.sense(obs)
+                msg = ctrl.exchange([self._neighbour_message(j, k, 0) for j in neighbors])
+                exchange = 1
+            else:
+                msg = ctrl.begin(obs)
+                exchange = 0
             while msg is not None:
                 self._pub_est.put(wire.encode_estimate(msg, exchange))
                 msg = ctrl.exchange([self._neighbour_message(j, k, exchange) for j in neighbors])
@@ -238,6 +249,11 @@ class FollowerProcess:
                              attachment=wire.encode_status(follower=self.i, step=k, status=status,
                                                            counters=counters))
             answered += 1
+            nxt = obs.ahead
+            if ahead and nxt is not None and k < steps:
+                self._pub_est.put(wire.encode_estimate(
+                    ctrl.prepare(k + 1, nxt.t, nxt.leader_positions, nxt.leader_velocities), 0))
+                prepared = k + 1
             if on_step is not None:
                 on_step(k, obs.t, obs, status, counters)
             if k >= steps:

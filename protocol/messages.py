@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["FollowerObservation", "ConsensusMessage", "FollowerStatus", "mavlink_float", "merge_counters"]
+__all__ = ["FollowerObservation", "LeaderLookahead", "ConsensusMessage", "FollowerStatus", "mavlink_float", "merge_counters"]
 
 
 def mavlink_float(x: np.ndarray) -> np.ndarray:
@@ -32,6 +32,23 @@ def merge_counters(reports) -> dict:
 
 
 @dataclass(frozen=True, slots=True)
+class LeaderLookahead:
+    """Follower i's observed leaders at step k + 1, carried with step k's sensors by the lockstep.
+
+    The leaders move on their own (nothing a follower does changes them), so their sample of
+    step k + 1 is known before the world reaches k + 1. A follower uses it only to prepare its
+    cyber-layer message of step k + 1 once step k's command is out: the same numbers it would
+    compute when step k + 1's sensors arrive, one network hop earlier (docs/performance.md).
+    """
+
+    t: float
+    """t_{k+1} [s]."""
+    leader_positions: np.ndarray
+    """As FollowerObservation.leader_positions, at step k + 1."""
+    leader_velocities: np.ndarray
+
+
+@dataclass(frozen=True, slots=True)
 class FollowerObservation:
     """What follower i knows from its own sensors at step k (sample time t)."""
 
@@ -50,6 +67,8 @@ class FollowerObservation:
     """Noisy positions of the leaders in N_i^l, shape (|N_i^l|, 3) [m; world], held at the sensor rate."""
     leader_velocities: np.ndarray
     """Their velocities, shape (|N_i^l|, 3) [m/s; world]; shape (0, 3) when not measured."""
+    ahead: LeaderLookahead | None = None
+    """The observed leaders of step k + 1 (lockstep sensors only; None at the last step)."""
 
 
 @dataclass(frozen=True, slots=True)

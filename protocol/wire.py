@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 from pymavlink.dialects.v20 import common as _mav2
 
-from protocol.messages import ConsensusMessage, FollowerObservation, FollowerStatus
+from protocol.messages import ConsensusMessage, FollowerObservation, FollowerStatus, LeaderLookahead
 
 __all__ = [
     "WIRE_VERSION", "WireError", "Kind", "Header",
@@ -36,12 +36,13 @@ __all__ = [
     "encode_setpoint", "decode_setpoint",
 ]
 
-WIRE_VERSION = 1
+WIRE_VERSION = 2
 _MAGIC = b"CZ"
 _HEADER = struct.Struct("<2sBBHIH")
 _F64x3 = struct.Struct("<3d")
 _ESTIMATE = struct.Struct("<H6d")  # degree, estimate (3), drift (3)
 _SENSORS_T = struct.Struct("<dH")  # t, length of the LOCAL_POSITION_NED frame
+_AHEAD = struct.Struct("<Bd")  # 1 if the next step's leaders follow, and its t
 _COUNT = struct.Struct("<H")
 
 ACCEL_ONLY_TYPE_MASK = 3135  # ignore position, velocity, force, yaw, yaw rate: 0x0C3F
@@ -153,15 +154,19 @@ def encode_sensors(obs: FollowerObservation, endpoint: MavlinkEndpoint) -> bytes
     """What the sim server tells follower obs.follower at step obs.step.
 
     Layout: header, t (f64), the LOCAL_POSITION_NED frame (u16 length + bytes),
-    detections, observed leaders' positions, their velocities (each u16 count + rows of 3 f64).
+    detections, observed leaders' positions, their velocities (each u16 count + rows of 3 f64);
+    then u8 1 + t_{k+1} (f64) + the next step's observed leaders (two row blocks), or u8 0 + 0.0.
     """
     n, e, d = world_to_ned(obs.position)
     vn, ve, vd = world_to_ned(obs.velocity)
     boot_ms = int(round(obs.t * 1000.0)) & 0xFFFFFFFF
     frame = endpoint.mav.local_position_ned_encode(boot_ms, n, e, d, vn, ve, vd).pack(endpoint.mav)
+    a = obs.ahead
+    tail = (_AHEAD.pack(0, 0.0),) if a is None else (
+        _AHEAD.pack(1, a.t), _pack_rows(a.leader_positions), _pack_rows(a.leader_velocities))
     return b"".join((
         _header(Kind.SENSORS, obs.follower, obs.step), _SENSORS_T.pack(obs.t, len(frame)), frame,
-        _pack_rows(obs.detections), _pack_rows(obs.leader_positions), _pack_rows(obs.leader_velocities),
+        _pack_rows(obs.detections), _pack_rows(obs.leader_positions), _pack_rows(obs.leader_velocities), *tail,
     ))
 
 
@@ -180,11 +185,24 @@ def decode_sensors(buf: bytes, endpoint: MavlinkEndpoint) -> FollowerObservation
     det, off = _unpack_rows(buf, off, "sensors.detections")
     lp, off = _unpack_rows(buf, off, "sensors.leader_positions")
     lv, off = _unpack_rows(buf, off, "sensors.leader_velocities")
+    if off + _AHEAD.size > len(buf):
+        raise WireError("truncated", "sensors: next-step flag missing")
+    has_ahead, t1 = _AHEAD.unpack_from(buf, off)
+    off += _AHEAD.size
+    ahead = None
+    if has_ahead == 1:
+        lp1, off = _unpack_rows(buf, off, "sensors.ahead.leader_positions")
+        lv1, off = _unpack_rows(buf, off, "sensors.ahead.leader_velocities")
+        ahead = LeaderLookahead(t1, lp1, lv1)
+    elif has_ahead != 0:
+        raise WireError("malformed", f"sensors: next-step flag {has_ahead}, expected 0 or 1")
+    if off != len(buf):
+        raise WireError("malformed", f"sensors: {len(buf) - off} bytes after the last block")
     return FollowerObservation(
         follower=h.follower, step=h.step, t=t,
         position=np.array(ned_to_world((msg.x, msg.y, msg.z)), dtype=np.float64),
         velocity=np.array(ned_to_world((msg.vx, msg.vy, msg.vz)), dtype=np.float64),
-        detections=det, leader_positions=lp, leader_velocities=lv,
+        detections=det, leader_positions=lp, leader_velocities=lv, ahead=ahead,
     )
 
 

@@ -1,7 +1,9 @@
 """The lockstep sim server: the world of sim_server.world, served over Zenoh.
 
 Step k, in the tick order of every engine: send each follower its sensors
-(LOCAL_POSITION_NED + detections + observed leaders) for step k; wait until
+(LOCAL_POSITION_NED + detections + observed leaders, and the observed leaders
+of step k + 1, so a follower can prepare its next estimate as soon as its
+setpoint is out: protocol/README.md) for step k; wait until
 every follower's setpoint for step k has arrived; hand the sample to the
 caller; integrate step k + 1. Nothing but the messages' contents reaches the
 world, so the trajectory depends on the scenario and seed only, never on the
@@ -199,7 +201,7 @@ class LockstepServer:
         # The sample of step k is handed out after the sensors of step k + 1 are sent: recording is
         # then done while the followers compute, off the lockstep's critical path.
         t0 = time.perf_counter()
-        for pub, obs in zip(pubs, world.observe_all()):
+        for pub, obs in zip(pubs, world.observe_all(ahead=steps > 0)):
             pub.put(enc(obs, ep))
         for k in range(steps + 1):
             t, positions, leaders = world.t, world.positions, world.leader_positions_true()
@@ -210,7 +212,7 @@ class LockstepServer:
             t0 = t1
             if k < steps:
                 world.step_plant(u)
-                for pub, obs in zip(pubs, world.observe_all()):
+                for pub, obs in zip(pubs, world.observe_all(ahead=k + 1 < steps)):
                     pub.put(enc(obs, ep))
             on_sample(k, t, positions, leaders, statuses, u)
 

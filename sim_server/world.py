@@ -12,7 +12,7 @@ import math
 import numpy as np
 from scipy.interpolate import CubicSpline
 
-from protocol.messages import FollowerObservation, mavlink_float
+from protocol.messages import FollowerObservation, LeaderLookahead, mavlink_float
 from protocol.scenario import Scenario
 
 __all__ = [
@@ -338,13 +338,7 @@ class World:
         """Evaluate everything shared by the step's observations once."""
         self._t = t = self.t
         n = self.n
-        c, cv = self._leader_sample(self._step)
-        self._lp = c + self.leaders.offsets
-        lv = np.empty((self.m, 3))
-        lv[:] = cv
-        self._lv = lv
-        self._lp.flags.writeable = False
-        self._lv.flags.writeable = False
+        self._lp, self._lv = self._leader_frame(self._step)
         self._pos32 = mavlink_float(self._pos)
         self._vel32 = mavlink_float(self._vel)
         centres = np.empty((n + self.m, 3))  # followers by id, then leaders by id
@@ -355,8 +349,29 @@ class World:
         within = np.sqrt(np.einsum("ijk,ijk->ij", diff, diff)) <= self._d_r
         within &= self._not_self
         self._within = within
-        self._sensor_s = math.floor(t * self._sensor_rate + 1e-9)
+        self._sensor_s = self._sensor_sample(t)
         self._cache_step = self._step
+
+    def _leader_frame(self, step: int) -> tuple[np.ndarray, np.ndarray]:
+        """True leader positions and velocities at t = step * dt, (M, 3) each, read-only."""
+        c, cv = self._leader_sample(step)
+        lp = c + self.leaders.offsets
+        lv = np.empty((self.m, 3))
+        lv[:] = cv
+        lp.flags.writeable = False
+        lv.flags.writeable = False
+        return lp, lv
+
+    def _sensor_sample(self, t: float) -> int:
+        """Index of the leader-sensor sample held at time t."""
+        return math.floor(t * self._sensor_rate + 1e-9)
+
+    def _leader_observation(self, i: int, s: int, lp: np.ndarray, lv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Follower i's observed leaders (positions + held noise sample s, velocities) from the frame lp, lv."""
+        noise = self._noise_cur[i] if self._noise_s[i] == s else self._noise(i, s)
+        # every leader has the same velocity (rigid translation): any |N_i^l| rows of it
+        vel = lv[:len(self._leader_sets[i])].copy() if self._measured_vel else self._no_vel
+        return lp[self._leader_index[i]] + noise, vel
 
     def _noise(self, i: int, s: int) -> np.ndarray:
         """Follower i's held leader-noise sample number s, (|N_i^l|, 3) [m]."""
@@ -383,10 +398,13 @@ class World:
             self._refresh()
         return self._observe(i)
 
-    def _observe(self, i: int) -> FollowerObservation:
-        """:meth:`observe` for a valid i with the step's cache fresh."""
-        s = self._sensor_s
-        noise = self._noise_cur[i] if self._noise_s[i] == s else self._noise(i, s)
+    def _observe(self, i: int, ahead: tuple | None = None) -> FollowerObservation:
+        """:meth:`observe` for a valid i with the step's cache fresh; ``ahead`` = (t, s, lp, lv) of step + 1."""
+        lp, lv = self._leader_observation(i, self._sensor_s, self._lp, self._lv)
+        nxt = None
+        if ahead is not None:
+            t1, s1, lp1, lv1 = ahead
+            nxt = LeaderLookahead(t1, *self._leader_observation(i, s1, lp1, lv1))
         return FollowerObservation(
             follower=i,
             step=self._step,
@@ -394,16 +412,25 @@ class World:
             position=self._pos32[i].copy(),
             velocity=self._vel32[i].copy(),
             detections=self._centres[self._within[i]],
-            leader_positions=self._lp[self._leader_index[i]] + noise,
-            # every leader has the same velocity (rigid translation): any |N_i^l| rows of it
-            leader_velocities=self._lv[:len(self._leader_sets[i])].copy() if self._measured_vel else self._no_vel,
+            leader_positions=lp,
+            leader_velocities=lv,
+            ahead=nxt,
         )
 
-    def observe_all(self) -> list[FollowerObservation]:
-        """observe(i) for i = 0..N-1."""
+    def observe_all(self, *, ahead: bool = False) -> list[FollowerObservation]:
+        """observe(i) for i = 0..N-1; with ``ahead``, each carries its observed leaders of the next step.
+
+        The leaders move on their own, so their next sample is the one the next step will observe
+        (the same noise sample: the noise stream is indexed by sample number, never by call).
+        """
         if self._cache_step != self._step:
             self._refresh()
-        return [self._observe(i) for i in range(self.n)]
+        nxt = None
+        if ahead:
+            step1 = self._step + 1
+            t1 = step1 * self.dt  # = self.t at the next step
+            nxt = (t1, self._sensor_sample(t1), *self._leader_frame(step1))
+        return [self._observe(i, nxt) for i in range(self.n)]
 
     def leader_positions_true(self) -> np.ndarray:
         """True leader positions at the current t, (M, 3) [m; world]."""

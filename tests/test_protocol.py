@@ -78,17 +78,36 @@ def test_bad_setpoints_are_refused_by_reason(reason):
     assert err.value.reason == reason
 
 
-def test_sensors_round_trip_exactly():
+@pytest.mark.parametrize("ahead", [False, True])
+def test_sensors_round_trip_exactly(ahead):
     sc = load_scenario("paper-tuned")
     w = World(sc, 2)
     w.step_plant(np.ones((5, 3)))
     ep = wire.MavlinkEndpoint(system=250, component=1)
-    for obs in w.observe_all():
+    for obs in w.observe_all(ahead=ahead):
         back = wire.decode_sensors(wire.encode_sensors(obs, ep), ep)
         assert (back.follower, back.step, back.t) == (obs.follower, obs.step, obs.t)
         for f in ("position", "velocity", "detections", "leader_positions", "leader_velocities"):
             a, b = getattr(obs, f), getattr(back, f)
             assert a.shape == b.shape and a.tobytes() == b.tobytes(), f
+        assert (back.ahead is None) == (not ahead)
+        if ahead:
+            assert back.ahead.t == obs.ahead.t == 2 * sc.dt
+            for f in ("leader_positions", "leader_velocities"):
+                a, b = getattr(obs.ahead, f), getattr(back.ahead, f)
+                assert a.shape == b.shape and a.tobytes() == b.tobytes(), f
+
+
+def test_sensors_with_a_bad_lookahead_flag_or_trailing_bytes_are_refused():
+    sc = load_scenario("paper-tuned")
+    ep = wire.MavlinkEndpoint(system=250, component=1)
+    buf = wire.encode_sensors(World(sc, 2).observe_all()[0], ep)
+    flag = len(buf) - 9  # u8 flag + f64 t at the end when there is no look-ahead
+    assert buf[flag] == 0
+    for bad in (buf[:flag] + bytes([2]) + buf[flag + 1:], buf + b"\0", buf[:-1]):
+        with pytest.raises(wire.WireError) as err:
+            wire.decode_sensors(bad, ep)
+        assert err.value.reason in ("malformed", "truncated")
 
 
 def test_estimate_status_hello_round_trip_and_refusals():

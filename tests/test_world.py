@@ -359,3 +359,28 @@ def test_explicit_initial_positions_are_used_and_checked_against_leaders():
     pts[0] = list(leaders0[0] + [0.1, 0.0, 0.0])
     with pytest.raises(ValueError, match="followers.initial_positions_m"):
         World(sc.replace(**{"followers.initial_positions_m": pts}), 1)
+
+
+@pytest.mark.parametrize("sensor_rate_hz", [1000.0, 300.0])
+def test_the_leaders_sent_ahead_are_the_next_steps_observation_bit_for_bit(sensor_rate_hz):
+    """observe_all(ahead=True) at step k carries what observe_all() gives at k + 1 (leaders only),
+    across held-noise samples and leader-spline blocks, and looking ahead changes nothing later."""
+    base = load_scenario("paper-tuned").replace(**{"sensing.leader_sensor_rate_hz": sensor_rate_hz})
+    looking, plain = World(base, 5), World(base, 5)
+    rng = np.random.default_rng(0)
+    prev = None
+    for k in range(1100):  # past the 1024-step leader-spline and noise blocks
+        obs = looking.observe_all(ahead=True)
+        ref = plain.observe_all()
+        for a, b in zip(obs, ref):
+            assert a.leader_positions.tobytes() == b.leader_positions.tobytes()
+            assert a.position.tobytes() == b.position.tobytes() and b.ahead is None
+        if prev is not None:
+            for p, b in zip(prev, ref):
+                assert p.ahead.t == b.t
+                assert p.ahead.leader_positions.tobytes() == b.leader_positions.tobytes(), k
+                assert p.ahead.leader_velocities.tobytes() == b.leader_velocities.tobytes(), k
+        prev = obs
+        u = rng.normal(size=(base.team.followers, 3))
+        looking.step_plant(u)
+        plain.step_plant(u)
