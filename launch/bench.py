@@ -2,7 +2,7 @@
 
 Sections (``--only`` picks some):
   inprocess  the in-process engine on paper-tuned at 1 kHz: follower-steps/s and RTF, best of repeats;
-  processes  the distributed engine on paper-tuned at 1 kHz (peer mesh and router): RTF, per-step
+  processes  the distributed engine on paper-tuned at 1 kHz (each topology: graph, mesh, router): RTF, per-step
              latency percentiles, CPU per step of each kind of process, and the same run's digest
              check against the in-process engine;
   scale      N = 20 and N = 50 followers (generated connected G^f, leaders as in the paper) at 100 Hz:
@@ -22,6 +22,7 @@ import time
 from pathlib import Path
 
 from launch.inprocess import run_inprocess
+from launch.processes import TOPOLOGIES
 from protocol.scenario import load_scenario
 
 __all__ = ["run_bench", "SECTIONS"]
@@ -88,7 +89,7 @@ def _describe(label: str, s: dict) -> str:
 def _processes(duration: float, root: Path) -> None:
     sc = load_scenario("paper-tuned").replace(**{"run.duration_s": duration})
     ref = run_inprocess(sc, seed=sc.seed)[0].digest
-    for topology in ("mesh", "router"):
+    for topology in TOPOLOGIES:
         s = _processes_run("paper-tuned", duration=duration, topology=topology, seed=sc.seed,
                            out=root / f"processes-{topology}")
         same = "digest = inprocess" if s.get("trajectory_digest") == ref else "DIGEST DIFFERS from inprocess"
@@ -103,7 +104,7 @@ def _scale(duration: float, root: Path) -> None:
     for n in (20, 50):
         sc = generated_team(base, followers=n, seed=n, control_rate_hz=100.0)
         path = write_scenario(sc, root / f"team-n{n}.toml")
-        for topology in ("mesh", "router"):
+        for topology in TOPOLOGIES:
             s = _processes_run(str(path), duration=duration, topology=topology, seed=sc.seed,
                                out=root / f"scale-n{n}-{topology}")
             print(_describe(f"scale      N={n} 100 Hz {topology:6s}", s))

@@ -190,6 +190,7 @@ def run_processes(sc, *, scenario_arg: str, seed: int, duration: float | None, o
     lock = threading.Lock()
     children: list[_Child] = []
     interrupted = False
+    early_error = None
     t_start = time.perf_counter()
     with open(out / "run.log", "w") as log:
         try:
@@ -211,8 +212,19 @@ def run_processes(sc, *, scenario_arg: str, seed: int, duration: float | None, o
             server = next(c for c in children if c.role == SERVER_ROLE)
             followers = [c for c in children if c.role not in (SERVER_ROLE, "router")]
             # a follower that dies or stalls is the server's to detect (liveliness, stall timeout): it
-            # names the follower, saves the run and exits; the launcher follows the server
+            # names the follower, saves the run and exits; the launcher follows the server. One that
+            # fails before it joins holds no token yet: if the server has not stopped by itself soon
+            # after, the launcher stops it (SIGINT: it saves what it has) and names the follower.
+            lost = None
             while server.proc.poll() is None:
+                if lost is None:
+                    dead = next((c for c in followers if c.proc.poll() not in (None, 0)), None)
+                    if dead is not None:
+                        lost = (dead, time.monotonic() + opt.stall_timeout_s + 1.0)
+                elif early_error is None and time.monotonic() > lost[1]:
+                    early_error = (f"follower {lost[0].role} exited with code {lost[0].proc.returncode} "
+                                   f"before the run ended (its output is in run.log)")
+                    server.signal(signal.SIGINT)
                 time.sleep(0.02)
             # the followers leave when the server's token goes; give them a moment, then make sure
             _wait_all(followers, time.monotonic() + opt.grace_s)
@@ -242,6 +254,9 @@ def run_processes(sc, *, scenario_arg: str, seed: int, duration: float | None, o
     if interrupted:
         summary["status"] = "failed"
         summary["error"] = summary.get("error") or "interrupted"
+    elif early_error is not None:
+        summary["status"] = "failed"
+        summary["error"] = early_error
     summary["processes"] = {c.role: c.pid for c in children}
     summary["exit_codes"] = codes
     rss = {c.role: c.peak_rss_mib for c in children if c.peak_rss_mib is not None}

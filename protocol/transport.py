@@ -1,18 +1,19 @@
 """Zenoh sessions for corral processes: the embedded defaults and the ways to override them.
 
 Defaults (every process of a run on one machine): peer mode, multicast scouting
-off, explicit TCP endpoints on loopback, and Zenoh's low-latency unicast
-transport (no batching stage, so a put is written to the socket by the thread
-that makes it, instead of waking Zenoh's I/O thread: measured, a third fewer
-context switches per lockstep step and RTF 0.36 -> 0.5 at N = 5, 0.62 -> 1.19
-at N = 20; docs/performance.md). It carries no priorities (QoS off), which a
-lockstep run, one message in flight per link, does not use.
+off, explicit TCP endpoints on loopback.
 
 Links, peer mode: the sim server listens on the run's endpoint and every
-follower connects to it. Then either gossip scouting introduces the followers
-to one another (topology "mesh": every pair linked), or gossip is off and a
-follower links exactly to the G^f neighbours given to it (topology "graph":
-a link per G^f edge, opened by the edge's higher id).
+follower connects to it. Then either gossip is off and a follower links exactly
+to the G^f neighbours given to it (topology "graph", the launcher's default: a
+link per G^f edge, opened by the edge's higher id), or gossip scouting
+introduces the followers to one another (topology "mesh": every pair linked).
+"graph" runs over Zenoh's low-latency unicast transport: no batching stage, so
+a put is written to the socket by the thread that makes it instead of waking
+Zenoh's I/O thread (measured: a third fewer context switches per lockstep step,
+RTF 0.36 -> 0.5 at N = 5 and 0.62 -> 1.19 at N = 20; docs/performance.md). It
+carries no priorities (QoS off), which a lockstep run, one message in flight
+per link, does not use.
 
 Across machines: ``connect`` (one or more router endpoints) makes the process a
 client of a Zenoh router, or ``config_file`` gives a whole Zenoh configuration
@@ -24,6 +25,7 @@ from __future__ import annotations
 import ctypes
 import json
 import os
+import random
 import signal
 import socket
 
@@ -44,9 +46,12 @@ def zenoh_config(*, listen: list[str] | None = None, connect: list[str] | None =
                  client: bool = False, config_file: str | None = None, gossip: bool = True) -> zenoh.Config:
     """A zenoh.Config: ``config_file`` as is, else peer (or client) mode with the given endpoints.
 
-    Peer mode uses the low-latency transport, so every peer of a run must (Zenoh refuses a link
-    between the two kinds); ``gossip=False`` links a peer to its ``connect`` endpoints only.
-    Client mode keeps Zenoh's defaults, to match whatever router it is given.
+    ``gossip=False`` (topology "graph") links a peer to its ``connect`` endpoints only, over the
+    low-latency transport; every peer of such a run must say the same (Zenoh links only peers of
+    one transport kind). With gossip (topology "mesh", and processes started by hand) peers keep
+    Zenoh's default transport: with the low-latency one, links that gossip opens were lost (2 of
+    7 runs, N = 5 and N = 20, never completed the join). Client mode keeps Zenoh's defaults, to
+    match whatever router it is given.
     """
     if config_file:
         return zenoh.Config.from_file(str(config_file))
@@ -56,12 +61,12 @@ def zenoh_config(*, listen: list[str] | None = None, connect: list[str] | None =
     cfg.insert_json5("listen/endpoints", json.dumps([] if client else list(listen or [])))
     cfg.insert_json5("connect/endpoints", json.dumps(list(connect or [])))
     if not client:
-        cfg.insert_json5("transport/unicast/lowlatency", "true")
-        cfg.insert_json5("transport/unicast/qos/enabled", "false")
         # a neighbour's listener may come up a moment after this peer: retry soon, not after 1 s
         cfg.insert_json5("connect/retry", json.dumps(_PEER_CONNECT_RETRY))
         if not gossip:
             cfg.insert_json5("scouting/gossip/enabled", "false")
+            cfg.insert_json5("transport/unicast/lowlatency", "true")
+            cfg.insert_json5("transport/unicast/qos/enabled", "false")
     return cfg
 
 
@@ -82,9 +87,35 @@ def undeclare_all(declared: list) -> None:
     declared.clear()
 
 
-def free_loopback_endpoint(host: str = "127.0.0.1") -> str:
-    """``tcp/host:port`` on a port the kernel just reported free (bound to 0, then released)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+def _ephemeral_range() -> tuple[int, int]:
+    try:
+        lo, hi = (int(v) for v in open("/proc/sys/net/ipv4/ip_local_port_range").read().split())
+        return lo, hi
+    except (OSError, ValueError):
+        return 32768, 60999  # Linux's default
+
+
+def free_loopback_endpoint(host: str = "127.0.0.1", *, tries: int = 200) -> str:
+    """``tcp/host:port`` on a port that was free a moment ago and lies outside the ephemeral range.
+
+    The endpoint is handed to a process that binds it later. A port from the ephemeral range (what
+    binding port 0 gives) can meanwhile become the source port of any outgoing connection, which
+    a 51-process run makes by the hundred (measured: 2 of 50 followers failed to listen), so the
+    port is drawn at random below (or above) that range and checked by binding it once.
+    """
+    lo, hi = _ephemeral_range()
+    spans = [(r0, r1) for r0, r1 in ((10000, lo - 1), (hi + 1, 65535)) if r1 - r0 >= 1000]
+    rng = random.SystemRandom()
+    for _ in range(tries if spans else 0):
+        r0, r1 = rng.choice(spans)
+        port = rng.randint(r0, r1)
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+            try:
+                s.bind((host, port))
+            except OSError:
+                continue
+            return f"tcp/{host}:{port}"
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:  # no room outside: the kernel's pick
         s.bind((host, 0))
         return f"tcp/{host}:{s.getsockname()[1]}"
 

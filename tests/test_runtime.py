@@ -248,3 +248,55 @@ def test_a_baseline_runs_on_the_processes_engine_too(tmp_path):
     baseline = run_inprocess(sc, seed=1)[0].digest
     proposed = run_inprocess(load_scenario("paper-tuned").replace(**{"run.duration_s": 0.3}), seed=1)[0].digest
     assert s["trajectory_digest"] == baseline != proposed
+
+
+@pytest.mark.parametrize("topology", ["mesh", "router"])
+def test_every_topology_gives_the_same_trajectory(tmp_path, topology):
+    """graph (the default, tested above), mesh and router wire the same processes differently:
+    the lockstep makes the trajectory independent of that."""
+    out = tmp_path / "run"
+    code, _, stderr = _finish(_launch(out, duration=0.3, run_id=f"topo-{topology}",
+                                      extra=("--topology", topology)), 240)
+    assert code == 0, stderr[-3000:]
+    s = json.loads((out / "summary.json").read_text())
+    assert s["topology"] == topology
+    ref = run_inprocess(load_scenario("paper-tuned").replace(**{"run.duration_s": 0.3}), seed=1)[0].digest
+    assert s["trajectory_digest"] == ref
+
+
+def test_a_follower_that_fails_before_joining_stops_the_run_with_its_name(tmp_path):
+    """It holds no liveliness token yet, so the launcher names it (and stops the waiting server)
+    well before the server's 60 s startup timeout."""
+    out = tmp_path / "run"
+    t0 = time.monotonic()
+    proc = subprocess.Popen([PY, "-c", _FAIL_F3, str(out)], cwd=ROOT, env=_env(), stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    code, _, stderr = _finish(proc, 120)
+    elapsed = time.monotonic() - t0
+    assert code != 0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["status"] == "failed" and s["error"].startswith("follower f3 exited with code"), s["error"]
+    assert elapsed < 40, elapsed
+    assert all(_gone(p) for p in s["processes"].values())
+
+
+# Runs the launcher with f3's listen endpoint already taken, so f3 fails at zenoh.open.
+_FAIL_F3 = """
+import socket, sys
+from pathlib import Path
+import launch.processes as lp
+from launch.cli import main
+taken = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+taken.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+taken.bind(("127.0.0.1", 0))
+taken.listen(1)
+blocked = f"tcp/127.0.0.1:{taken.getsockname()[1]}"
+real = lp.free_loopback_endpoint
+calls = []
+def pick(*a, **k):
+    calls.append(1)
+    return blocked if len(calls) == 4 else real(*a, **k)   # 1: server, 2..6: f1..f5
+lp.free_loopback_endpoint = pick
+sys.exit(main(["run", "--engine", "processes", "--duration", "0.5", "--out", sys.argv[1], "--quiet",
+               "--rerun", "off", "--no-figures"]))
+"""
