@@ -74,9 +74,7 @@ def main(argv: list[str] | None = None) -> int:
     from protocol.scenario import ScenarioError, load_scenario
 
     try:
-        sc = load_scenario(args.scenario)
-        if args.duration is not None:
-            sc = sc.replace(**{"run.duration_s": args.duration})
+        sc = load_scenario(args.scenario, duration_s=args.duration)
         i = parse_follower_name(args.follower)
         if i >= sc.team.followers:
             raise ValueError(f"--follower {args.follower}: the scenario has {sc.team.followers} followers")

@@ -41,7 +41,7 @@ def _machine() -> str:
 
 
 def _inprocess(duration: float, repeats: int) -> None:
-    sc = load_scenario("paper-tuned").replace(**{"run.duration_s": duration})
+    sc = load_scenario("paper-tuned", duration_s=duration)
     n = sc.team.followers
     best = None
     for _ in range(repeats):
@@ -60,7 +60,7 @@ def _inprocess(duration: float, repeats: int) -> None:
 def _processes_run(scenario_arg: str, *, duration: float, topology: str, seed: int, out: Path) -> dict:
     from launch.processes import LaunchOptions, run_processes
 
-    sc = load_scenario(scenario_arg).replace(**{"run.duration_s": duration})
+    sc = load_scenario(scenario_arg, duration_s=duration)
     code, summary = run_processes(sc, scenario_arg=scenario_arg, seed=seed, duration=duration, out=out, quiet=True,
                                   options=LaunchOptions(topology=topology, startup_timeout_s=300.0,
                                                         follower_timeout_s=300.0, stall_timeout_s=30.0))
@@ -87,7 +87,7 @@ def _describe(label: str, s: dict) -> str:
 
 
 def _processes(duration: float, root: Path) -> None:
-    sc = load_scenario("paper-tuned").replace(**{"run.duration_s": duration})
+    sc = load_scenario("paper-tuned", duration_s=duration)
     ref = run_inprocess(sc, seed=sc.seed)[0].digest
     for topology in TOPOLOGIES:
         s = _processes_run("paper-tuned", duration=duration, topology=topology, seed=sc.seed,

@@ -142,9 +142,7 @@ def execute(*, command: str, scenario: str, engine: str = "inprocess", seed: int
 
     ``rerun``: off | save (OUT/recording.rrd) | spawn | connect (``rerun_url``); ``figures``: OUT/figures/.
     """
-    sc = load_scenario(scenario)
-    if duration is not None:
-        sc = sc.replace(**{"run.duration_s": duration})
+    sc = load_scenario(scenario, duration_s=duration)
     seed = sc.seed if seed is None else seed
     engine_name = "reference" if command == "reference" else engine
     out = Path(out or _fresh_out(sc.name, engine_name, seed))

@@ -143,9 +143,7 @@ def main(argv: list[str] | None = None) -> int:
     from protocol.transport import zenoh_config
 
     try:
-        sc = load_scenario(args.scenario)
-        if args.duration is not None:
-            sc = sc.replace(**{"run.duration_s": args.duration})
+        sc = load_scenario(args.scenario, duration_s=args.duration)
         RunKeys(args.run_id)
     except (ScenarioError, ValueError) as err:
         print(f"refused: {err}", file=sys.stderr)

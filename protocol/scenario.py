@@ -398,8 +398,11 @@ def bundled_scenarios() -> dict[str, Path]:
     return {p.stem: p for p in sorted(_SCENARIO_DIR.glob("*.toml"))}
 
 
-def load_scenario(path_or_name: str | Path) -> Scenario:
-    """Load a scenario from a TOML path, or by bundled name (``paper``, ``paper-tuned``)."""
+def load_scenario(path_or_name: str | Path, *, duration_s: float | None = None) -> Scenario:
+    """Load a scenario from a TOML path, or by bundled name (``paper``, ``paper-tuned``).
+
+    ``duration_s`` (the command lines' ``--duration``) overrides ``run.duration_s``, validated again.
+    """
     p = Path(path_or_name)
     if not p.exists():
         bundled = bundled_scenarios()
@@ -413,4 +416,5 @@ def load_scenario(path_or_name: str | Path) -> Scenario:
         data = tomllib.loads(p.read_text())
     except tomllib.TOMLDecodeError as err:
         raise ScenarioError(f"scenario {p}: not valid TOML: {err}") from None
-    return parse_scenario(data)
+    sc = parse_scenario(data)
+    return sc if duration_s is None else sc.replace(**{"run.duration_s": duration_s})
