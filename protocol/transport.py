@@ -89,7 +89,8 @@ def undeclare_all(declared: list) -> None:
 
 def _ephemeral_range() -> tuple[int, int]:
     try:
-        lo, hi = (int(v) for v in open("/proc/sys/net/ipv4/ip_local_port_range").read().split())
+        with open("/proc/sys/net/ipv4/ip_local_port_range") as f:
+            lo, hi = (int(v) for v in f.read().split())
         return lo, hi
     except (OSError, ValueError):
         return 32768, 60999  # Linux's default

@@ -198,11 +198,15 @@ class LockstepServer:
         pubs = self._pubs
         enc = wire.encode_sensors
         walls = self.stats.step_wall_s
+
+        def send_sensors(k: int) -> None:  # step k's, with the leaders of k + 1 if it is served
+            for pub, obs in zip(pubs, world.observe_all(ahead=k < steps)):
+                pub.put(enc(obs, ep))
+
         # The sample of step k is handed out after the sensors of step k + 1 are sent: recording is
         # then done while the followers compute, off the lockstep's critical path.
         t0 = time.perf_counter()
-        for pub, obs in zip(pubs, world.observe_all(ahead=steps > 0)):
-            pub.put(enc(obs, ep))
+        send_sensors(0)
         for k in range(steps + 1):
             t, positions, leaders = world.t, world.positions, world.leader_positions_true()
             us, statuses = self._collect(k)
@@ -212,8 +216,7 @@ class LockstepServer:
             t0 = t1
             if k < steps:
                 world.step_plant(u)
-                for pub, obs in zip(pubs, world.observe_all(ahead=k + 1 < steps)):
-                    pub.put(enc(obs, ep))
+                send_sensors(k + 1)
             on_sample(k, t, positions, leaders, statuses, u)
 
     def merged_counters(self) -> dict:
