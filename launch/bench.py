@@ -7,6 +7,9 @@ Sections (``--only`` picks some):
              check against the in-process engine;
   scale      N = 20 and N = 50 followers (generated connected G^f, leaders as in the paper) at 100 Hz:
              RTF, latency and peak RSS per process;
+  floor      the transport floor: the processes run's messages with no control math (launch/floor.py), then
+             with synthetic work per step at fractions of what the real run spends above that floor:
+             how much CPU per step the control step may cost for RTF 1 on this machine;
   rerun      RTF with the Rerun recording saved and off, both engines, back to back (target: the
              recording costs at most 25 % of RTF at 1 kHz).
 Ratios that matter are measured in one run of this command, side by side.
@@ -27,7 +30,7 @@ from protocol.scenario import load_scenario
 
 __all__ = ["run_bench", "SECTIONS"]
 
-SECTIONS = ("inprocess", "processes", "scale", "rerun")
+SECTIONS = ("inprocess", "processes", "floor", "scale", "rerun")
 
 
 def _machine() -> str:
@@ -97,6 +100,30 @@ def _processes(duration: float, root: Path) -> None:
     print("  target: processes RTF >= 1.0 at N = 5, 1 kHz")
 
 
+def _floor(duration: float, root: Path) -> None:
+    from launch.floor import run_floor
+
+    sc = load_scenario("paper-tuned", duration_s=duration)
+    steps = sc.steps + 1
+    real = _processes_run("paper-tuned", duration=duration, topology="graph", seed=sc.seed, out=root / "floor-real")
+    if real.get("status") != "ok":
+        print(f"floor      the real run failed ({real.get('error')})")
+        return
+    real_srv = real["server_loop_cpu_s"] / steps * 1e6
+    real_fol = statistics.mean(real["follower_cpu_s"].values()) / steps * 1e6
+    base = run_floor(sc, steps=steps)
+    above_srv, above_fol = real_srv - base["server_cpu_us"], real_fol - base["follower_cpu_us"]
+    print(f"floor      paper-tuned N={sc.team.followers} 1 kHz graph, no control math: RTF {base['rtf']:.2f} "
+          f"({base['us_per_step']:.0f} us/step), CPU per step server {base['server_cpu_us']:.0f} us, follower "
+          f"{base['follower_cpu_us']:.0f} us; the real run: RTF {real['rtf']:.2f}, CPU per step server "
+          f"{real_srv:.0f} us, follower {real_fol:.0f} us, so its control step costs {above_srv:.0f} + "
+          f"{above_fol:.0f} us above the floor")
+    for frac in (0.25, 0.5, 0.75, 1.0):
+        r = run_floor(sc, steps=steps, server_work_us=frac * above_srv, follower_work_us=frac * above_fol)
+        print(f"floor      + synthetic work {frac:4.0%} of that (server {frac * above_srv:.0f} us, follower "
+              f"{frac * above_fol:.0f} us per step): RTF {r['rtf']:.2f} ({r['us_per_step']:.0f} us/step)")
+
+
 def _scale(duration: float, root: Path) -> None:
     from launch.teams import generated_team, write_scenario
 
@@ -144,6 +171,8 @@ def run_bench(*, duration: float = 2.0, repeats: int = 3, only: list[str] | None
             _inprocess(duration, repeats)
         if "processes" in sections:
             _processes(duration, root)
+        if "floor" in sections:
+            _floor(duration, root)
         if "scale" in sections:
             _scale(scale_duration, root)
         if "rerun" in sections:

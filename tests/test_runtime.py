@@ -300,3 +300,18 @@ lp.free_loopback_endpoint = pick
 sys.exit(main(["run", "--engine", "processes", "--duration", "0.5", "--out", sys.argv[1], "--quiet",
                "--rerun", "off", "--no-figures"]))
 """
+
+
+def test_the_transport_floor_probe_steps_every_process_through_the_lockstep():
+    """``corral bench``'s floor (launch/floor.py): 1 + N processes complete every step, the synthetic work is spent.
+
+    Nothing about speed: the CPU per step is bounded below by the busy loop it asked for, whatever the machine.
+    """
+    from launch.floor import run_floor
+
+    sc = load_scenario("paper-tuned")
+    r = run_floor(sc, steps=100, server_work_us=2000.0, follower_work_us=1000.0, timeout_s=60.0)
+    assert r["server_cpu_us"] >= 2000.0
+    assert r["follower_cpu_us"] >= 1000.0
+    assert r["us_per_step"] >= 2000.0  # the server's own busy loop is on every step's path
+    assert r["rtf"] == pytest.approx(100 * sc.dt / (r["us_per_step"] * 1e-6 * 100))

@@ -1,0 +1,207 @@
+"""The transport floor of the lockstep: a processes run's messages with no control math (``corral bench``).
+
+One server process and N follower processes, wired as topology "graph" (each follower
+linked to the server and to its G^f neighbours, low-latency transport, one Zenoh worker
+thread), exchange per step exactly the messages of a real run, of the real sizes: the
+server puts each follower its sensors; a follower holding its sensors and its
+neighbours' estimates of the step puts its setpoint (status attached), then its
+estimate of the next step. Nothing is decoded or computed. Optional synthetic work, a
+busy loop of a given CPU time, stands in for the control code where a real run does
+it (the split below, measured in docs/performance.md).
+
+What it answers: what the transport alone costs on this machine, and how much CPU per
+step the Python of the control step may take for a given RTF. A busy loop stays in a
+few cache lines, while the real step walks the interpreter, numpy and pymavlink with
+cold caches after each wake-up, so real code of the same warm cost runs slower: the
+synthetic numbers are an upper bound on the RTF of code that costs that much.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import zenoh
+
+from agents.controllers import make_controller
+from protocol import wire
+from protocol.messages import FollowerStatus
+from protocol.keys import RunKeys, follower_name
+from protocol.transport import LOCKSTEP_ZENOH_RUNTIME, die_with_parent, free_loopback_endpoint, zenoh_config
+from sim_server.world import World
+
+__all__ = ["run_floor", "SERVER_SPLIT", "FOLLOWER_SPLIT"]
+
+SERVER_SPLIT = (0.45, 0.40, 0.15)
+"""Where a real server step spends its Python (measured, docs/performance.md): integrating, observing
+and encoding before the sensors go out; decoding the setpoints as they come; recording after."""
+FOLLOWER_SPLIT = (0.9, 0.1)
+"""A real follower step: decoding and the control law before its setpoint; its next estimate after."""
+
+_OPTS = dict(congestion_control=zenoh.CongestionControl.BLOCK, priority=zenoh.Priority.REAL_TIME, express=True,
+             reliability=zenoh.Reliability.RELIABLE)
+
+
+def _busy(seconds: float, _clock=time.thread_time) -> None:
+    if seconds > 0.0:
+        end = _clock() + seconds
+        while _clock() < end:
+            pass
+
+
+def _payloads(sc) -> tuple[bytes, bytes, bytes, bytes]:
+    """A real run's step-0 messages of follower 0 (sensors, setpoint, status, estimate): the sizes on the wire."""
+    obs = World(sc, sc.seed).observe_all(ahead=True)[0]
+    ctrl = make_controller(scenario=sc, follower=0)
+    server_ep = wire.MavlinkEndpoint(system=wire.vehicle_system_id(0), component=wire.AUTOPILOT_COMPONENT)
+    own_ep = wire.MavlinkEndpoint(system=wire.vehicle_system_id(0), component=wire.ONBOARD_COMPONENT)
+    msg = ctrl.begin(obs)
+    sensors = wire.encode_sensors(obs, server_ep)
+    setpoint = wire.encode_setpoint(own_ep, follower=0, t=obs.t, accel=(0.0, 0.0, 0.0))
+    z = np.zeros(3)
+    status = wire.encode_status(follower=0, step=0, counters={}, status=FollowerStatus(
+        estimate=z, leader_average=z, distance_error=0.0, distance_funnel=1.0, velocity_error=0.0,
+        velocity_funnel=1.0, command=z, repulsive_velocity=z, consensus_ratio=0.0))
+    return sensors, setpoint, status, wire.encode_estimate(msg, 0)
+
+
+def _server(a) -> dict:
+    keys = RunKeys(a.run_id)
+    n, steps = a.followers, a.steps
+    pre, each, post = (f * a.server_work_us * 1e-6 for f in SERVER_SPLIT)
+    each /= n
+    sensors = bytes.fromhex(a.sensors)
+    with zenoh.open(zenoh_config(listen=[a.listen], gossip=False)) as s:
+        pubs = [s.declare_publisher(keys.sensors(i), **_OPTS) for i in range(n)]
+        sub = s.declare_subscriber(keys.all_setpoints())
+        alive: set[str] = set()
+        tokens = s.liveliness().declare_subscriber(keys.all_alive(), lambda smp: alive.add(str(smp.key_expr)),
+                                                   history=True)
+        deadline = time.monotonic() + a.timeout
+        while len(alive) < n or not all(p.matching_status.matching for p in pubs):
+            if time.monotonic() > deadline:
+                raise SystemExit(f"floor server: {len(alive)} of {n} followers joined within {a.timeout:g} s")
+            time.sleep(0.01)
+        time.sleep(0.5)  # the neighbours' subscriptions travel over links that exist already
+        t0, c0 = time.perf_counter(), time.process_time()
+        for _ in range(steps):
+            _busy(pre)
+            for p in pubs:
+                p.put(sensors)
+            _busy(post)
+            for _ in range(n):
+                sub.recv()
+                _busy(each)
+        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+        for x in (tokens, sub, *pubs):
+            x.undeclare()
+    return {"wall_s": wall, "cpu_s": cpu}
+
+
+def _follower(a) -> dict:
+    keys = RunKeys(a.run_id)
+    i, steps = a.follower, a.steps
+    before, after = (f * a.follower_work_us * 1e-6 for f in FOLLOWER_SPLIT)
+    setpoint, status, estimate = (bytes.fromhex(x) for x in (a.setpoint, a.status, a.estimate))
+    with zenoh.open(zenoh_config(listen=[a.listen], connect=[a.server, *a.peer], gossip=False)) as s:
+        pub_sp = s.declare_publisher(keys.setpoint(i), **_OPTS)
+        pub_est = s.declare_publisher(keys.estimate(i), **_OPTS)
+        sens = s.declare_subscriber(keys.sensors(i))
+        nbs = [s.declare_subscriber(keys.estimate(j)) for j in a.neighbor]
+        deadline = time.monotonic() + a.timeout
+        while not (pub_sp.matching_status.matching and (pub_est.matching_status.matching or not a.neighbor)):
+            if time.monotonic() > deadline:
+                raise SystemExit(f"floor {follower_name(i)}: not linked within {a.timeout:g} s")
+            time.sleep(0.01)
+        time.sleep(0.3)
+        token = s.liveliness().declare_token(keys.alive(follower_name(i)))
+        sens.recv()
+        c0 = time.process_time()
+        pub_est.put(estimate)
+        for k in range(steps):
+            if k:
+                sens.recv()
+            for nb in nbs:
+                nb.recv()
+            _busy(before)
+            pub_sp.put(setpoint, attachment=status)
+            _busy(after)
+            if k < steps - 1:
+                pub_est.put(estimate)
+        cpu = time.process_time() - c0
+        time.sleep(0.2)  # the last setpoint is on its way
+        for x in (token, *nbs, sens, pub_est, pub_sp):
+            x.undeclare()
+    return {"cpu_s": cpu}
+
+
+def run_floor(sc, *, steps: int, server_work_us: float = 0.0, follower_work_us: float = 0.0,
+              timeout_s: float = 60.0) -> dict:
+    """One floor run of ``steps`` lockstep steps over ``sc``'s team and G^f; us per step and CPU per step."""
+    n = sc.team.followers
+    sensors, setpoint, status, estimate = (x.hex() for x in _payloads(sc))
+    run_id = f"floor-{os.getpid()}-{time.monotonic_ns()}"
+    server_ep = free_loopback_endpoint()
+    own = [free_loopback_endpoint() for _ in range(n)]
+    common = [sys.executable, "-m", "launch.floor", "--run-id", run_id, "--steps", str(steps),
+              "--timeout", repr(timeout_s), "--parent-pid", str(os.getpid())]
+    env = dict(os.environ, ZENOH_RUNTIME=os.environ.get("ZENOH_RUNTIME", LOCKSTEP_ZENOH_RUNTIME))
+    env["PYTHONPATH"] = str(Path(__file__).resolve().parent.parent) + os.pathsep + env.get("PYTHONPATH", "")
+    cmds = [common + ["--role", "server", "--followers", str(n), "--listen", server_ep,
+                      "--server-work-us", repr(server_work_us), "--sensors", sensors]]
+    for i in range(n):
+        cmds.append(common + ["--role", "follower", "--follower", str(i), "--listen", own[i], "--server", server_ep,
+                              "--follower-work-us", repr(follower_work_us), "--setpoint", setpoint,
+                              "--status", status, "--estimate", estimate,
+                              *(a for j in sc.neighbors[i] for a in ("--neighbor", str(j))),
+                              *(a for j in sc.neighbors[i] if j < i for a in ("--peer", own[j]))])
+    procs = [subprocess.Popen(c, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for c in cmds]
+    outs = []
+    try:
+        for p in procs:
+            out, err = p.communicate(timeout=timeout_s + steps * 0.02)
+            if p.returncode != 0:
+                raise RuntimeError(f"floor process exited with {p.returncode}: {err.strip()[-300:]}")
+            outs.append(json.loads(out.strip().splitlines()[-1]))
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+    srv = outs[0]
+    return {"us_per_step": srv["wall_s"] / steps * 1e6, "rtf": steps * sc.dt / srv["wall_s"],
+            "server_cpu_us": srv["cpu_s"] / steps * 1e6,
+            "follower_cpu_us": sum(o["cpu_s"] for o in outs[1:]) / n / steps * 1e6}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m launch.floor", description=__doc__.splitlines()[0])
+    ap.add_argument("--role", choices=("server", "follower"), required=True)
+    ap.add_argument("--run-id", required=True)
+    ap.add_argument("--steps", type=int, required=True)
+    ap.add_argument("--timeout", type=float, default=60.0)
+    ap.add_argument("--parent-pid", type=int, default=None)
+    ap.add_argument("--listen", required=True)
+    ap.add_argument("--followers", type=int, default=0)
+    ap.add_argument("--follower", type=int, default=0)
+    ap.add_argument("--server", default="")
+    ap.add_argument("--peer", action="append", default=[])
+    ap.add_argument("--neighbor", type=int, action="append", default=[])
+    ap.add_argument("--server-work-us", type=float, default=0.0)
+    ap.add_argument("--follower-work-us", type=float, default=0.0)
+    for name in ("sensors", "setpoint", "status", "estimate"):
+        ap.add_argument(f"--{name}", default="")
+    a = ap.parse_args(argv)
+    die_with_parent(a.parent_pid)
+    print(json.dumps(_server(a) if a.role == "server" else _follower(a)), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
