@@ -36,13 +36,15 @@ __all__ = [
     "encode_setpoint", "decode_setpoint",
 ]
 
-WIRE_VERSION = 2
+WIRE_VERSION = 3
 _MAGIC = b"CZ"
 _HEADER = struct.Struct("<2sBBHIH")
 _F64x3 = struct.Struct("<3d")
 _ESTIMATE = struct.Struct("<H6d")  # degree, estimate (3), drift (3)
+_ESTIMATE_MSG = struct.Struct(_HEADER.format + _ESTIMATE.format[1:])  # the whole message, read in one call
 _SENSORS_T = struct.Struct("<dH")  # t, length of the LOCAL_POSITION_NED frame
-_AHEAD = struct.Struct("<Bd")  # 1 if the next step's leaders follow, and its t
+# row counts: detections, leader positions, leader velocities; look-ahead flag, t_{k+1}, its two counts
+_BLOCKS = struct.Struct("<HHHBdHH")
 _COUNT = struct.Struct("<H")
 
 ACCEL_ONLY_TYPE_MASK = 3135  # ignore position, velocity, force, yaw, yaw rate: 0x0C3F
@@ -134,40 +136,40 @@ class MavlinkEndpoint:
 
 
 # ---- sim server -> follower ------------------------------------------------------
-def _pack_rows(rows: np.ndarray) -> bytes:
-    a = np.ascontiguousarray(rows, dtype="<f8").reshape(-1, 3)
-    return _COUNT.pack(a.shape[0]) + a.tobytes()
+_F8 = np.dtype("<f8")
 
 
-def _unpack_rows(buf: bytes, off: int, what: str) -> tuple[np.ndarray, int]:
-    if off + 2 > len(buf):
-        raise WireError("truncated", f"{what}: row count missing")
-    (k,) = _COUNT.unpack_from(buf, off)
-    off += 2
-    end = off + 24 * k
-    if end > len(buf):
-        raise WireError("truncated", f"{what}: {k} rows announced, {len(buf) - off} bytes left")
-    return np.frombuffer(buf, dtype="<f8", count=3 * k, offset=off).reshape(k, 3).astype(np.float64), end
+def _rows(a) -> np.ndarray:
+    """``a`` as (K, 3) little-endian float64, without a copy when it is one already (the world's are)."""
+    if type(a) is np.ndarray and a.dtype == _F8 and a.ndim == 2 and a.shape[1] == 3:
+        return a
+    return np.asarray(a, dtype=np.float64).reshape(-1, 3).astype(_F8, copy=False)
 
 
 def encode_sensors(obs: FollowerObservation, endpoint: MavlinkEndpoint) -> bytes:
     """What the sim server tells follower obs.follower at step obs.step.
 
-    Layout: header, t (f64), the LOCAL_POSITION_NED frame (u16 length + bytes),
-    detections, observed leaders' positions, their velocities (each u16 count + rows of 3 f64);
-    then u8 1 + t_{k+1} (f64) + the next step's observed leaders (two row blocks), or u8 0 + 0.0.
+    Layout: header, t (f64), the LOCAL_POSITION_NED frame (u16 length + bytes); the row counts
+    of the detections, observed leaders' positions, their velocities (u16 each), the look-ahead
+    flag (u8 1, or 0 at the last step), t_{k+1} (f64, 0.0 without look-ahead) and the row counts
+    of the next step's leader positions and velocities (u16 each, 0 without); then every row
+    (3 f64 each) in that order, in one block.
     """
     n, e, d = world_to_ned(obs.position)
     vn, ve, vd = world_to_ned(obs.velocity)
     boot_ms = int(round(obs.t * 1000.0)) & 0xFFFFFFFF
     frame = endpoint.mav.local_position_ned_encode(boot_ms, n, e, d, vn, ve, vd).pack(endpoint.mav)
+    det, lp, lv = _rows(obs.detections), _rows(obs.leader_positions), _rows(obs.leader_velocities)
     a = obs.ahead
-    tail = (_AHEAD.pack(0, 0.0),) if a is None else (
-        _AHEAD.pack(1, a.t), _pack_rows(a.leader_positions), _pack_rows(a.leader_velocities))
-    return b"".join((
-        _header(Kind.SENSORS, obs.follower, obs.step), _SENSORS_T.pack(obs.t, len(frame)), frame,
-        _pack_rows(obs.detections), _pack_rows(obs.leader_positions), _pack_rows(obs.leader_velocities), *tail,
-    ))
+    if a is None:
+        counts = _BLOCKS.pack(det.shape[0], lp.shape[0], lv.shape[0], 0, 0.0, 0, 0)
+        blocks = (det, lp, lv)
+    else:
+        lp1, lv1 = _rows(a.leader_positions), _rows(a.leader_velocities)
+        counts = _BLOCKS.pack(det.shape[0], lp.shape[0], lv.shape[0], 1, a.t, lp1.shape[0], lv1.shape[0])
+        blocks = (det, lp, lv, lp1, lv1)
+    return b"".join((_header(Kind.SENSORS, obs.follower, obs.step), _SENSORS_T.pack(obs.t, len(frame)), frame,
+                     counts, *[b.tobytes() for b in blocks]))
 
 
 def decode_sensors(buf: bytes, endpoint: MavlinkEndpoint) -> FollowerObservation:
@@ -182,27 +184,29 @@ def decode_sensors(buf: bytes, endpoint: MavlinkEndpoint) -> FollowerObservation
     if msg.get_type() != "LOCAL_POSITION_NED":
         raise WireError("wrong_message", f"sensors: carries {msg.get_type()}, expected LOCAL_POSITION_NED")
     off += flen
-    det, off = _unpack_rows(buf, off, "sensors.detections")
-    lp, off = _unpack_rows(buf, off, "sensors.leader_positions")
-    lv, off = _unpack_rows(buf, off, "sensors.leader_velocities")
-    if off + _AHEAD.size > len(buf):
-        raise WireError("truncated", "sensors: next-step flag missing")
-    has_ahead, t1 = _AHEAD.unpack_from(buf, off)
-    off += _AHEAD.size
+    if off + _BLOCKS.size > len(buf):
+        raise WireError("truncated", "sensors: row counts missing")
+    n_det, n_lp, n_lv, has_ahead, t1, n_lp1, n_lv1 = _BLOCKS.unpack_from(buf, off)
+    off += _BLOCKS.size
+    if has_ahead not in (0, 1) or (has_ahead == 0 and (n_lp1 or n_lv1)):
+        raise WireError("malformed", f"sensors: next-step flag {has_ahead} with {n_lp1} + {n_lv1} rows")
+    total = n_det + n_lp + n_lv + n_lp1 + n_lv1
+    if len(buf) - off != 24 * total:
+        raise WireError("truncated" if len(buf) - off < 24 * total else "malformed",
+                        f"sensors: {total} rows announced, {len(buf) - off} bytes of rows")
+    # one copy of every row (owned, writable); the blocks are views of it
+    rows = np.frombuffer(buf, dtype="<f8", count=3 * total, offset=off).reshape(total, 3).astype(np.float64)
+    b1 = n_det + n_lp
+    b2 = b1 + n_lv
     ahead = None
-    if has_ahead == 1:
-        lp1, off = _unpack_rows(buf, off, "sensors.ahead.leader_positions")
-        lv1, off = _unpack_rows(buf, off, "sensors.ahead.leader_velocities")
-        ahead = LeaderLookahead(t1, lp1, lv1)
-    elif has_ahead != 0:
-        raise WireError("malformed", f"sensors: next-step flag {has_ahead}, expected 0 or 1")
-    if off != len(buf):
-        raise WireError("malformed", f"sensors: {len(buf) - off} bytes after the last block")
+    if has_ahead:
+        b3 = b2 + n_lp1
+        ahead = LeaderLookahead(t1, rows[b2:b3], rows[b3:])
     return FollowerObservation(
         follower=h.follower, step=h.step, t=t,
         position=np.array(ned_to_world((msg.x, msg.y, msg.z)), dtype=np.float64),
         velocity=np.array(ned_to_world((msg.vx, msg.vy, msg.vz)), dtype=np.float64),
-        detections=det, leader_positions=lp, leader_velocities=lv, ahead=ahead,
+        detections=rows[:n_det], leader_positions=rows[n_det:b1], leader_velocities=rows[b1:b2], ahead=ahead,
     )
 
 
@@ -218,12 +222,14 @@ def encode_estimate(msg: ConsensusMessage, exchange: int = 0) -> bytes:
 def decode_estimate(buf: bytes) -> tuple[ConsensusMessage, int]:
     """(message, exchange index)."""
     buf = bytes(buf)
-    h = _read_header(buf, Kind.ESTIMATE, "estimate")
-    if len(buf) != _HEADER.size + _ESTIMATE.size:
-        raise WireError("truncated", f"estimate: {len(buf)} bytes, expected {_HEADER.size + _ESTIMATE.size}")
-    deg, e0, e1, e2, d0, d1, d2 = _ESTIMATE.unpack_from(buf, _HEADER.size)
-    return ConsensusMessage(follower=h.follower, step=h.step, estimate=np.array((e0, e1, e2)),
-                            drift=np.array((d0, d1, d2)), degree=deg), h.exchange
+    if len(buf) != _ESTIMATE_MSG.size:  # the header's own checks first, for the reason they give
+        _read_header(buf, Kind.ESTIMATE, "estimate")
+        raise WireError("truncated", f"estimate: {len(buf)} bytes, expected {_ESTIMATE_MSG.size}")
+    magic, version, kind, follower, step, exchange, deg, *f = _ESTIMATE_MSG.unpack(buf)
+    if magic != _MAGIC or version != WIRE_VERSION or kind != Kind.ESTIMATE:
+        _read_header(buf, Kind.ESTIMATE, "estimate")  # raises, naming what is wrong
+    both = np.array(f)  # estimate and drift: views of one array
+    return ConsensusMessage(follower=follower, step=step, estimate=both[:3], drift=both[3:], degree=deg), exchange
 
 
 def encode_hello(follower: int, heard: list[int]) -> bytes:
@@ -294,12 +300,16 @@ def decode_setpoint(buf: bytes, endpoint: MavlinkEndpoint, *, follower: int) -> 
 
 def encode_status(*, follower: int, step: int, status: FollowerStatus, counters: dict) -> bytes:
     """Follower internals and running counters, carried as the setpoint's Zenoh attachment (f64, exact)."""
-    e, z, c, v = status.estimate, status.leader_average, status.command, status.repulsive_velocity
     return _header(Kind.STATUS, follower, step) + _STATUS.pack(
-        float(e[0]), float(e[1]), float(e[2]), float(z[0]), float(z[1]), float(z[2]),
+        *_vec3(status.estimate), *_vec3(status.leader_average),
         status.distance_error, status.distance_funnel, status.velocity_error, status.velocity_funnel,
-        float(c[0]), float(c[1]), float(c[2]), float(v[0]), float(v[1]), float(v[2]), status.consensus_ratio,
-        *(int(counters.get(k, 0)) for k in COUNTER_FIELDS), *(float(counters.get(k, 0.0)) for k in RATIO_FIELDS))
+        *_vec3(status.command), *_vec3(status.repulsive_velocity), status.consensus_ratio,
+        *[int(counters.get(k, 0)) for k in COUNTER_FIELDS], *[float(counters.get(k, 0.0)) for k in RATIO_FIELDS])
+
+
+def _vec3(v) -> list:
+    """A 3-vector's Python floats (an array's ``tolist``, the cheap way)."""
+    return v.tolist() if type(v) is np.ndarray else [float(x) for x in v]
 
 
 def decode_status(buf: bytes) -> tuple[Header, FollowerStatus, dict]:
@@ -308,9 +318,10 @@ def decode_status(buf: bytes) -> tuple[Header, FollowerStatus, dict]:
     if len(buf) != _HEADER.size + _STATUS.size:
         raise WireError("truncated", f"status: {len(buf)} bytes, expected {_HEADER.size + _STATUS.size}")
     f = _STATUS.unpack_from(buf, _HEADER.size)
+    v = np.array(f[:16])  # the 3-vectors are views of one array
     status = FollowerStatus(
-        estimate=np.array(f[0:3]), leader_average=np.array(f[3:6]), distance_error=f[6], distance_funnel=f[7],
-        velocity_error=f[8], velocity_funnel=f[9], command=np.array(f[10:13]), repulsive_velocity=np.array(f[13:16]),
+        estimate=v[0:3], leader_average=v[3:6], distance_error=f[6], distance_funnel=f[7],
+        velocity_error=f[8], velocity_funnel=f[9], command=v[10:13], repulsive_velocity=v[13:16],
         consensus_ratio=f[16],
     )
     nc = len(COUNTER_FIELDS)

@@ -101,10 +101,17 @@ def test_sensors_round_trip_exactly(ahead):
 def test_sensors_with_a_bad_lookahead_flag_or_trailing_bytes_are_refused():
     sc = load_scenario("paper-tuned")
     ep = wire.MavlinkEndpoint(system=250, component=1)
-    buf = wire.encode_sensors(World(sc, 2).observe_all()[0], ep)
-    flag = len(buf) - 9  # u8 flag + f64 t at the end when there is no look-ahead
-    assert buf[flag] == 0
-    for bad in (buf[:flag] + bytes([2]) + buf[flag + 1:], buf + b"\0", buf[:-1]):
+    obs = World(sc, 2).observe_all()[0]
+    buf = wire.encode_sensors(obs, ep)
+    flen = struct.unpack_from("<H", buf, 12 + 8)[0]  # header, t, then the MAVLink frame's length
+    counts = 12 + 10 + flen  # <HHHBdHH: three row counts, the look-ahead flag, t_{k+1}, two more counts
+    n_det, n_lp, n_lv, flag, t1, n_lp1, n_lv1 = struct.unpack_from("<HHHBdHH", buf, counts)
+    assert (n_det, n_lp, n_lv) == (len(obs.detections), len(obs.leader_positions), len(obs.leader_velocities))
+    assert (flag, t1, n_lp1, n_lv1) == (0, 0.0, 0, 0)
+    assert len(buf) == counts + 19 + 24 * (n_det + n_lp + n_lv)
+    at = counts + 6
+    for bad in (buf[:at] + bytes([2]) + buf[at + 1:], buf + b"\0", buf[:-1],
+                buf[:counts + 15] + struct.pack("<H", 1) + buf[counts + 17:]):  # look-ahead rows without the flag
         with pytest.raises(wire.WireError) as err:
             wire.decode_sensors(bad, ep)
         assert err.value.reason in ("malformed", "truncated")
