@@ -142,3 +142,16 @@ def test_estimate_status_hello_round_trip_and_refusals():
         wire.decode_estimate(b"XX" + est[2:])
     assert wire.parse_progress(wire.format_progress(1.5, 0.9, 0.5, 0.25)) == (1.5, 0.9, 0.5, 0.25)
     assert wire.parse_progress("hello") is None
+
+
+def test_pre_assigned_endpoints_are_distinct_and_outside_the_ephemeral_range():
+    """A launcher draws one endpoint per follower before any of them binds: no two may be the same port.
+
+    1000 independent uniform draws from the ~27,000 ports would repeat one with probability 1 - 1e-8.
+    """
+    from protocol.transport import _ephemeral_range, free_loopback_endpoint
+
+    lo, hi = _ephemeral_range()
+    ports = [int(free_loopback_endpoint().rsplit(":", 1)[1]) for _ in range(1000)]
+    assert len(set(ports)) == len(ports)
+    assert not any(lo <= p <= hi for p in ports)
