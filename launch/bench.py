@@ -5,11 +5,11 @@ Sections (``--only`` picks some):
   processes  the distributed engine on paper-tuned at 1 kHz (each topology: graph, mesh, router): RTF, per-step
              latency percentiles, CPU per step of each kind of process, and the same run's digest
              check against the in-process engine;
-  scale      N = 20 and N = 50 followers (generated connected G^f, leaders as in the paper) at 100 Hz:
-             RTF, latency and peak RSS per process;
   floor      the transport floor: the processes run's messages with no control math (launch/floor.py), then
              with synthetic work per step at fractions of what the real run spends above that floor:
              how much CPU per step the control step may cost for RTF 1 on this machine;
+  scale      N = 20 and N = 50 followers (generated connected G^f, leaders as in the paper) at 100 Hz:
+             RTF, latency and peak RSS per process;
   rerun      RTF with the Rerun recording saved and off, both engines, back to back (target: the
              recording costs at most 25 % of RTF at 1 kHz).
 Ratios that matter are measured in one run of this command, side by side.
