@@ -111,15 +111,20 @@ def _floor(duration: float, root: Path) -> None:
         return
     real_srv = real["server_loop_cpu_s"] / steps * 1e6
     real_fol = statistics.mean(real["follower_cpu_s"].values()) / steps * 1e6
-    base = run_floor(sc, steps=steps)
+    base = run_floor(sc, scenario_arg="paper-tuned", steps=steps)
+    wire_only = run_floor(sc, scenario_arg="paper-tuned", steps=steps, codecs=True)
     above_srv, above_fol = real_srv - base["server_cpu_us"], real_fol - base["follower_cpu_us"]
     print(f"floor      paper-tuned N={sc.team.followers} 1 kHz graph, no control math: RTF {base['rtf']:.2f} "
           f"({base['us_per_step']:.0f} us/step), CPU per step server {base['server_cpu_us']:.0f} us, follower "
           f"{base['follower_cpu_us']:.0f} us; the real run: RTF {real['rtf']:.2f}, CPU per step server "
           f"{real_srv:.0f} us, follower {real_fol:.0f} us, so its control step costs {above_srv:.0f} + "
           f"{above_fol:.0f} us above the floor")
+    print(f"floor      + every message encoded and decoded (wire, pymavlink), no control law, no world: RTF "
+          f"{wire_only['rtf']:.2f} ({wire_only['us_per_step']:.0f} us/step), CPU per step server "
+          f"{wire_only['server_cpu_us']:.0f} us, follower {wire_only['follower_cpu_us']:.0f} us")
     for frac in (0.25, 0.5, 0.75, 1.0):
-        r = run_floor(sc, steps=steps, server_work_us=frac * above_srv, follower_work_us=frac * above_fol)
+        r = run_floor(sc, scenario_arg="paper-tuned", steps=steps, server_work_us=frac * above_srv,
+                      follower_work_us=frac * above_fol)
         print(f"floor      + synthetic work {frac:4.0%} of that (server {frac * above_srv:.0f} us, follower "
               f"{frac * above_fol:.0f} us per step): RTF {r['rtf']:.2f} ({r['us_per_step']:.0f} us/step)")
 

@@ -5,7 +5,9 @@ linked to the server and to its G^f neighbours, low-latency transport, one Zenoh
 thread), exchange per step exactly the messages of a real run, of the real sizes: the
 server puts each follower its sensors; a follower holding its sensors and its
 neighbours' estimates of the step puts its setpoint (status attached), then its
-estimate of the next step. Nothing is decoded or computed. Optional synthetic work, a
+estimate of the next step. Nothing is computed, and nothing is encoded or decoded unless
+asked (``codecs``: every message packed and read as a real run does, pymavlink included, from
+fixed numbers: the wire's own cost without the control law or the world). Optional synthetic work, a
 busy loop of a given CPU time, stands in for the control code where a real run does
 it (the split below, measured in docs/performance.md).
 
@@ -32,6 +34,7 @@ import zenoh
 from agents.controllers import make_controller
 from protocol import wire
 from protocol.messages import FollowerStatus
+from protocol.scenario import load_scenario
 from protocol.keys import RunKeys, follower_name
 from protocol.transport import LOCKSTEP_ZENOH_RUNTIME, die_with_parent, free_loopback_endpoint, zenoh_config
 from sim_server.world import World
@@ -71,8 +74,34 @@ def _payloads(sc) -> tuple[bytes, bytes, bytes, bytes]:
     return sensors, setpoint, status, wire.encode_estimate(msg, 0)
 
 
+class _FollowerCodecs:
+    """A follower's wire work of one step with a fixed answer: every decode and encode, no control law."""
+
+    def __init__(self, sc):
+        self.ep = wire.MavlinkEndpoint(system=wire.vehicle_system_id(0), component=wire.ONBOARD_COMPONENT)
+        obs = World(sc, sc.seed).observe_all(ahead=True)[0]
+        ctrl = make_controller(scenario=sc, follower=0)
+        self.msg = ctrl.begin(obs)
+        self.status = FollowerStatus(
+            estimate=obs.position, leader_average=obs.position, distance_error=0.1, distance_funnel=1.0,
+            velocity_error=0.1, velocity_funnel=1.0, command=obs.velocity, repulsive_velocity=obs.velocity,
+            consensus_ratio=0.5)
+        self.counters = ctrl.report()
+
+    def answer(self, sensors: bytes, estimates: list, k: int) -> tuple[bytes, bytes]:
+        obs = wire.decode_sensors(sensors, self.ep)
+        for buf in estimates:
+            wire.decode_estimate(buf)
+        return (wire.encode_setpoint(self.ep, follower=0, t=obs.t, accel=obs.velocity),
+                wire.encode_status(follower=0, step=k, status=self.status, counters=self.counters))
+
+    def estimate(self, k: int) -> bytes:
+        return wire.encode_estimate(self.msg, 0)
+
+
 def _server(a) -> dict:
     keys = RunKeys(a.run_id)
+    sc = load_scenario(a.scenario)
     n, steps = a.followers, a.steps
     pre, each, post = (f * a.server_work_us * 1e-6 for f in SERVER_SPLIT)
     each /= n
@@ -89,14 +118,19 @@ def _server(a) -> dict:
                 raise SystemExit(f"floor server: {len(alive)} of {n} followers joined within {a.timeout:g} s")
             time.sleep(0.01)
         time.sleep(0.5)  # the neighbours' subscriptions travel over links that exist already
+        obs = World(sc, sc.seed).observe_all(ahead=True)[0] if a.codecs else None
+        ep = wire.MavlinkEndpoint(system=wire.vehicle_system_id(0), component=wire.AUTOPILOT_COMPONENT)
         t0, c0 = time.perf_counter(), time.process_time()
         for _ in range(steps):
             _busy(pre)
             for p in pubs:
-                p.put(sensors)
+                p.put(wire.encode_sensors(obs, ep) if obs is not None else sensors)
             _busy(post)
             for _ in range(n):
-                sub.recv()
+                smp = sub.recv()
+                if obs is not None:
+                    wire.decode_setpoint(smp.payload.to_bytes(), ep, follower=0)
+                    wire.decode_status(smp.attachment.to_bytes())
                 _busy(each)
         wall, cpu = time.perf_counter() - t0, time.process_time() - c0
         for x in (tokens, sub, *pubs):
@@ -121,19 +155,22 @@ def _follower(a) -> dict:
             time.sleep(0.01)
         time.sleep(0.3)
         token = s.liveliness().declare_token(keys.alive(follower_name(i)))
-        sens.recv()
+        first = sens.recv().payload.to_bytes()
         c0 = time.process_time()
         pub_est.put(estimate)
+        codecs = _FollowerCodecs(load_scenario(a.scenario)) if a.codecs else None
+        buf = first
         for k in range(steps):
             if k:
-                sens.recv()
-            for nb in nbs:
-                nb.recv()
+                buf = sens.recv().payload.to_bytes()
+            bufs = [nb.recv().payload.to_bytes() for nb in nbs]
             _busy(before)
+            if codecs is not None:
+                setpoint, status = codecs.answer(buf, bufs, k)
             pub_sp.put(setpoint, attachment=status)
             _busy(after)
             if k < steps - 1:
-                pub_est.put(estimate)
+                pub_est.put(codecs.estimate(k + 1) if codecs is not None else estimate)
         cpu = time.process_time() - c0
         time.sleep(0.2)  # the last setpoint is on its way
         for x in (token, *nbs, sens, pub_est, pub_sp):
@@ -141,16 +178,21 @@ def _follower(a) -> dict:
     return {"cpu_s": cpu}
 
 
-def run_floor(sc, *, steps: int, server_work_us: float = 0.0, follower_work_us: float = 0.0,
-              timeout_s: float = 60.0) -> dict:
-    """One floor run of ``steps`` lockstep steps over ``sc``'s team and G^f; us per step and CPU per step."""
+def run_floor(sc, *, scenario_arg: str, steps: int, server_work_us: float = 0.0, follower_work_us: float = 0.0,
+              codecs: bool = False, timeout_s: float = 60.0) -> dict:
+    """One floor run of ``steps`` lockstep steps over ``sc``'s team and G^f; us per step and CPU per step.
+
+    ``codecs``: every process also encodes and decodes its messages as a real run does (wire,
+    pymavlink), from fixed numbers: the cost of the wire without the control law or the world.
+    """
     n = sc.team.followers
     sensors, setpoint, status, estimate = (x.hex() for x in _payloads(sc))
     run_id = f"floor-{os.getpid()}-{time.monotonic_ns()}"
     server_ep = free_loopback_endpoint()
     own = [free_loopback_endpoint() for _ in range(n)]
     common = [sys.executable, "-m", "launch.floor", "--run-id", run_id, "--steps", str(steps),
-              "--timeout", repr(timeout_s), "--parent-pid", str(os.getpid())]
+              "--timeout", repr(timeout_s), "--parent-pid", str(os.getpid()), "--scenario", scenario_arg,
+              *(["--codecs"] if codecs else [])]
     env = dict(os.environ, ZENOH_RUNTIME=os.environ.get("ZENOH_RUNTIME", LOCKSTEP_ZENOH_RUNTIME))
     env["PYTHONPATH"] = str(Path(__file__).resolve().parent.parent) + os.pathsep + env.get("PYTHONPATH", "")
     cmds = [common + ["--role", "server", "--followers", str(n), "--listen", server_ep,
@@ -188,6 +230,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--timeout", type=float, default=60.0)
     ap.add_argument("--parent-pid", type=int, default=None)
     ap.add_argument("--listen", required=True)
+    ap.add_argument("--scenario", required=True)
+    ap.add_argument("--codecs", action="store_true")
     ap.add_argument("--followers", type=int, default=0)
     ap.add_argument("--follower", type=int, default=0)
     ap.add_argument("--server", default="")

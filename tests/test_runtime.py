@@ -310,7 +310,8 @@ def test_the_transport_floor_probe_steps_every_process_through_the_lockstep():
     from launch.floor import run_floor
 
     sc = load_scenario("paper-tuned")
-    r = run_floor(sc, steps=100, server_work_us=2000.0, follower_work_us=1000.0, timeout_s=60.0)
+    r = run_floor(sc, scenario_arg="paper-tuned", steps=100, server_work_us=2000.0, follower_work_us=1000.0,
+                  codecs=True, timeout_s=60.0)
     assert r["server_cpu_us"] >= 2000.0
     assert r["follower_cpu_us"] >= 1000.0
     assert r["us_per_step"] >= 2000.0  # the server's own busy loop is on every step's path
