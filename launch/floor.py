@@ -33,9 +33,9 @@ import zenoh
 
 from agents.controllers import make_controller
 from protocol import wire
+from protocol.keys import RunKeys, follower_name
 from protocol.messages import FollowerStatus
 from protocol.scenario import load_scenario
-from protocol.keys import RunKeys, follower_name
 from protocol.transport import LOCKSTEP_ZENOH_RUNTIME, die_with_parent, free_loopback_endpoint, zenoh_config
 from sim_server.world import World
 
@@ -154,12 +154,11 @@ def _follower(a) -> dict:
                 raise SystemExit(f"floor {follower_name(i)}: not linked within {a.timeout:g} s")
             time.sleep(0.01)
         time.sleep(0.3)
+        codecs = _FollowerCodecs(load_scenario(a.scenario)) if a.codecs else None  # before the clock starts
         token = s.liveliness().declare_token(keys.alive(follower_name(i)))
-        first = sens.recv().payload.to_bytes()
+        buf = sens.recv().payload.to_bytes()
         c0 = time.process_time()
-        pub_est.put(estimate)
-        codecs = _FollowerCodecs(load_scenario(a.scenario)) if a.codecs else None
-        buf = first
+        pub_est.put(codecs.estimate(0) if codecs is not None else estimate)
         for k in range(steps):
             if k:
                 buf = sens.recv().payload.to_bytes()
