@@ -4,12 +4,13 @@ Sections (``--only`` picks some):
   inprocess  the in-process engine on paper-tuned at 1 kHz: follower-steps/s and RTF, best of repeats;
   processes  the distributed engine on paper-tuned at 1 kHz (each topology: graph, mesh, router): RTF, per-step
              latency percentiles, CPU per step of each kind of process, and the same run's digest
-             check against the in-process engine;
+             check against the in-process engine; the default topology (graph) ``repeats`` times,
+             its median run shown with the RTF spread;
   floor      the transport floor: the processes run's messages with no control math (launch/floor.py), then
              with synthetic work per step at fractions of what the real run spends above that floor:
              how much CPU per step the control step may cost for RTF 1 on this machine;
   scale      N = 20 and N = 50 followers (generated connected G^f, leaders as in the paper) at 100 Hz:
-             RTF, latency and peak RSS per process;
+             RTF, latency and peak RSS per process (N = 20 graph ``repeats`` times, as above);
   rerun      RTF with the Rerun recording saved and off, both engines, back to back (target: the
              recording costs at most 25 % of RTF at 1 kHz).
 Ratios that matter are measured in one run of this command, side by side.
@@ -89,14 +90,34 @@ def _describe(label: str, s: dict) -> str:
             f"launcher wall {s.get('launcher_wall_s', 0):.1f} s")
 
 
-def _processes(duration: float, root: Path) -> None:
+def _runs(label: str, scenario_arg: str, *, duration: float, topology: str, seed: int, out: Path,
+          repeats: int, ref: str | None = None) -> None:
+    """``repeats`` runs back to back; the median run described, with the spread of RTF.
+
+    One run of 6 to 51 processes on a shared 2-core machine is one sample of a wide distribution
+    (N = 20 at 100 Hz: 0.77 to 1.41 over a day), so the default topology gets several.
+    """
+    runs = [_processes_run(scenario_arg, duration=duration, topology=topology, seed=seed, out=out / f"run{r}")
+            for r in range(repeats)]
+    ok = sorted((s for s in runs if s.get("status") == "ok"), key=lambda s: s["rtf"])
+    s = ok[len(ok) // 2] if ok else runs[0]
+    text = _describe(label, s)
+    if len(runs) > 1:
+        text += (f"; median of {len(ok)} ok runs of {len(runs)}, RTF {ok[0]['rtf']:.2f}-{ok[-1]['rtf']:.2f}"
+                 if ok else f"; all {len(runs)} runs failed")
+    if ref is not None:
+        same = all(r.get("trajectory_digest") == ref for r in ok) and len(ok) == len(runs)
+        text += "; digest = inprocess" if same else "; DIGEST DIFFERS from inprocess (or a run failed)"
+    print(text)
+
+
+def _processes(duration: float, repeats: int, root: Path) -> None:
     sc = load_scenario("paper-tuned", duration_s=duration)
     ref = run_inprocess(sc, seed=sc.seed)[0].digest
     for topology in TOPOLOGIES:
-        s = _processes_run("paper-tuned", duration=duration, topology=topology, seed=sc.seed,
-                           out=root / f"processes-{topology}")
-        same = "digest = inprocess" if s.get("trajectory_digest") == ref else "DIGEST DIFFERS from inprocess"
-        print(_describe(f"processes  paper-tuned N=5 1 kHz {topology:6s}", s) + f"; {same}")
+        _runs(f"processes  paper-tuned N=5 1 kHz {topology:6s}", "paper-tuned", duration=duration, topology=topology,
+              seed=sc.seed, out=root / f"processes-{topology}", repeats=repeats if topology == "graph" else 1,
+              ref=ref)
     print("  target: processes RTF >= 1.0 at N = 5, 1 kHz")
 
 
@@ -129,7 +150,7 @@ def _floor(duration: float, root: Path) -> None:
               f"{frac * above_fol:.0f} us per step): RTF {r['rtf']:.2f} ({r['us_per_step']:.0f} us/step)")
 
 
-def _scale(duration: float, root: Path) -> None:
+def _scale(duration: float, repeats: int, root: Path) -> None:
     from launch.teams import generated_team, write_scenario
 
     base = load_scenario("paper-tuned")
@@ -137,9 +158,9 @@ def _scale(duration: float, root: Path) -> None:
         sc = generated_team(base, followers=n, seed=n, control_rate_hz=100.0)
         path = write_scenario(sc, root / f"team-n{n}.toml")
         for topology in TOPOLOGIES:
-            s = _processes_run(str(path), duration=duration, topology=topology, seed=sc.seed,
-                               out=root / f"scale-n{n}-{topology}")
-            print(_describe(f"scale      N={n} 100 Hz {topology:6s}", s))
+            _runs(f"scale      N={n} 100 Hz {topology:6s}", str(path), duration=duration, topology=topology,
+                  seed=sc.seed, out=root / f"scale-n{n}-{topology}",
+                  repeats=repeats if (topology == "graph" and n == 20) else 1)
     print("  targets: N = 20 at 100 Hz RTF >= 1; N = 50 at 100 Hz completes")
 
 
@@ -175,11 +196,11 @@ def run_bench(*, duration: float = 2.0, repeats: int = 3, only: list[str] | None
         if "inprocess" in sections:
             _inprocess(duration, repeats)
         if "processes" in sections:
-            _processes(duration, root)
+            _processes(duration, repeats, root)
         if "floor" in sections:
             _floor(duration, root)
         if "scale" in sections:
-            _scale(scale_duration, root)
+            _scale(scale_duration, repeats, root)
         if "rerun" in sections:
             _rerun(duration, repeats, root)
     return 0
