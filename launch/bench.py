@@ -198,7 +198,10 @@ def run_bench(*, duration: float = 2.0, repeats: int = 3, only: list[str] | None
         if "processes" in sections:
             _processes(duration, repeats, root)
         if "floor" in sections:
-            _floor(duration, root)
+            try:
+                _floor(duration, root)
+            except (RuntimeError, OSError, ValueError) as err:  # a floor process failed: the other sections still run
+                print(f"floor      FAILED ({err})")
         if "scale" in sections:
             _scale(scale_duration, repeats, root)
         if "rerun" in sections:
