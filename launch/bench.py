@@ -21,6 +21,7 @@ from __future__ import annotations
 import os
 import platform
 import statistics
+import subprocess
 import tempfile
 import time
 from pathlib import Path
@@ -200,7 +201,7 @@ def run_bench(*, duration: float = 2.0, repeats: int = 3, only: list[str] | None
         if "floor" in sections:
             try:
                 _floor(duration, root)
-            except (RuntimeError, OSError, ValueError) as err:  # a floor process failed: the other sections still run
+            except (RuntimeError, OSError, ValueError, subprocess.SubprocessError) as err:  # the other sections still run
                 print(f"floor      FAILED ({err})")
         if "scale" in sections:
             _scale(scale_duration, repeats, root)
