@@ -26,17 +26,16 @@ import os
 import subprocess
 import sys
 import time
-from pathlib import Path
 
-import numpy as np
 import zenoh
 
 from agents.controllers import make_controller
+from launch.processes import child_env, graph_endpoints
 from protocol import wire
 from protocol.keys import RunKeys, follower_name
 from protocol.messages import FollowerStatus
 from protocol.scenario import load_scenario
-from protocol.transport import LOCKSTEP_ZENOH_RUNTIME, die_with_parent, free_loopback_endpoint, zenoh_config
+from protocol.transport import die_with_parent, free_loopback_endpoint, zenoh_config
 from sim_server.world import World
 
 __all__ = ["run_floor", "SERVER_SPLIT", "FOLLOWER_SPLIT"]
@@ -58,54 +57,50 @@ def _busy(seconds: float, _clock=time.thread_time) -> None:
             pass
 
 
-def _payloads(sc) -> tuple[bytes, bytes, bytes, bytes]:
-    """A real run's step-0 messages of follower 0 (sensors, setpoint, status, estimate): the sizes on the wire."""
-    obs = World(sc, sc.seed).observe_all(ahead=True)[0]
-    ctrl = make_controller(scenario=sc, follower=0)
-    server_ep = wire.MavlinkEndpoint(system=wire.vehicle_system_id(0), component=wire.AUTOPILOT_COMPONENT)
-    own_ep = wire.MavlinkEndpoint(system=wire.vehicle_system_id(0), component=wire.ONBOARD_COMPONENT)
-    msg = ctrl.begin(obs)
-    sensors = wire.encode_sensors(obs, server_ep)
-    setpoint = wire.encode_setpoint(own_ep, follower=0, t=obs.t, accel=(0.0, 0.0, 0.0))
-    z = np.zeros(3)
-    status = wire.encode_status(follower=0, step=0, counters={}, status=FollowerStatus(
-        estimate=z, leader_average=z, distance_error=0.0, distance_funnel=1.0, velocity_error=0.0,
-        velocity_funnel=1.0, command=z, repulsive_velocity=z, consensus_ratio=0.0))
-    return sensors, setpoint, status, wire.encode_estimate(msg, 0)
+class _Step0:
+    """Follower 0's messages of a real run's step 0: what the floor sends, at their real sizes.
 
-
-class _FollowerCodecs:
-    """A follower's wire work of one step with a fixed answer: every decode and encode, no control law."""
+    Without ``codecs`` they are packed once; with it, packed (and read) at every step, as a run does.
+    """
 
     def __init__(self, sc):
-        self.ep = wire.MavlinkEndpoint(system=wire.vehicle_system_id(0), component=wire.ONBOARD_COMPONENT)
-        obs = World(sc, sc.seed).observe_all(ahead=True)[0]
+        self.obs = World(sc, sc.seed).observe_all(ahead=True)[0]
         ctrl = make_controller(scenario=sc, follower=0)
-        self.msg = ctrl.begin(obs)
-        self.status = FollowerStatus(
-            estimate=obs.position, leader_average=obs.position, distance_error=0.1, distance_funnel=1.0,
-            velocity_error=0.1, velocity_funnel=1.0, command=obs.velocity, repulsive_velocity=obs.velocity,
-            consensus_ratio=0.5)
+        self.msg = ctrl.begin(self.obs)
         self.counters = ctrl.report()
+        self.status = FollowerStatus(
+            estimate=self.obs.position, leader_average=self.obs.position, distance_error=0.1, distance_funnel=1.0,
+            velocity_error=0.1, velocity_funnel=1.0, command=self.obs.velocity, repulsive_velocity=self.obs.velocity,
+            consensus_ratio=0.5)
+        self.server_ep = wire.MavlinkEndpoint(system=wire.vehicle_system_id(0), component=wire.AUTOPILOT_COMPONENT)
+        self.own_ep = wire.MavlinkEndpoint(system=wire.vehicle_system_id(0), component=wire.ONBOARD_COMPONENT)
+
+    def sensors(self) -> bytes:
+        return wire.encode_sensors(self.obs, self.server_ep)
+
+    def read_setpoint(self, setpoint: bytes, status: bytes) -> None:
+        wire.decode_setpoint(setpoint, self.server_ep, follower=0)
+        wire.decode_status(status)
 
     def answer(self, sensors: bytes, estimates: list, k: int) -> tuple[bytes, bytes]:
-        obs = wire.decode_sensors(sensors, self.ep)
+        """A follower's wire work of one step with a fixed answer: every decode and encode, no control law."""
+        obs = wire.decode_sensors(sensors, self.own_ep)
         for buf in estimates:
             wire.decode_estimate(buf)
-        return (wire.encode_setpoint(self.ep, follower=0, t=obs.t, accel=obs.velocity),
+        return (wire.encode_setpoint(self.own_ep, follower=0, t=obs.t, accel=obs.velocity),
                 wire.encode_status(follower=0, step=k, status=self.status, counters=self.counters))
 
-    def estimate(self, k: int) -> bytes:
+    def estimate(self) -> bytes:
         return wire.encode_estimate(self.msg, 0)
 
 
 def _server(a) -> dict:
     keys = RunKeys(a.run_id)
-    sc = load_scenario(a.scenario)
+    step0 = _Step0(load_scenario(a.scenario))
     n, steps = a.followers, a.steps
     pre, each, post = (f * a.server_work_us * 1e-6 for f in SERVER_SPLIT)
     each /= n
-    sensors = bytes.fromhex(a.sensors)
+    sensors = step0.sensors()
     with zenoh.open(zenoh_config(listen=[a.listen], gossip=False)) as s:
         pubs = [s.declare_publisher(keys.sensors(i), **_OPTS) for i in range(n)]
         sub = s.declare_subscriber(keys.all_setpoints())
@@ -118,19 +113,16 @@ def _server(a) -> dict:
                 raise SystemExit(f"floor server: {len(alive)} of {n} followers joined within {a.timeout:g} s")
             time.sleep(0.01)
         time.sleep(0.5)  # the neighbours' subscriptions travel over links that exist already
-        obs = World(sc, sc.seed).observe_all(ahead=True)[0] if a.codecs else None
-        ep = wire.MavlinkEndpoint(system=wire.vehicle_system_id(0), component=wire.AUTOPILOT_COMPONENT)
         t0, c0 = time.perf_counter(), time.process_time()
         for _ in range(steps):
             _busy(pre)
             for p in pubs:
-                p.put(wire.encode_sensors(obs, ep) if obs is not None else sensors)
+                p.put(step0.sensors() if a.codecs else sensors)
             _busy(post)
             for _ in range(n):
                 smp = sub.recv()
-                if obs is not None:
-                    wire.decode_setpoint(smp.payload.to_bytes(), ep, follower=0)
-                    wire.decode_status(smp.attachment.to_bytes())
+                if a.codecs:
+                    step0.read_setpoint(smp.payload.to_bytes(), smp.attachment.to_bytes())
                 _busy(each)
         wall, cpu = time.perf_counter() - t0, time.process_time() - c0
         for x in (tokens, sub, *pubs):
@@ -142,7 +134,9 @@ def _follower(a) -> dict:
     keys = RunKeys(a.run_id)
     i, steps = a.follower, a.steps
     before, after = (f * a.follower_work_us * 1e-6 for f in FOLLOWER_SPLIT)
-    setpoint, status, estimate = (bytes.fromhex(x) for x in (a.setpoint, a.status, a.estimate))
+    step0 = _Step0(load_scenario(a.scenario))  # before the clock starts
+    setpoint, status = step0.answer(step0.sensors(), [], 0)
+    estimate = step0.estimate()
     with zenoh.open(zenoh_config(listen=[a.listen], connect=[a.server, *a.peer], gossip=False)) as s:
         pub_sp = s.declare_publisher(keys.setpoint(i), **_OPTS)
         pub_est = s.declare_publisher(keys.estimate(i), **_OPTS)
@@ -154,22 +148,21 @@ def _follower(a) -> dict:
                 raise SystemExit(f"floor {follower_name(i)}: not linked within {a.timeout:g} s")
             time.sleep(0.01)
         time.sleep(0.3)
-        codecs = _FollowerCodecs(load_scenario(a.scenario)) if a.codecs else None  # before the clock starts
         token = s.liveliness().declare_token(keys.alive(follower_name(i)))
         buf = sens.recv().payload.to_bytes()
         c0 = time.process_time()
-        pub_est.put(codecs.estimate(0) if codecs is not None else estimate)
+        pub_est.put(step0.estimate() if a.codecs else estimate)
         for k in range(steps):
             if k:
                 buf = sens.recv().payload.to_bytes()
             bufs = [nb.recv().payload.to_bytes() for nb in nbs]
             _busy(before)
-            if codecs is not None:
-                setpoint, status = codecs.answer(buf, bufs, k)
+            if a.codecs:
+                setpoint, status = step0.answer(buf, bufs, k)
             pub_sp.put(setpoint, attachment=status)
             _busy(after)
             if k < steps - 1:
-                pub_est.put(codecs.estimate(k + 1) if codecs is not None else estimate)
+                pub_est.put(step0.estimate() if a.codecs else estimate)
         cpu = time.process_time() - c0
         time.sleep(0.2)  # the last setpoint is on its way
         for x in (token, *nbs, sens, pub_est, pub_sp):
@@ -185,23 +178,20 @@ def run_floor(sc, *, scenario_arg: str, steps: int, server_work_us: float = 0.0,
     pymavlink), from fixed numbers: the cost of the wire without the control law or the world.
     """
     n = sc.team.followers
-    sensors, setpoint, status, estimate = (x.hex() for x in _payloads(sc))
     run_id = f"floor-{os.getpid()}-{time.monotonic_ns()}"
     server_ep = free_loopback_endpoint()
-    own = [free_loopback_endpoint() for _ in range(n)]
+    own, peers = graph_endpoints(sc.neighbors)
     common = [sys.executable, "-m", "launch.floor", "--run-id", run_id, "--steps", str(steps),
               "--timeout", repr(timeout_s), "--parent-pid", str(os.getpid()), "--scenario", scenario_arg,
               *(["--codecs"] if codecs else [])]
-    env = dict(os.environ, ZENOH_RUNTIME=os.environ.get("ZENOH_RUNTIME", LOCKSTEP_ZENOH_RUNTIME))
-    env["PYTHONPATH"] = str(Path(__file__).resolve().parent.parent) + os.pathsep + env.get("PYTHONPATH", "")
+    env = child_env(os.environ, lockstep=True)
     cmds = [common + ["--role", "server", "--followers", str(n), "--listen", server_ep,
-                      "--server-work-us", repr(server_work_us), "--sensors", sensors]]
+                      "--server-work-us", repr(server_work_us)]]
     for i in range(n):
         cmds.append(common + ["--role", "follower", "--follower", str(i), "--listen", own[i], "--server", server_ep,
-                              "--follower-work-us", repr(follower_work_us), "--setpoint", setpoint,
-                              "--status", status, "--estimate", estimate,
+                              "--follower-work-us", repr(follower_work_us),
                               *(a for j in sc.neighbors[i] for a in ("--neighbor", str(j))),
-                              *(a for j in sc.neighbors[i] if j < i for a in ("--peer", own[j]))])
+                              *(a for ep in peers[i] for a in ("--peer", ep))])
     procs = [subprocess.Popen(c, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for c in cmds]
     outs = []
     try:
@@ -238,8 +228,6 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--neighbor", type=int, action="append", default=[])
     ap.add_argument("--server-work-us", type=float, default=0.0)
     ap.add_argument("--follower-work-us", type=float, default=0.0)
-    for name in ("sensors", "setpoint", "status", "estimate"):
-        ap.add_argument(f"--{name}", default="")
     a = ap.parse_args(argv)
     die_with_parent(a.parent_pid)
     print(json.dumps(_server(a) if a.role == "server" else _follower(a)), flush=True)

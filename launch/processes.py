@@ -28,7 +28,7 @@ from protocol import wire
 from protocol.keys import SERVER_ROLE, follower_name
 from protocol.transport import LOCKSTEP_ZENOH_RUNTIME, free_loopback_endpoint
 
-__all__ = ["run_processes", "LaunchOptions", "new_run_id"]
+__all__ = ["run_processes", "LaunchOptions", "new_run_id", "TOPOLOGIES", "graph_endpoints", "child_env"]
 
 
 def new_run_id(scenario_name: str) -> str:
@@ -36,6 +36,26 @@ def new_run_id(scenario_name: str) -> str:
 
 
 TOPOLOGIES = ("graph", "mesh", "router")
+
+
+def graph_endpoints(neighbors: list[list[int]]) -> tuple[list[str], list[list[str]]]:
+    """Topology graph's links: each follower's own endpoint, and those of the G^f neighbours it connects to.
+
+    An edge is opened by its higher id, so each G^f edge is one link.
+    """
+    own = [free_loopback_endpoint() for _ in neighbors]
+    return own, [[own[j] for j in nb if j < i] for i, nb in enumerate(neighbors)]
+
+
+def child_env(base, *, lockstep: bool) -> dict:
+    """The environment of a run's child process: this checkout first on PYTHONPATH, and for a lockstep
+    server or follower Zenoh's one-worker runtime (LOCKSTEP_ZENOH_RUNTIME) unless the caller set its own."""
+    env = dict(base)
+    root = str(Path(__file__).resolve().parent.parent)
+    env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    if lockstep:
+        env.setdefault("ZENOH_RUNTIME", LOCKSTEP_ZENOH_RUNTIME)
+    return env
 
 
 @dataclass
@@ -177,15 +197,11 @@ def run_processes(sc, *, scenario_arg: str, seed: int, duration: float | None, o
         if opt.topology == "graph":
             # one link per G^f edge, opened by its higher id, plus each follower's link to the server
             net_server, net_follower = net_server + ["--no-gossip"], net_follower + ["--no-gossip"]
-            own = [free_loopback_endpoint() for _ in range(n)]
-            per_follower = [["--listen", own[i]] + [a for j in sc.neighbors[i] if j < i for a in ("--peer", own[j])]
-                            for i in range(n)]
-    env = dict(os.environ if opt.env is None else opt.env)
-    env["PYTHONUNBUFFERED"] = "1"
-    root = str(Path(__file__).resolve().parent.parent)
-    env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-    router_env = dict(env)
-    env.setdefault("ZENOH_RUNTIME", LOCKSTEP_ZENOH_RUNTIME)  # a user's own setting wins
+            own, peers = graph_endpoints(sc.neighbors)
+            per_follower = [["--listen", own[i]] + [a for ep in peers[i] for a in ("--peer", ep)] for i in range(n)]
+    base = dict(os.environ if opt.env is None else opt.env, PYTHONUNBUFFERED="1")
+    router_env = child_env(base, lockstep=False)
+    env = child_env(base, lockstep=True)
     progress = ProgressBar(sc.run.duration_s if duration is None else duration, quiet)
     lock = threading.Lock()
     children: list[_Child] = []
