@@ -29,7 +29,7 @@ import math
 
 import numpy as np
 
-from agents.funnels import initial_funnel, recovered_funnel
+from agents._jit import kernel
 from protocol.messages import ConsensusMessage
 
 __all__ = ["ConsensusEstimator", "solve_edge_barrier", "node_drift"]
@@ -46,22 +46,21 @@ def node_drift(estimate, z, zdot, h, k_r):
     return zdot * h + (estimate - z) * math.expm1(-k_r * h)
 
 
-def _edge_root(c: float, rho: float, a: float, x: float, tol: float,
-               _atanh=math.atanh, _lim=_START_LIMIT, _iters=range(_NEWTON_ITERATIONS)) -> tuple[float, float]:
-    """One element of :func:`solve_edge_barrier` on Python floats: (xi, J_T(xi) T(xi)).
+@kernel
+def _edge_root(c: float, rho: float, a: float, x: float, tol: float) -> tuple[float, float]:
+    """One element of :func:`solve_edge_barrier`: (xi, J_T(xi) T(xi)).
 
     The second value is barrier_flow(xi) as ``atanh(xi) / (1 - xi^2)``; when the last Newton
     step leaves xi unchanged it is the value the iteration already computed (the same numbers).
-    The defaults only bind constants locally.
     """
     lo = -1.0
     hi = 1.0
-    if x > _lim:
-        x = _lim
-    elif x < -_lim:
-        x = -_lim
-    for _ in _iters:
-        at = _atanh(x)
+    if x > _START_LIMIT:
+        x = _START_LIMIT
+    elif x < -_START_LIMIT:
+        x = -_START_LIMIT
+    for _ in range(_NEWTON_ITERATIONS):
+        at = math.atanh(x)
         q = 1.0 - x * x
         g = at / q
         f = rho * x + a * g - c
@@ -84,7 +83,7 @@ def _edge_root(c: float, rho: float, a: float, x: float, tol: float,
                 # the bracket shrank to [1 - ulp, 1] (or its mirror): the root is at the barrier, where
                 # T and J_T are infinite; numpy's arctanh returns +-inf there, so does this
                 return x, math.copysign(math.inf, x)
-    return x, _atanh(x) / (1.0 - x * x)
+    return x, math.atanh(x) / (1.0 - x * x)
 
 
 def solve_edge_barrier(c, rho, a, xi0, *, tol=_EDGE_TOL):
@@ -104,6 +103,83 @@ def solve_edge_barrier(c, rho, a, xi0, *, tol=_EDGE_TOL):
     return np.array(out, dtype=np.float64).reshape(c.shape)
 
 
+@kernel
+def _consensus_update(t, p, dr, nb_estimate, nb_drift, nb_degree, orient, edges, initialised, prm):
+    """Eq. (2) over one exchange for follower i: returns (p0, p1, p2, new breaches, max ratio).
+
+    ``edges`` (4, 3 deg) holds rho0, t0, xi and the last ratio per element e = 3 row + axis, and
+    is updated in place; ``nb_*`` are the neighbours' estimates and drifts (deg, 3) and degrees
+    (deg,); ``orient`` (deg,) is +1 where this follower is the edge's lower id. ``prm`` is
+    :attr:`ConsensusEstimator._prm`. The max ratio is NaN if a ratio was NaN (numpy's max), -inf
+    before the funnels are sized.
+    """
+    rho_inf = prm[0]
+    nl = -prm[1]
+    t_next = t + prm[2]
+    a_num = prm[3]
+    flow_num = prm[4]
+    tol = prm[5]
+    ratio_max = prm[6]
+    gain = prm[7]
+    offset = prm[8]
+    widen = prm[9] != 0.0
+    widen_ratio = prm[10]
+    fd = float(orient.shape[0])
+    rmax = -math.inf
+    nan_ratio = False
+    breaches = 0
+    # exp(-lam (t - t0)) per distinct t0 (all elements share t0 until a breach)
+    t0_now = t0_next = e_now = e_next = math.nan
+    # sum over edges of the signed flows, from 0 as numpy's sum(axis=0)
+    s0 = s1 = s2 = 0.0
+    for r in range(orient.shape[0]):
+        o = orient[r]
+        deg_nb = nb_degree[r]
+        m_ab = deg_nb if deg_nb > fd else fd  # max(deg a, deg b)
+        for m in range(3):
+            e = 3 * r + m
+            # canonical orientation: delta = p_low - p_high, computed alike at both ends
+            delta = o * (p[m] - nb_estimate[r, m])
+            if initialised:
+                r0 = edges[0, e]
+                t0 = edges[1, e]
+                if t0 != t0_now:
+                    t0_now = t0
+                    e_now = math.exp(nl * (t - t0))
+                ratio = abs(delta) / ((r0 - rho_inf) * e_now + rho_inf)
+                edges[3, e] = ratio
+                if ratio > rmax:
+                    rmax = ratio
+                elif ratio != ratio:
+                    nan_ratio = True
+                if ratio >= ratio_max:
+                    # re-initialise the breached element's funnel from the current error, as Table 1 does at t = 0
+                    breaches += 1
+                    r0 = abs(delta) / widen_ratio if widen else gain * abs(delta) + offset
+                    edges[0, e] = r0
+                    edges[1, e] = t0 = t
+            else:
+                edges[0, e] = r0 = gain * abs(delta) + offset  # Table 1's rho(0)
+                edges[1, e] = t0 = t
+            if t0 != t0_next:
+                t0_next = t0
+                e_next = math.exp(nl * (t_next - t0))
+            rho_next = (r0 - rho_inf) * e_next + rho_inf
+            xi, bf = _edge_root(delta + o * (dr[m] - nb_drift[r, m]), rho_next, m_ab * a_num / rho_next,
+                                edges[2, e], tol)
+            edges[2, e] = xi
+            flow = o * (flow_num / rho_next * bf)
+            if m == 0:
+                s0 += flow
+            elif m == 1:
+                s1 += flow
+            else:
+                s2 += flow
+    if nan_ratio:
+        rmax = math.nan
+    return p[0] + dr[0] - s0, p[1] + dr[1] - s1, p[2] + dr[2] - s2, breaches, rmax
+
+
 class ConsensusEstimator:
     """Follower i's estimator (2) with its consensus funnels rho_ij.
 
@@ -111,9 +187,9 @@ class ConsensusEstimator:
     0-based ids), ``cyber`` and ``numerics`` (scenario sections), ``dt`` (one
     exchange period [s]).
 
-    State is kept in Python floats, edge-major (element e = 3 * row + axis);
-    ``estimate``, ``drift``, ``rho0``, ``t0``, ``xi``, ``last_ratio`` and
-    ``orientation`` read it out as numpy arrays ((3,) or (deg, 3)).
+    State is kept in float64 arrays, edge-major (element e = 3 * row + axis) and updated by
+    the compiled :func:`_consensus_update`; ``estimate``, ``drift``, ``rho0``, ``t0``, ``xi``,
+    ``last_ratio`` and ``orientation`` read it out as copies ((3,) or (deg, 3)).
     """
 
     def __init__(self, *, follower: int, neighbors: list[int], cyber, dt: float, numerics):
@@ -130,76 +206,78 @@ class ConsensusEstimator:
         self.recovery = (numerics.consensus_recovery, numerics.recovery_ratio)
         d = len(self.neighbors)
         # +1 where this follower is the lower id of the edge (it gives the flow), -1 otherwise
-        self._orient = [1.0 if follower < j else -1.0 for j in self.neighbors]
-        self._p = [0.0, 0.0, 0.0]
-        self._drift = [0.0, 0.0, 0.0]
-        self._rho0 = [0.0] * (3 * d)
-        self._t0 = [0.0] * (3 * d)
-        self._xi = [0.0] * (3 * d)
-        self._ratio = [0.0] * (3 * d)
+        self._orient = np.array([1.0 if follower < j else -1.0 for j in self.neighbors], dtype=np.float64)
+        self._p = np.zeros(3)  # replaced on update, never written in place (the follower keeps p(t_k))
+        self._drift = np.zeros(3)
+        self._edges = np.zeros((4, 3 * d))  # rho0, t0, xi, last ratio
         self.last_ratio_max = 0.0
         """max of ``last_ratio`` (0 before the first sample, or with no edges)."""
         self.initialised = False
         self.breaches = 0
         self.worst_ratio = 0.0
         """max |xi_ij| seen at a sample so far (after the first)."""
-        # step constants of update(), in the order the formulas of eq. (2) use them
-        self._a_num = 2.0 * dt * self.k  # a = m * (2 h k) / rho+
-        self._flow_num = dt * self.k  # F = (h k) / rho+ * J_T T
         self._drift_decay = math.expm1(-self.k_r * dt)
-        self._tol = _EDGE_TOL
+        # the constants of eq. (2)'s exchange, in the order _consensus_update reads them:
+        # a = m (2 h k) / rho+ and F = (h k) / rho+ J_T T
+        self._prm = np.array([self.rho_inf, self.lam, dt, 2.0 * dt * self.k, dt * self.k, _EDGE_TOL,
+                              self.ratio_max, self.rho0_gain, self.rho0_offset,
+                              1.0 if self.recovery[0] == "widen" else 0.0, self.recovery[1]], dtype=np.float64)
+        self._nb_estimate = np.zeros((d, 3))
+        self._nb_drift = np.zeros((d, 3))
+        self._nb_degree = np.zeros(d)
 
-    # -- numpy views of the state ----------------------------------------------------
+    # -- copies of the state ------------------------------------------------------------
     def _rows(self, flat):
         return np.array(flat, dtype=np.float64).reshape(len(self.neighbors), 3)
 
     @property
     def estimate(self) -> np.ndarray:
         """p_i^d, (3,) [m; world]."""
-        return np.array(self._p, dtype=np.float64)
+        return self._p.copy()
 
     @estimate.setter
     def estimate(self, value) -> None:
-        self._p = np.asarray(value, dtype=np.float64).reshape(3).tolist()
+        self._p = np.array(value, dtype=np.float64).reshape(3)
 
     @property
     def drift(self) -> np.ndarray:
         """D_i of the current exchange, (3,) [m]."""
-        return np.array(self._drift, dtype=np.float64)
+        return self._drift.copy()
 
     @property
     def orientation(self) -> np.ndarray:
         """(deg, 1): +1 where this follower is the edge's lower id, -1 otherwise."""
-        return np.array(self._orient, dtype=np.float64).reshape(-1, 1)
+        return self._orient.reshape(-1, 1).copy()
 
     @property
     def rho0(self) -> np.ndarray:
-        return self._rows(self._rho0)
+        return self._rows(self._edges[0])
 
     @property
     def t0(self) -> np.ndarray:
-        return self._rows(self._t0)
+        return self._rows(self._edges[1])
 
     @property
     def xi(self) -> np.ndarray:
         """Last roots xi_ij, (deg, 3)."""
-        return self._rows(self._xi)
+        return self._rows(self._edges[2])
 
     @property
     def last_ratio(self) -> np.ndarray:
         """|p_i^d - p_j^d| / rho_ij at the last sample, (deg, 3)."""
-        return self._rows(self._ratio)
+        return self._rows(self._edges[3])
 
     # -- estimator -------------------------------------------------------------------
     def reset(self, estimate) -> None:
         """p_i^d(0); the funnels are sized at the first exchange, from the neighbours' p_j^d(0)."""
-        self._p = np.asarray(estimate, dtype=np.float64).reshape(3).tolist()
+        self._p = np.array(estimate, dtype=np.float64).reshape(3)
         self.initialised = False
 
     def funnel(self, t):
         """rho_ij(t), shape (deg, 3)."""
         rho_inf, nl = self.rho_inf, -self.lam
-        return self._rows([(r0 - rho_inf) * _exp(nl * (t - t0)) + rho_inf for r0, t0 in zip(self._rho0, self._t0)])
+        return self._rows([(r0 - rho_inf) * _exp(nl * (t - t0)) + rho_inf
+                           for r0, t0 in zip(self._edges[0].tolist(), self._edges[1].tolist())])
 
     def message(self, step: int, z, zdot, h: float | None = None) -> ConsensusMessage:
         """Compute this step's drift D_i and the message for the G^f neighbours."""
@@ -213,80 +291,38 @@ class ConsensusEstimator:
             h, em1 = self.dt, self._drift_decay
         else:
             em1 = math.expm1(-self.k_r * h)
-        p = self._p
+        p0, p1, p2 = self._p.tolist()
         # node_drift per axis, with its exp factor taken once
-        self._drift = drift = [zdot[0] * h + (p[0] - z[0]) * em1,
-                               zdot[1] * h + (p[1] - z[1]) * em1,
-                               zdot[2] * h + (p[2] - z[2]) * em1]
-        return ConsensusMessage(
-            follower=self.follower, step=step, estimate=np.array(p, dtype=np.float64),
-            drift=np.array(drift, dtype=np.float64), degree=len(self.neighbors),
-        )
+        self._drift = drift = np.array([zdot[0] * h + (p0 - z[0]) * em1,
+                                        zdot[1] * h + (p1 - z[1]) * em1,
+                                        zdot[2] * h + (p2 - z[2]) * em1], dtype=np.float64)
+        return ConsensusMessage(follower=self.follower, step=step, estimate=self._p, drift=drift,
+                                degree=len(self.neighbors))
 
     def update(self, t: float, received: list[ConsensusMessage]) -> np.ndarray:
         """Advance p_i^d from t to t + dt given the neighbours' messages of this exchange (eq. 2)."""
         self._update(t, received)
         return self.estimate
 
-    def _update(self, t: float, received: list[ConsensusMessage], _exp=math.exp, _root=_edge_root) -> None:
-        """:meth:`update` without building the returned array (the defaults only bind functions locally)."""
-        p, dr = self._p, self._drift
-        if not self._orient:
-            self._p = [p[0] + dr[0], p[1] + dr[1], p[2] + dr[2]]
-            return
-        rho_inf, nl = self.rho_inf, -self.lam
-        rho0, t0s, xis, ratios = self._rho0, self._t0, self._xi, self._ratio
-        t_next = t + self.dt
-        a_num, flow_num, tol = self._a_num, self._flow_num, self._tol
-        fd = float(len(self._orient))
-        init = self.initialised
-        ratio_max = self.ratio_max
-        rmax = -math.inf
-        nan_ratio = False
-        # exp(-lam (t - t0)) per distinct t0 (all elements share t0 until a breach)
-        t0_now = t0_next = e_now = e_next = math.nan
-        # sum over edges of the signed flows, from 0 as numpy's sum(axis=0)
-        sums = [0.0, 0.0, 0.0]
-        e = 0
-        for msg, o in zip(received, self._orient):
-            pn = msg.estimate.tolist()
-            dn = msg.drift.tolist()
-            deg_nb = float(msg.degree)
-            m_ab = deg_nb if deg_nb > fd else fd  # max(deg a, deg b)
-            for m in (0, 1, 2):
-                # canonical orientation: delta = p_low - p_high, computed alike at both ends
-                delta = o * (p[m] - pn[m])
-                if init:
-                    r0 = rho0[e]
-                    t0 = t0s[e]
-                    if t0 != t0_now:
-                        t0_now = t0
-                        e_now = _exp(nl * (t - t0))
-                    ratio = abs(delta) / ((r0 - rho_inf) * e_now + rho_inf)
-                    ratios[e] = ratio
-                    if ratio > rmax:
-                        rmax = ratio
-                    elif ratio != ratio:
-                        nan_ratio = True
-                    if ratio >= ratio_max:
-                        # re-initialise the breached element's funnel from the current error, as Table 1 does at t = 0
-                        self.breaches += 1
-                        rho0[e] = r0 = recovered_funnel(delta, self.rho0_gain, self.rho0_offset, *self.recovery)
-                        t0s[e] = t0 = t
-                else:
-                    rho0[e] = r0 = initial_funnel(delta, self.rho0_gain, self.rho0_offset)
-                    t0s[e] = t0 = t
-                if t0 != t0_next:
-                    t0_next = t0
-                    e_next = _exp(nl * (t_next - t0))
-                rho_next = (r0 - rho_inf) * e_next + rho_inf
-                xis[e], bf = _root(delta + o * (dr[m] - dn[m]), rho_next, m_ab * a_num / rho_next, xis[e], tol)
-                sums[m] += o * (flow_num / rho_next * bf)
-                e += 1
-        if init:
-            if nan_ratio:
-                rmax = math.nan  # numpy's max propagates NaN
-            self.worst_ratio = max(self.worst_ratio, rmax)
-            self.last_ratio_max = rmax
-        self.initialised = True
-        self._p = [p[0] + dr[0] - sums[0], p[1] + dr[1] - sums[1], p[2] + dr[2] - sums[2]]
+    def _update(self, t: float, received: list[ConsensusMessage]) -> None:
+        """:meth:`update` without building the returned array."""
+        est, dri, deg = self._nb_estimate, self._nb_drift, self._nb_degree
+        for r, msg in enumerate(received):
+            est[r] = msg.estimate
+            dri[r] = msg.drift
+            deg[r] = msg.degree
+        self._update_arrays(t)
+
+    def _update_arrays(self, t: float) -> None:
+        """:meth:`update` from the neighbours' messages already in ``_nb_estimate``, ``_nb_drift``, ``_nb_degree``."""
+        p0, p1, p2, breaches, rmax = _consensus_update(t, self._p, self._drift, self._nb_estimate, self._nb_drift,
+                                                       self._nb_degree, self._orient, self._edges,
+                                                       self.initialised, self._prm)
+        if self._orient.shape[0]:  # with no edge there are no funnels to size: never initialised
+            if self.initialised:
+                self.breaches += breaches
+                w = self.worst_ratio
+                self.worst_ratio = rmax if rmax > w else w  # Python's max(w, rmax): NaN never replaces w
+                self.last_ratio_max = rmax
+            self.initialised = True
+        self._p = np.array((p0, p1, p2), dtype=np.float64)

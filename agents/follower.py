@@ -21,18 +21,16 @@ from __future__ import annotations
 import math
 import numpy as np
 
-from agents.consensus import ConsensusEstimator
-from agents.funnels import initial_funnel, recovered_funnel, transformed_distance
-from agents.leader_filter import make_leader_filter
-from agents.tracking import _hold_eps, _reference3, _repulsive, _unit3
+from agents._jit import kernel
+from agents.consensus import ConsensusEstimator, _consensus_update
+from agents.leader_filter import KIND_COMPLEMENTARY, complementary_step, differentiator_step, make_leader_filter
+from agents.tracking import _hold_eps, _reference_gain, _repulsive, _unit3
 from protocol.messages import ConsensusMessage, FollowerObservation, FollowerStatus
 
 __all__ = ["Follower", "FollowerStatus"]
 
 
 _isfinite = math.isfinite
-_exp = math.exp
-_sqrt = math.sqrt
 
 
 def _mean_rows(flat: list) -> list:
@@ -46,6 +44,195 @@ def _mean_rows(flat: list) -> list:
         s1 += flat[r + 1]
         s2 += flat[r + 2]
     return [s0 / k, s1 / k, s2 / k]
+
+# The physical layer's state between samples (Follower._phys), its constants (Follower._prm_phys), its
+# counters (Follower._cnt) and what a sample reports (_physical_command's ``out``): index names.
+_RHO_D, _RHO_V0, _T_V0, _EPS_V, _VR, _PEAK_D, _PEAK_V = 0, 1, 2, 3, 4, 7, 8  # _VR: v_r at the last sample (3)
+_N_PHYS = 9
+_C_DIST, _C_VEL, _C_CONTACT, _C_NONFINITE = 0, 1, 2, 3
+_O_U, _O_E_D, _O_RHO_D, _O_E_V, _O_RHO_V, _O_VCOL = 0, 3, 4, 5, 6, 7  # _O_U and _O_VCOL: 3 each
+_N_OUT = 10
+
+
+@kernel
+def _recovered(e: float, gain: float, offset: float, widen: float, ratio: float) -> float:
+    """agents.funnels.recovered_funnel for a scalar error: widen (1.0) to e/rho = ratio, or re-initialise."""
+    return abs(e) / ratio if widen != 0.0 else gain * abs(e) + offset
+
+
+@kernel
+def _transformed(ratio: float) -> float:
+    """agents.funnels.transformed_distance for a scalar ratio: ln(1/(1 - r)), inf at 1, NaN past it."""
+    if ratio < 1.0:
+        return -math.log1p(-ratio)
+    return math.inf if ratio == 1.0 else math.nan
+
+
+@kernel
+def _finite_rows(a) -> bool:
+    """A (K, 3) array all finite."""
+    for r in range(a.shape[0]):
+        for m in range(3):
+            if not math.isfinite(a[r, m]):
+                return False
+    return True
+
+
+@kernel
+def _all_finite(pos, vel, det) -> bool:
+    """Own state (3,) (3,) and detections (K, 3) all finite."""
+    return _finite_rows(pos.reshape(1, 3)) and _finite_rows(vel.reshape(1, 3)) and _finite_rows(det)
+
+
+@kernel
+def _all_finite_rows(a, b) -> bool:
+    """Two (K, 3) arrays all finite."""
+    return _finite_rows(a) and _finite_rows(b)
+
+
+@kernel
+def _mean3(x) -> tuple[float, float, float]:
+    """Mean over the rows of a flat (K, 3) array exactly as numpy's mean(axis=0): 0 + rows in order, / K."""
+    k = x.shape[0] // 3
+    if k == 0:
+        return math.nan, math.nan, math.nan
+    s0 = s1 = s2 = 0.0
+    for r in range(0, 3 * k, 3):
+        s0 += x[r]
+        s1 += x[r + 1]
+        s2 += x[r + 2]
+    return s0 / k, s1 / k, s2 / k
+
+
+@kernel
+def _filtered_average(kind, lp, lv, x1, x2, c, measured):
+    """One step of the leader filter (in place on x1, x2), then z_i and zdot_i: (z (3), zdot (3))."""
+    if kind == KIND_COMPLEMENTARY:
+        complementary_step(lp, lv, x1, x2, c)
+    else:
+        differentiator_step(lp, x1, x2, c)
+    z0, z1, z2 = _mean3(x1)
+    if measured:
+        zd0, zd1, zd2 = _mean3(lv.ravel())
+    else:
+        zd0, zd1, zd2 = _mean3(x2)
+    return z0, z1, z2, zd0, zd1, zd2
+
+
+@kernel
+def _physical_command(step, t, h, pd, pn, pos, vel, det, st, prm, cnt, out):
+    """Eqs. (7)-(10) at sample t_k, and eq. (9) over the coming step: Follower.command's numbers.
+
+    pd, pn: p_i^d at t_k and t_k + h (3,); pos, vel: own state (3,); det: detections (K, 3);
+    st, cnt updated in place; out: u (3), e_d, rho_d, e_v, rho_v, v_col (3).
+    """
+    (ratio_max, d0_gain, d0_offset, k_d, lambda_d, rho_d_inf, eta, v0_gain, v0_offset, rho_v_inf, lambda_v,
+     k_v, gamma, two_r, gap_floor, far_gain, decay, hk_v, d_widen, v_widen, recovery_ratio) = (
+        prm[0], prm[1], prm[2], prm[3], prm[4], prm[5], prm[6], prm[7], prm[8], prm[9], prm[10], prm[11],
+        prm[12], prm[13], prm[14], prm[15], prm[16], prm[17], prm[18], prm[19], prm[20])
+    r0 = (pn[0] - pd[0]) / h
+    r1 = (pn[1] - pd[1]) / h
+    r2 = (pn[2] - pd[2]) / h
+    p0, p1, p2 = pos[0], pos[1], pos[2]
+    ud0, ud1, ud2, e_d = _unit3(pd[0] - p0, pd[1] - p1, pd[2] - p2)
+    c0, c1, c2, _, contacts = _repulsive(p0, p1, p2, det, two_r, gap_floor, far_gain)
+    # v_r's last step predicts its next one, except where v_r jumped for a reason that does not
+    # repeat: the first sample, a distance-funnel recovery (eps_d resets), a contact (eq. 8 clamped)
+    predict = step != 0
+    if contacts:
+        cnt[_C_CONTACT] += contacts
+        predict = False
+    if step == 0:
+        st[_RHO_D] = d0_gain * abs(e_d) + d0_offset  # Table 1's rho(0)
+    rho_d = st[_RHO_D]
+    r_d = e_d / rho_d
+    if r_d > st[_PEAK_D]:
+        st[_PEAK_D] = r_d
+    if r_d >= ratio_max:
+        cnt[_C_DIST] += 1
+        rho_d = _recovered(e_d, d0_gain, d0_offset, d_widen, recovery_ratio)
+        st[_RHO_D] = rho_d
+        r_d = e_d / rho_d
+        predict = False
+    eps_d = _transformed(r_d)
+    s = _reference_gain(eps_d, r_d, rho_d, k_d, lambda_d, rho_d_inf)
+    vr0 = s * ud0 + r0 + eta * c0
+    vr1 = s * ud1 + r1 + eta * c1
+    vr2 = s * ud2 + r2 + eta * c2
+    w0 = vr0 - vel[0]
+    w1 = vr1 - vel[1]
+    w2 = vr2 - vel[2]
+    e_v = math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
+    if step == 0:
+        st[_RHO_V0] = v0_gain * abs(e_v) + v0_offset
+        st[_T_V0] = t
+    rho_v = (st[_RHO_V0] - rho_v_inf) * math.exp(-lambda_v * (t - st[_T_V0])) + rho_v_inf
+    r_v = e_v / rho_v
+    if r_v > st[_PEAK_V]:
+        st[_PEAK_V] = r_v
+    if r_v >= ratio_max:
+        cnt[_C_VEL] += 1
+        st[_RHO_V0] = _recovered(e_v, v0_gain, v0_offset, v_widen, recovery_ratio)
+        st[_T_V0] = t
+        rho_v = st[_RHO_V0]
+    # eq. (10) at t_k + h: w = (v_r - v)(t_k) + predicted step of v_r; u = k_v eps(e+/rho_v+) w/|w|
+    if predict:
+        w0 += vr0 - st[_VR]
+        w1 += vr1 - st[_VR + 1]
+        w2 += vr2 - st[_VR + 2]
+    st[_VR] = vr0
+    st[_VR + 1] = vr1
+    st[_VR + 2] = vr2
+    rho_next = (st[_RHO_V0] - rho_v_inf) * math.exp(-lambda_v * (t + h - st[_T_V0])) + rho_v_inf
+    uw0, uw1, uw2, wn = _unit3(w0, w1, w2)
+    eps_v = _hold_eps(wn, rho_next, hk_v, st[_EPS_V])
+    st[_EPS_V] = eps_v
+    g = k_v * eps_v
+    u0 = g * uw0
+    u1 = g * uw1
+    u2 = g * uw2
+    if not (math.isfinite(u0) and math.isfinite(u1) and math.isfinite(u2)):
+        cnt[_C_NONFINITE] += 1
+        u0 = u1 = u2 = 0.0
+        st[_EPS_V] = 0.0
+    out[0] = u0
+    out[1] = u1
+    out[2] = u2
+    out[_O_E_D] = e_d
+    out[_O_RHO_D] = rho_d
+    out[_O_E_V] = e_v
+    out[_O_RHO_V] = rho_v
+    out[_O_VCOL] = c0
+    out[_O_VCOL + 1] = c1
+    out[_O_VCOL + 2] = c2
+    # eq. (9) over [t, t + h): the linear decay exactly, the relaxation input held
+    # (e_d^T v_col summed left to right: numpy's BLAS dot may fuse or reorder, so this differs by rounding)
+    push = eps_d * (ud0 * c0 + ud1 * c1 + ud2 * c2)
+    relax = -gamma * (push if push < 0.0 else 0.0)  # min(0, push), as Python's min(0.0, push)
+    st[_RHO_D] = rho_d_inf + (rho_d - rho_d_inf) * decay + relax * (1.0 - decay) / lambda_d
+
+
+_kernels_loaded = False
+
+
+def _load_kernels(f) -> None:
+    """Load (or compile) the step kernels once per process, on scratch copies of ``f``'s state.
+
+    Numba compiles a kernel at its first call; from the on-disk cache loading still takes tens of
+    milliseconds, which belong to start-up, not to the first step of a run.
+    """
+    global _kernels_loaded
+    if _kernels_loaded:
+        return
+    z3 = np.zeros(3)
+    _all_finite(z3, z3, np.zeros((0, 3)))
+    _physical_command(0, 0.0, f.h, np.ones(3), z3, z3, z3, np.ones((1, 3)), f._phys.copy(), f._prm_phys,
+                      f._cnt.copy(), np.zeros(_N_OUT))
+    est = f.estimator
+    d = est._orient.shape[0]
+    _consensus_update(0.0, z3, z3, np.zeros((d, 3)), np.zeros((d, 3)), np.ones(d), est._orient,
+                      est._edges.copy(), False, est._prm)
+    _kernels_loaded = True
 
 
 class Follower:
@@ -77,44 +264,56 @@ class Follower:
         self.recovery_d = (sc.numerics.distance_recovery, sc.numerics.recovery_ratio)
         self.recovery_v = (sc.numerics.velocity_recovery, sc.numerics.recovery_ratio)
         self.filter = make_leader_filter(sc.sensing.leader_filter, self.h)
-        self.rho_d = 0.0
-        self.rho_v0 = 0.0
-        self.t_v0 = 0.0
-        self._vr_prev = [0.0, 0.0, 0.0]  # v_r at the last sample: its step predicts the coming one
-        self._eps_v = 0.0  # last eps_v: the warm start of the end-of-hold solve
         self.step_index = -1
         self.obs: FollowerObservation | None = None
         self.exchanges_done = 0
         self._t_cyber = 0.0
         self._leaders_seen = False
         self.estimate_k = np.zeros(3)
-        self._pd_k = [0.0, 0.0, 0.0]
+        self._pd_k = np.zeros(3)
         self._z = [0.0, 0.0, 0.0]
         self._zdot = [0.0, 0.0, 0.0]
-        self._pos = self._vel = [0.0, 0.0, 0.0]
-        self._det: list = []
-        self.counters = {
-            "distance_breaches": 0,
-            "velocity_breaches": 0,
-            "contacts": 0,
-            "nonfinite_commands": 0,
-            "rejected_observations": 0,
-        }
-        self.peak_ratio = {"distance": 0.0, "velocity": 0.0}
-        # step constants, each the value the formula it belongs to would compute
+        self._pos = self._vel = np.zeros(3)
+        self._det = np.zeros((0, 3))
+        self.counters = {"rejected_observations": 0}
+        ph = self.ph
+        # rho_d, rho_v(0), t_v0, eps_v (the warm start of the end-of-hold solve), v_r at the last sample
+        # (its step predicts the coming one), the peak e/rho of the two funnels
+        self._phys = np.zeros(_N_PHYS)
+        self._cnt = np.zeros(4, dtype=np.int64)  # distance and velocity breaches, contacts, nonfinite commands
+        self._out = np.zeros(_N_OUT)
+        # the constants, each the value the formula it belongs to would compute
+        self._prm_phys = np.array([
+            self.ratio_max, ph.rho_d0_gain, ph.rho_d0_offset, ph.k_d, ph.lambda_d, ph.rho_d_inf, ph.eta,
+            ph.rho_v0_gain, ph.rho_v0_offset, ph.rho_v_inf, ph.lambda_v, ph.k_v, ph.gamma,
+            2.0 * self.radius, self.gap_floor,
+            1.0 / (self.detection_radius - 2.0 * self.radius),  # eq. (8)'s 1/(d_r - 2R)
+            math.exp(-ph.lambda_d * self.h),  # eq. (9)'s linear decay over one step
+            self.h * ph.k_v,  # h k_v of the end-of-hold solve of eq. (10)
+            1.0 if self.recovery_d[0] == "widen" else 0.0, 1.0 if self.recovery_v[0] == "widen" else 0.0,
+            sc.numerics.recovery_ratio], dtype=np.float64)
         self._hs = self.h / self.substeps
-        self._two_r = 2.0 * self.radius
-        self._far_gain = 1.0 / (self.detection_radius - 2.0 * self.radius)  # eq. (8)'s 1/(d_r - 2R)
-        self._decay_d = math.exp(-self.ph.lambda_d * self.h)  # eq. (9)'s linear decay over one step
-        self._hk_v = self.h * self.ph.k_v  # h k_v of the end-of-hold solve of eq. (10)
         self._measured = self.velocity_source == "measured"
+        _load_kernels(self)
+
+    @property
+    def rho_d(self) -> float:
+        """The distance funnel rho_d for the coming sample [m]."""
+        return float(self._phys[_RHO_D])
+
+    @property
+    def peak_ratio(self) -> dict:
+        return {"distance": float(self._phys[_PEAK_D]), "velocity": float(self._phys[_PEAK_V])}
 
     # -- counters, with the estimator's -----------------------------------------------
     def report(self) -> dict:
-        return {**self.counters, "consensus_breaches": self.estimator.breaches,
+        c = self._cnt.tolist()
+        ph = self._phys
+        return {"distance_breaches": c[_C_DIST], "velocity_breaches": c[_C_VEL], "contacts": c[_C_CONTACT],
+                "nonfinite_commands": c[_C_NONFINITE], **self.counters,
+                "consensus_breaches": self.estimator.breaches,
                 "worst_consensus_ratio": self.estimator.worst_ratio,
-                "worst_distance_ratio": self.peak_ratio["distance"],
-                "worst_velocity_ratio": self.peak_ratio["velocity"]}
+                "worst_distance_ratio": float(ph[_PEAK_D]), "worst_velocity_ratio": float(ph[_PEAK_V])}
 
     @property
     def z(self) -> np.ndarray:
@@ -127,17 +326,20 @@ class Follower:
         return np.array(self._zdot, dtype=np.float64)
 
     # -- tick ------------------------------------------------------------------------
-    def _leader_average(self, step: int, lp: list, lv: list):
-        y = lp
+    def _leader_average(self, step: int, lp: np.ndarray, lv: np.ndarray):
+        """z_i and its velocity from the observed leaders (L, 3) each, through the leader filter."""
         filt = self.filter
-        if filt is not None:
-            if step == 0:
-                filt._reset_flat(lp, lv)
-            else:
-                filt._update_flat(lp, lv)
-            y = filt._x1
-        v = lv if self._measured else filt._x2
-        return _mean_rows(y), _mean_rows(v)
+        if filt is not None and step == 0:
+            filt._reset_flat(lp, lv)
+            x1, x2 = filt._x1, filt._x2
+            z = _mean_rows(x1.tolist())
+            zdot = _mean_rows(lv.ravel().tolist() if self._measured else x2.tolist())
+            return z, zdot
+        if filt is None:
+            return _mean_rows(lp.ravel().tolist()), _mean_rows(lv.ravel().tolist())
+        z0, z1, z2, zd0, zd1, zd2 = _filtered_average(filt._kind, lp, lv, filt._x1, filt._x2, filt._c,
+                                                      self._measured)
+        return [z0, z1, z2], [zd0, zd1, zd2]
 
     def begin(self, obs: FollowerObservation) -> ConsensusMessage:
         """Take step k's observation; return exchange 0's message for the G^f neighbours.
@@ -153,10 +355,8 @@ class Follower:
         A sample that is not finite must not reach the controller: the last good one is kept
         and the rejection counted.
         """
-        pos = obs.position.tolist()
-        vel = obs.velocity.tolist()
-        det = obs.detections.ravel().tolist()
-        if all(map(_isfinite, pos + vel + det)):
+        pos, vel, det = obs.position, obs.velocity, obs.detections
+        if _all_finite(pos, vel, det):
             self._pos, self._vel, self._det = pos, vel, det
         else:
             self.counters["rejected_observations"] += 1
@@ -172,9 +372,8 @@ class Follower:
     def prepare(self, step: int, t: float, leader_positions: np.ndarray,
                 leader_velocities: np.ndarray) -> ConsensusMessage:
         """The cyber layer's inputs of step k (the observed leaders); exchange 0's message (eq. 2)."""
-        lp = leader_positions.ravel().tolist()
-        lv = leader_velocities.ravel().tolist()
-        if all(map(_isfinite, lp + lv)):
+        lp, lv = leader_positions, leader_velocities
+        if _all_finite_rows(lp, lv):
             self._z, self._zdot = self._leader_average(step, lp, lv)
             self._leaders_seen = True
         else:
@@ -218,78 +417,18 @@ class Follower:
         barrier of rho_v(t_k + h), so a sampled step can never carry the predicted error past the
         funnel, however stiff the barrier is there. As h -> 0 this is eq. (10) at t_k.
         """
-        ph, obs, h = self.ph, self.obs, self.h
+        obs = self.obs
         if obs is None or obs.step != self.step_index:
             raise RuntimeError(f"follower {self.i}: command() needs sense() and prepare() of the same step")
-        t = obs.t
-        pd = self._pd_k
-        pn = self.estimator._p
-        pd_rate = [(pn[0] - pd[0]) / h, (pn[1] - pd[1]) / h, (pn[2] - pd[2]) / h]
-        p0, p1, p2 = self._pos
-        ud, e_d = _unit3(pd[0] - p0, pd[1] - p1, pd[2] - p2)
-        v_col, _, contacts = _repulsive(p0, p1, p2, self._det, self._two_r, self.gap_floor, self._far_gain)
-        counters, peak = self.counters, self.peak_ratio
-        ratio_max = self.ratio_max
-        # v_r's last step predicts its next one, except where v_r jumped for a reason that does not
-        # repeat: the first sample, a distance-funnel recovery (eps_d resets), a contact (eq. 8 clamped)
-        predict = obs.step != 0
-        if contacts:
-            counters["contacts"] += contacts
-            predict = False
-        if obs.step == 0:
-            self.rho_d = float(initial_funnel(e_d, ph.rho_d0_gain, ph.rho_d0_offset))
-        rho_d = self.rho_d
-        r_d = e_d / rho_d
-        if r_d > peak["distance"]:
-            peak["distance"] = r_d
-        if r_d >= ratio_max:
-            counters["distance_breaches"] += 1
-            self.rho_d = rho_d = float(recovered_funnel(e_d, ph.rho_d0_gain, ph.rho_d0_offset, *self.recovery_d))
-            r_d = e_d / rho_d
-            predict = False
-        eps_d = transformed_distance(r_d)
-        v_r = _reference3(eps_d, ud, r_d, rho_d, pd_rate, v_col, ph.k_d, ph.lambda_d, ph.rho_d_inf, ph.eta)
-        v0, v1, v2 = self._vel
-        w0, w1, w2 = v_r[0] - v0, v_r[1] - v1, v_r[2] - v2
-        e_v = _sqrt(w0 * w0 + w1 * w1 + w2 * w2)
-        if obs.step == 0:
-            self.rho_v0 = float(initial_funnel(e_v, ph.rho_v0_gain, ph.rho_v0_offset))
-            self.t_v0 = t
-        rho_v = (self.rho_v0 - ph.rho_v_inf) * _exp(-ph.lambda_v * (t - self.t_v0)) + ph.rho_v_inf
-        r_v = e_v / rho_v
-        if r_v > peak["velocity"]:
-            peak["velocity"] = r_v
-        if r_v >= ratio_max:
-            counters["velocity_breaches"] += 1
-            self.rho_v0 = float(recovered_funnel(e_v, ph.rho_v0_gain, ph.rho_v0_offset, *self.recovery_v))
-            self.t_v0 = t
-            rho_v = self.rho_v0
-        # eq. (10) at t_k + h: w = (v_r - v)(t_k) + predicted step of v_r; u = k_v eps(e+/rho_v+) w/|w|
-        if predict:
-            vp = self._vr_prev
-            w0 += v_r[0] - vp[0]
-            w1 += v_r[1] - vp[1]
-            w2 += v_r[2] - vp[2]
-        self._vr_prev = v_r
-        rho_next = (self.rho_v0 - ph.rho_v_inf) * _exp(-ph.lambda_v * (t + h - self.t_v0)) + ph.rho_v_inf
-        uw, wn = _unit3(w0, w1, w2)
-        self._eps_v = eps_v = _hold_eps(wn, rho_next, self._hk_v, self._eps_v)
-        g = ph.k_v * eps_v
-        u = [g * uw[0], g * uw[1], g * uw[2]]
-        if not (_isfinite(u[0]) and _isfinite(u[1]) and _isfinite(u[2])):
-            counters["nonfinite_commands"] += 1
-            u = [0.0, 0.0, 0.0]
-            self._eps_v = 0.0
-        u = np.array(u, dtype=np.float64)
+        out = self._out
+        _physical_command(obs.step, obs.t, self.h, self._pd_k, self.estimator._p, self._pos, self._vel, self._det,
+                          self._phys, self._prm_phys, self._cnt, out)
+        o = out.tolist()
+        u = out[0:3].copy()
         status = FollowerStatus(
-            estimate=self.estimate_k, leader_average=np.array(self._z, dtype=np.float64), distance_error=e_d,
-            distance_funnel=rho_d, velocity_error=e_v, velocity_funnel=rho_v, command=u,
-            repulsive_velocity=np.array(v_col, dtype=np.float64),
+            estimate=self.estimate_k, leader_average=np.array(self._z, dtype=np.float64), distance_error=o[_O_E_D],
+            distance_funnel=o[_O_RHO_D], velocity_error=o[_O_E_V], velocity_funnel=o[_O_RHO_V], command=u,
+            repulsive_velocity=out[_O_VCOL:_O_VCOL + 3].copy(),
             consensus_ratio=float(self.estimator.last_ratio_max),
         )
-        # eq. (9) over [t, t + h): the linear decay exactly, the relaxation input held
-        # (e_d^T v_col summed left to right: numpy's BLAS dot may fuse or reorder, so this differs by rounding)
-        decay = self._decay_d
-        relax = -ph.gamma * min(0.0, eps_d * (ud[0] * v_col[0] + ud[1] * v_col[1] + ud[2] * v_col[2]))
-        self.rho_d = ph.rho_d_inf + (rho_d - ph.rho_d_inf) * decay + relax * (1.0 - decay) / ph.lambda_d
         return u, status

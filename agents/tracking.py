@@ -1,11 +1,11 @@
 """Physical layer: local prescribed-performance tracking with collision avoidance (eqs. 7-10).
 
 Pure functions; all vectors in the world frame, SI units. The public functions
-take and return (3,) numpy arrays; each is a thin wrapper over a private kernel
-on Python floats (3-lists), which is what the follower's step code calls: for
-three components, plain float arithmetic is far cheaper than numpy calls. Sums
-run in numpy's order (left to right over axes and over rows), so wrapper and
-kernel give the same numbers (numpy's reductions start from 0 and add in order; so do these).
+take and return (3,) numpy arrays; each is a thin wrapper over a private compiled
+kernel on scalars (agents._jit), which is what the follower's step code calls: for
+three components, scalar arithmetic is far cheaper than numpy calls. Sums run in
+numpy's order (left to right over axes and over rows), so wrapper and kernel give
+the same numbers (numpy's reductions start from 0 and add in order; so do these).
 """
 
 from __future__ import annotations
@@ -13,6 +13,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
+
+from agents._jit import kernel
 
 __all__ = [
     "repulsive_velocity",
@@ -22,9 +24,6 @@ __all__ = [
     "end_of_hold_command",
     "unit",
 ]
-
-_sqrt = math.sqrt
-_exp = math.exp
 
 _HOLD_ITERATIONS = 60
 """Newton iterations allowed in :func:`_hold_eps` (from the warm start it takes 2-4; 60 is never reached)."""
@@ -36,35 +35,35 @@ def _vec(v) -> list:
     return np.asarray(v, dtype=np.float64).reshape(3).tolist()
 
 
-def _unit3(v0: float, v1: float, v2: float) -> tuple[list, float]:
-    """:func:`unit` on three floats: ([v / |v|], |v|)."""
-    n = _sqrt(v0 * v0 + v1 * v1 + v2 * v2)
+@kernel
+def _unit3(v0: float, v1: float, v2: float) -> tuple[float, float, float, float]:
+    """:func:`unit` on three floats: (v / |v| as three floats, |v|)."""
+    n = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
     if n == 0.0:
-        return [0.0, 0.0, 0.0], 0.0
-    return [v0 / n, v1 / n, v2 / n], n
+        return 0.0, 0.0, 0.0, 0.0
+    return v0 / n, v1 / n, v2 / n, n
 
 
 def unit(v):
     """(v / |v|, |v|); the zero vector maps to itself (the unit vector is then undefined and unused)."""
-    u, n = _unit3(*_vec(v))
+    *u, n = _unit3(*_vec(v))
     return np.array(u, dtype=np.float64), n
 
 
-def _repulsive(p0: float, p1: float, p2: float, det: list, two_r: float, floor: float, far_gain: float):
-    """:func:`repulsive_velocity` on floats: ``det`` flat [x0, y0, z0, x1, ...]; far_gain = 1/(d_r - 2R).
+@kernel
+def _repulsive(p0: float, p1: float, p2: float, det: np.ndarray, two_r: float, floor: float, far_gain: float):
+    """:func:`repulsive_velocity` on scalars: ``det`` (K, 3); far_gain = 1/(d_r - 2R).
 
-    Returns ([v_col], smallest gap or inf, contacts).
+    Returns (v_col as three floats, smallest gap or inf, contacts).
     """
-    if not det:
-        return [0.0, 0.0, 0.0], math.inf, 0
     contacts = 0
     gmin = math.inf
     s0 = s1 = s2 = 0.0
-    for r in range(0, len(det), 3):
-        d0 = p0 - det[r]
-        d1 = p1 - det[r + 1]
-        d2 = p2 - det[r + 2]
-        gap = _sqrt(d0 * d0 + d1 * d1 + d2 * d2) - two_r
+    for r in range(det.shape[0]):
+        d0 = p0 - det[r, 0]
+        d1 = p1 - det[r, 1]
+        d2 = p2 - det[r, 2]
+        gap = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2) - two_r
         if gap < floor:
             contacts += 1
         if (gap < gmin or gap != gap) and gmin == gmin:
@@ -77,7 +76,7 @@ def _repulsive(p0: float, p1: float, p2: float, det: list, two_r: float, floor: 
         s0 += gain * d0
         s1 += gain * d1
         s2 += gain * d2
-    return [s0, s1, s2], gmin, contacts
+    return s0, s1, s2, gmin, contacts
 
 
 def repulsive_velocity(position, detections, *, radius, detection_radius, gap_floor):
@@ -86,24 +85,23 @@ def repulsive_velocity(position, detections, *, radius, detection_radius, gap_fl
     ``detections`` is (K, 3). Returns (v_col (3,), smallest surface gap [m] or inf, contacts):
     a gap below ``gap_floor`` (contact, where (8) is singular) is evaluated at the floor and counted.
     """
-    det = np.asarray(detections, dtype=np.float64).reshape(-1).tolist()
-    v, gmin, contacts = _repulsive(*_vec(position), det, 2.0 * radius, gap_floor,
-                                   1.0 / (detection_radius - 2.0 * radius))
-    return np.array(v, dtype=np.float64), float(gmin), contacts
+    det = np.ascontiguousarray(detections, dtype=np.float64).reshape(-1, 3)
+    *v, gmin, contacts = _repulsive(*_vec(position), det, 2.0 * radius, gap_floor,
+                                    1.0 / (detection_radius - 2.0 * radius))
+    return np.array(v, dtype=np.float64), float(gmin), int(contacts)
 
 
-def _reference3(eps_d, ud, ratio_d, rho_d, rate, v_col, k_d, lam, rho_d_inf, eta) -> list:
-    """:func:`reference_velocity` on floats (ud, rate, v_col 3-lists)."""
-    s = k_d * eps_d + lam * (rho_d - rho_d_inf) * ratio_d
-    return [s * ud[0] + rate[0] + eta * v_col[0],
-            s * ud[1] + rate[1] + eta * v_col[1],
-            s * ud[2] + rate[2] + eta * v_col[2]]
+@kernel
+def _reference_gain(eps_d, ratio_d, rho_d, k_d, lam, rho_d_inf) -> float:
+    """The scalar multiplying e_d/|e_d| in eq. (7): k_d eps_d + lam (rho_d - rho_inf) e_d/rho_d."""
+    return k_d * eps_d + lam * (rho_d - rho_d_inf) * ratio_d
 
 
 def reference_velocity(eps_d, unit_d, ratio_d, rho_d, estimate_rate, v_col, *, k_d, lam, rho_d_inf, eta):
     """v_i^r of eq. (7): k_d eps_d e_d + p_dot^d + lam (rho_d - rho_inf) (e_d/rho_d) e_d + eta v_col."""
-    return np.array(_reference3(eps_d, _vec(unit_d), ratio_d, rho_d, _vec(estimate_rate), _vec(v_col),
-                                k_d, lam, rho_d_inf, eta), dtype=np.float64)
+    s = _reference_gain(eps_d, ratio_d, rho_d, k_d, lam, rho_d_inf)
+    return np.array([s * u + r + eta * c for u, r, c in zip(_vec(unit_d), _vec(estimate_rate), _vec(v_col))],
+                    dtype=np.float64)
 
 
 def _dot3(a: list, b: list) -> float:
@@ -122,6 +120,7 @@ def acceleration_command(eps_v, unit_v, *, k_v):
     return np.array([g * c for c in _vec(unit_v)], dtype=np.float64)
 
 
+@kernel
 def _hold_eps(w: float, rho: float, a: float, x: float) -> float:
     """eps >= 0 with rho (1 - exp(-eps)) + a eps = w: eq. (10)'s eps at the end of the hold.
 
@@ -137,7 +136,7 @@ def _hold_eps(w: float, rho: float, a: float, x: float) -> float:
     if not 0.0 <= x <= w / a:
         x = w / a  # an upper bound: at eps = w / a the left side exceeds w
     for _ in range(_HOLD_ITERATIONS):
-        ex = _exp(-x)
+        ex = math.exp(-x)
         xn = x - (rho * (1.0 - ex) + a * x - w) / (rho * ex + a)
         if xn < 0.0:
             xn = 0.0  # a step from above may land below 0; from 0 (where the left side is -w) it climbs
@@ -159,7 +158,7 @@ def end_of_hold_command(velocity_error, reference_step, rho_next, *, k_v, h, eps
     """
     e = _vec(velocity_error)
     d = _vec(reference_step)
-    uw, wn = _unit3(e[0] + d[0], e[1] + d[1], e[2] + d[2])
+    u0, u1, u2, wn = _unit3(e[0] + d[0], e[1] + d[1], e[2] + d[2])
     eps = _hold_eps(wn, float(rho_next), h * k_v, float(eps_start))
     g = k_v * eps
-    return np.array([g * uw[0], g * uw[1], g * uw[2]], dtype=np.float64), eps
+    return np.array([g * u0, g * u1, g * u2], dtype=np.float64), eps

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import re
 import subprocess
 import sys
@@ -130,3 +131,33 @@ def test_twenty_seeds_without_a_collision(seed, request):
     assert s["collisions"] == 0 and s["min_distance_m"] > 2 * sc.team.radius_m, s["min_distance_m"]
     assert s["contained_from_s"] is not None and s["contained_from_s"] <= 10.0, s["contained_from_s"]
     assert s["estimate_error_tail_m"] <= s["theorem1_bound_m"]
+
+
+_DIGEST_OF = """
+import json, sys
+from launch.inprocess import run_inprocess
+from protocol.scenario import load_scenario
+changes = {k: json.loads(v) for k, v in (a.split("=", 1) for a in sys.argv[1:])}
+sc = load_scenario("paper-tuned").replace(**changes)
+rec, counters, _, error = run_inprocess(sc, seed=2)
+assert error is None, error
+print(rec.digest, counters["consensus_breaches"] + counters["velocity_breaches"] + counters["contacts"])
+"""
+
+
+@pytest.mark.parametrize("overrides", [
+    ["run.duration_s=0.3"],
+    ["run.duration_s=0.3", 'sensing.leader_filter.kind="tracking_differentiator"',
+     'sensing.leader_velocity="differentiator"'],
+])
+def test_the_compiled_step_kernels_give_the_numbers_of_their_source_run_by_python(overrides):
+    # NUMBA_DISABLE_JIT runs agents/' kernels as plain Python: the compiler must not change one bit
+    def run(env_extra):
+        env = {**os.environ, **env_extra}
+        r = subprocess.run([sys.executable, "-c", _DIGEST_OF, *overrides], capture_output=True, text=True, env=env,
+                           timeout=300)
+        assert r.returncode == 0, r.stderr[-2000:]
+        return r.stdout.split()
+    compiled = run({})
+    interpreted = run({"NUMBA_DISABLE_JIT": "1"})
+    assert compiled == interpreted
