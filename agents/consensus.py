@@ -225,6 +225,9 @@ class ConsensusEstimator:
         self._nb_estimate = np.zeros((d, 3))
         self._nb_drift = np.zeros((d, 3))
         self._nb_degree = np.zeros(d)
+        self.received = (self._nb_estimate, self._nb_drift, self._nb_degree)
+        """Where an exchange's neighbour messages go, row r for ``neighbors[r]``: estimates (deg, 3),
+        drifts (deg, 3), degrees (deg,); :meth:`update` fills them from ConsensusMessage objects."""
 
     # -- copies of the state ------------------------------------------------------------
     def _rows(self, flat):

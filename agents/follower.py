@@ -266,6 +266,8 @@ class Follower:
         self.filter = make_leader_filter(sc.sensing.leader_filter, self.h)
         self.step_index = -1
         self.obs: FollowerObservation | None = None
+        self._sensed_step = -1
+        self._sensed_t = 0.0
         self.exchanges_done = 0
         self._t_cyber = 0.0
         self._leaders_seen = False
@@ -355,14 +357,20 @@ class Follower:
         A sample that is not finite must not reach the controller: the last good one is kept
         and the rejection counted.
         """
-        pos, vel, det = obs.position, obs.velocity, obs.detections
-        if _all_finite(pos, vel, det):
-            self._pos, self._vel, self._det = pos, vel, det
+        self.sense_state(obs.step, obs.t, obs.position, obs.velocity, obs.detections)
+        self.obs = obs
+
+    def sense_state(self, step: int, t: float, position: np.ndarray, velocity: np.ndarray,
+                    detections: np.ndarray) -> None:
+        """:meth:`sense` from the observation's arrays: position, velocity (3,), detections (K, 3)."""
+        if _all_finite(position, velocity, detections):
+            self._pos, self._vel, self._det = position, velocity, detections
         else:
             self.counters["rejected_observations"] += 1
-            if self.obs is None:
+            if self._sensed_step < 0:
                 raise ValueError(f"follower {self.i}: first observation is not finite")
-        self.obs = obs
+        self._sensed_step = step
+        self._sensed_t = t
 
     cyber_ahead = True
     """The message of step k depends on the observed leaders and this follower's estimate only
@@ -393,21 +401,28 @@ class Follower:
 
     def exchange(self, received: list[ConsensusMessage]) -> ConsensusMessage | None:
         """Apply one exchange's neighbour messages (ordered as ``estimator.neighbors``)."""
-        hs = self._hs
-        t = self._t_cyber + self.exchanges_done * hs
         est = self.estimator
         step = self.step_index
         for msg, j in zip(received, est.neighbors):
             if msg.follower != j or msg.step != step:
                 raise ValueError(f"follower {self.i}: expected step {step} from {j}, got {msg.step} from {msg.follower}")
-        est._update(t, received)
+        est._update(self._t_cyber + self.exchanges_done * self._hs, received)
+        return self._exchanged()
+
+    def exchange_received(self) -> ConsensusMessage | None:
+        """:meth:`exchange` with the neighbours' messages of this step and exchange already written, in
+        ``estimator.neighbors`` order, into ``estimator.received`` (the caller checked who sent them)."""
+        self.estimator._update_arrays(self._t_cyber + self.exchanges_done * self._hs)
+        return self._exchanged()
+
+    def _exchanged(self) -> ConsensusMessage | None:
         self.exchanges_done += 1
         if self.exchanges_done == self.substeps:
             return None
         z, zdot = self._z, self._zdot
-        tau = self.exchanges_done * hs
+        tau = self.exchanges_done * self._hs
         z_sub = [z[0] + zdot[0] * tau, z[1] + zdot[1] * tau, z[2] + zdot[2] * tau]
-        return est._message(step, z_sub, zdot)
+        return self.estimator._message(self.step_index, z_sub, zdot)
 
     def command(self):
         """u_k from eqs. (7)-(10), and the funnel update (9) over the coming step.
@@ -417,18 +432,30 @@ class Follower:
         barrier of rho_v(t_k + h), so a sampled step can never carry the predicted error past the
         funnel, however stiff the barrier is there. As h -> 0 this is eq. (10) at t_k.
         """
-        obs = self.obs
-        if obs is None or obs.step != self.step_index:
-            raise RuntimeError(f"follower {self.i}: command() needs sense() and prepare() of the same step")
-        out = self._out
-        _physical_command(obs.step, obs.t, self.h, self._pd_k, self.estimator._p, self._pos, self._vel, self._det,
-                          self._phys, self._prm_phys, self._cnt, out)
-        o = out.tolist()
+        out = self.command_values()
         u = out[0:3].copy()
         status = FollowerStatus(
-            estimate=self.estimate_k, leader_average=np.array(self._z, dtype=np.float64), distance_error=o[_O_E_D],
-            distance_funnel=o[_O_RHO_D], velocity_error=o[_O_E_V], velocity_funnel=o[_O_RHO_V], command=u,
+            estimate=self.estimate_k, leader_average=np.array(self._z, dtype=np.float64),
+            distance_error=float(out[_O_E_D]), distance_funnel=float(out[_O_RHO_D]),
+            velocity_error=float(out[_O_E_V]), velocity_funnel=float(out[_O_RHO_V]), command=u,
             repulsive_velocity=out[_O_VCOL:_O_VCOL + 3].copy(),
             consensus_ratio=float(self.estimator.last_ratio_max),
         )
         return u, status
+
+    def command_values(self) -> np.ndarray:
+        """:meth:`command` without the objects: u (3), e_d, rho_d, e_v, rho_v, v_col (3), in a
+        (10,) array that the next call overwrites."""
+        if self._sensed_step != self.step_index:
+            raise RuntimeError(f"follower {self.i}: command() needs sense() and prepare() of the same step")
+        out = self._out
+        _physical_command(self._sensed_step, self._sensed_t, self.h, self._pd_k, self.estimator._p, self._pos,
+                          self._vel, self._det, self._phys, self._prm_phys, self._cnt, out)
+        return out
+
+    def status_values(self) -> list:
+        """What :class:`FollowerStatus` holds, as the wire's STATUS lists it (protocol/wire.py), after
+        :meth:`command_values`: estimate, leader average, e_d, rho_d, e_v, rho_v, u, v_col, consensus ratio."""
+        o = self._out.tolist()
+        return [*self.estimate_k.tolist(), *self._z, o[_O_E_D], o[_O_RHO_D], o[_O_E_V], o[_O_RHO_V],
+                *o[0:3], *o[_O_VCOL:_O_VCOL + 3], float(self.estimator.last_ratio_max)]

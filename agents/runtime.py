@@ -184,7 +184,10 @@ class FollowerProcess:
             if not got:
                 time.sleep(poll)
 
-    def _neighbour_message(self, j: int, step: int, exchange: int):
+    def _neighbour_fields(self, j: int, step: int, exchange: int) -> tuple[int, tuple]:
+        """Neighbour j's estimate message of this step and exchange: (its degree, its six numbers).
+
+        HELLOs still arriving are taken as such; anything else is rejected and counted."""
         sub = self._sub_nb[j]
         early = self._early[j]
         while True:
@@ -193,16 +196,19 @@ class FollowerProcess:
                 self._on_hello(j, buf)
                 continue
             try:
-                msg, ex = wire.decode_estimate(buf)
+                sender, k, ex, deg, f = wire.read_estimate(buf)
             except wire.WireError as err:
                 self._reject(err.reason)
                 continue
-            if msg.follower != j:
+            if sender != j:
                 self._reject("wrong_follower")
-            elif (msg.step, ex) == (step, exchange):
-                return msg
+            elif k == step and ex == exchange:
+                return deg, f
             else:
                 self._reject("out_of_turn")
+
+    def _neighbour_message(self, j: int, step: int, exchange: int):
+        return wire.estimate_message(j, step, *self._neighbour_fields(j, step, exchange))
 
     def run(self, on_step=None) -> int:
         """Join, then serve every step of the scenario; returns the number of steps answered.
@@ -211,6 +217,8 @@ class FollowerProcess:
         sent: for logging, which must not and cannot change what was sent.
         """
         ctrl = self.controller
+        if on_step is None and hasattr(ctrl, "exchange_received") and ctrl.substeps == 1:
+            return self._run_arrays()
         buf = self.join()
         self.loop_cpu_start = time.process_time()
         steps = self.sc.steps
@@ -259,6 +267,52 @@ class FollowerProcess:
             if k >= steps:
                 return answered
             buf = self._recv(self._sub_sensors)
+
+    def _run_arrays(self) -> int:
+        """:meth:`run` for the proposed controller with one exchange per step and no logging: the same
+        calls of the same step code, fed from the wire's arrays instead of message objects."""
+        ctrl = self.controller
+        est = ctrl.estimator
+        nb_estimate, nb_drift, nb_degree = est.received
+        buf = self.join()
+        self.loop_cpu_start = time.process_time()
+        steps = self.sc.steps
+        answered = 0
+        nbs = list(enumerate(self.neighbors))
+        timeout = self.timeout_s
+        ep, me = self.ep, self.i
+        pub_sp, pub_est, sub_sensors = self._pub_sp, self._pub_est, self._sub_sensors
+        read_sensors, encode_estimate = wire.read_sensors, wire.encode_estimate
+        prepared = -1
+        while True:
+            self._deadline = time.monotonic() + timeout
+            try:
+                _, k, t, pos, vel, det, lp, lv, ahead = read_sensors(buf, ep)
+            except wire.WireError as err:
+                self._reject(err.reason)
+                buf = self._recv(sub_sensors)
+                continue
+            ctrl.sense_state(k, t, pos, vel, det)
+            if prepared != k:  # step 0, or after a step whose sensors had no look-ahead
+                pub_est.put(encode_estimate(ctrl.prepare(k, t, lp, lv), 0))
+            for r, j in nbs:
+                deg, f = self._neighbour_fields(j, k, 0)
+                nb_estimate[r] = f[0:3]
+                nb_drift[r] = f[3:6]
+                nb_degree[r] = deg
+            ctrl.exchange_received()
+            u = ctrl.command_values()[0:3].tolist()
+            pub_sp.put(wire.encode_setpoint(ep, follower=me, t=t, accel=u),
+                       attachment=wire.encode_status_values(follower=me, step=k, values=ctrl.status_values(),
+                                                            counters=ctrl.report()))
+            answered += 1
+            if ahead is not None and k < steps:
+                t1, lp1, lv1 = ahead
+                pub_est.put(encode_estimate(ctrl.prepare(k + 1, t1, lp1, lv1), 0))
+                prepared = k + 1
+            if k >= steps:
+                return answered
+            buf = self._recv(sub_sensors)
 
     def wait_server_gone(self, timeout_s: float) -> bool:
         """After the last step: stay until the server leaves, so the last setpoint is surely delivered."""

@@ -32,7 +32,8 @@ __all__ = [
     "vehicle_system_id",
     "encode_sensors", "decode_sensors", "encode_estimate", "decode_estimate", "encode_hello", "decode_hello",
     "peek_kind", "WAKE", "format_progress", "parse_progress",
-    "encode_status", "decode_status", "COUNTER_FIELDS", "RATIO_FIELDS",
+    "encode_status", "encode_status_values", "decode_status", "COUNTER_FIELDS", "RATIO_FIELDS",
+    "read_sensors", "read_estimate", "estimate_message",
     "encode_setpoint", "decode_setpoint",
 ]
 
@@ -43,6 +44,7 @@ _F64x3 = struct.Struct("<3d")
 _ESTIMATE = struct.Struct("<H6d")  # degree, estimate (3), drift (3)
 _ESTIMATE_MSG = struct.Struct(_HEADER.format + _ESTIMATE.format[1:])  # the whole message, read in one call
 _SENSORS_T = struct.Struct("<dH")  # t, length of the LOCAL_POSITION_NED frame
+_SENSORS_HEAD = struct.Struct(_HEADER.format + _SENSORS_T.format[1:])  # header, t, frame length: one call
 # row counts: detections, leader positions, leader velocities; look-ahead flag, t_{k+1}, its two counts
 _BLOCKS = struct.Struct("<HHHBdHH")
 _COUNT = struct.Struct("<H")
@@ -127,6 +129,7 @@ class MavlinkEndpoint:
     def __init__(self, *, system: int, component: int):
         self.mav = _mav2.MAVLink(None, srcSystem=system, srcComponent=component)
         self.parser = _mav2.MAVLink(None)
+        self._setpoint = None  # one SET_POSITION_TARGET_LOCAL_NED, refilled per setpoint (pack reads its fields)
 
     def decode(self, buf: bytes, what: str):
         try:
@@ -173,13 +176,24 @@ def encode_sensors(obs: FollowerObservation, endpoint: MavlinkEndpoint) -> bytes
 
 
 def decode_sensors(buf: bytes, endpoint: MavlinkEndpoint) -> FollowerObservation:
-    buf = bytes(buf)
-    h = _read_header(buf, Kind.SENSORS, "sensors")
-    off = _HEADER.size
-    if off + _SENSORS_T.size > len(buf):
+    f, k, t, pos, vel, det, lp, lv, ahead = read_sensors(buf, endpoint)
+    return FollowerObservation(follower=f, step=k, t=t, position=pos, velocity=vel, detections=det,
+                               leader_positions=lp, leader_velocities=lv,
+                               ahead=None if ahead is None else LeaderLookahead(*ahead))
+
+
+def read_sensors(buf: bytes, endpoint: MavlinkEndpoint) -> tuple:
+    """:func:`decode_sensors`'s fields, checked the same way, without building objects:
+    (follower, step, t, position, velocity, detections, leader positions, leader velocities, ahead),
+    ahead = (t_{k+1}, leader positions, leader velocities) or None. The arrays are owned and writable.
+    """
+    if len(buf) < _SENSORS_HEAD.size:
+        _read_header(buf, Kind.SENSORS, "sensors")  # raises, naming what is wrong
         raise WireError("truncated", "sensors: time and frame length missing")
-    t, flen = _SENSORS_T.unpack_from(buf, off)
-    off += _SENSORS_T.size
+    magic, version, kind, follower, step, _, t, flen = _SENSORS_HEAD.unpack_from(buf)
+    if magic != _MAGIC or version != WIRE_VERSION or kind != Kind.SENSORS:
+        _read_header(buf, Kind.SENSORS, "sensors")
+    off = _SENSORS_HEAD.size
     msg = endpoint.decode(buf[off:off + flen], "sensors.LOCAL_POSITION_NED")
     if msg.get_type() != "LOCAL_POSITION_NED":
         raise WireError("wrong_message", f"sensors: carries {msg.get_type()}, expected LOCAL_POSITION_NED")
@@ -201,13 +215,10 @@ def decode_sensors(buf: bytes, endpoint: MavlinkEndpoint) -> FollowerObservation
     ahead = None
     if has_ahead:
         b3 = b2 + n_lp1
-        ahead = LeaderLookahead(t1, rows[b2:b3], rows[b3:])
-    return FollowerObservation(
-        follower=h.follower, step=h.step, t=t,
-        position=np.array(ned_to_world((msg.x, msg.y, msg.z)), dtype=np.float64),
-        velocity=np.array(ned_to_world((msg.vx, msg.vy, msg.vz)), dtype=np.float64),
-        detections=rows[:n_det], leader_positions=rows[n_det:b1], leader_velocities=rows[b1:b2], ahead=ahead,
-    )
+        ahead = (t1, rows[b2:b3], rows[b3:])
+    # LOCAL_NED -> world, as ned_to_world
+    return (follower, step, t, np.array((msg.y, msg.x, -msg.z), dtype=np.float64),
+            np.array((msg.vy, msg.vx, -msg.vz), dtype=np.float64), rows[:n_det], rows[n_det:b1], rows[b1:b2], ahead)
 
 
 # ---- follower -> G^f neighbours ----------------------------------------------------
@@ -221,15 +232,26 @@ def encode_estimate(msg: ConsensusMessage, exchange: int = 0) -> bytes:
 
 def decode_estimate(buf: bytes) -> tuple[ConsensusMessage, int]:
     """(message, exchange index)."""
-    buf = bytes(buf)
+    follower, step, exchange, deg, f = read_estimate(buf)
+    return estimate_message(follower, step, deg, f), exchange
+
+
+def estimate_message(follower: int, step: int, degree: int, numbers) -> ConsensusMessage:
+    """The ConsensusMessage of :func:`read_estimate`'s fields (numbers: estimate then drift, six floats)."""
+    both = np.array(numbers, dtype=np.float64)  # estimate and drift: views of one array
+    return ConsensusMessage(follower=follower, step=step, estimate=both[:3], drift=both[3:], degree=degree)
+
+
+def read_estimate(buf: bytes) -> tuple[int, int, int, int, tuple]:
+    """:func:`decode_estimate`'s fields, checked the same way: (follower, step, exchange, degree,
+    (estimate x, y, z, drift x, y, z))."""
     if len(buf) != _ESTIMATE_MSG.size:  # the header's own checks first, for the reason they give
         _read_header(buf, Kind.ESTIMATE, "estimate")
         raise WireError("truncated", f"estimate: {len(buf)} bytes, expected {_ESTIMATE_MSG.size}")
     magic, version, kind, follower, step, exchange, deg, *f = _ESTIMATE_MSG.unpack(buf)
     if magic != _MAGIC or version != WIRE_VERSION or kind != Kind.ESTIMATE:
         _read_header(buf, Kind.ESTIMATE, "estimate")  # raises, naming what is wrong
-    both = np.array(f)  # estimate and drift: views of one array
-    return ConsensusMessage(follower=follower, step=step, estimate=both[:3], drift=both[3:], degree=deg), exchange
+    return follower, step, exchange, deg, f
 
 
 def encode_hello(follower: int, heard: list[int]) -> bytes:
@@ -270,9 +292,18 @@ def encode_setpoint(endpoint: MavlinkEndpoint, *, follower: int, t: float, accel
         raise ValueError(f"follower {follower}: refusing to send a non-finite setpoint {accel!r}")
     boot_ms = int(round(t * 1000.0)) & 0xFFFFFFFF
     mav = endpoint.mav
-    return mav.set_position_target_local_ned_encode(
-        boot_ms, vehicle_system_id(follower), AUTOPILOT_COMPONENT, MAV_FRAME_LOCAL_NED, ACCEL_ONLY_TYPE_MASK,
-        0.0, 0.0, 0.0, 0.0, 0.0, 0.0, an, ae, ad, 0.0, 0.0).pack(mav)
+    m = endpoint._setpoint
+    if m is None:
+        m = endpoint._setpoint = mav.set_position_target_local_ned_encode(
+            boot_ms, vehicle_system_id(follower), AUTOPILOT_COMPONENT, MAV_FRAME_LOCAL_NED, ACCEL_ONLY_TYPE_MASK,
+            0.0, 0.0, 0.0, 0.0, 0.0, 0.0, an, ae, ad, 0.0, 0.0)
+    else:
+        m.time_boot_ms = boot_ms
+        m.target_system = vehicle_system_id(follower)
+        m.afx = an
+        m.afy = ae
+        m.afz = ad
+    return m.pack(mav)
 
 
 def decode_setpoint(buf: bytes, endpoint: MavlinkEndpoint, *, follower: int) -> np.ndarray:
@@ -300,11 +331,18 @@ def decode_setpoint(buf: bytes, endpoint: MavlinkEndpoint, *, follower: int) -> 
 
 def encode_status(*, follower: int, step: int, status: FollowerStatus, counters: dict) -> bytes:
     """Follower internals and running counters, carried as the setpoint's Zenoh attachment (f64, exact)."""
-    return _header(Kind.STATUS, follower, step) + _STATUS.pack(
+    return encode_status_values(follower=follower, step=step, values=[
         *_vec3(status.estimate), *_vec3(status.leader_average),
         status.distance_error, status.distance_funnel, status.velocity_error, status.velocity_funnel,
-        *_vec3(status.command), *_vec3(status.repulsive_velocity), status.consensus_ratio,
-        *[int(counters.get(k, 0)) for k in COUNTER_FIELDS], *[float(counters.get(k, 0.0)) for k in RATIO_FIELDS])
+        *_vec3(status.command), *_vec3(status.repulsive_velocity), status.consensus_ratio], counters=counters)
+
+
+def encode_status_values(*, follower: int, step: int, values: list, counters: dict) -> bytes:
+    """:func:`encode_status` from the status's 17 numbers in the wire's order (estimate, leader
+    average, e_d, rho_d, e_v, rho_v, command, v_col, consensus ratio)."""
+    return _header(Kind.STATUS, follower, step) + _STATUS.pack(
+        *values, *[int(counters.get(k, 0)) for k in COUNTER_FIELDS],
+        *[float(counters.get(k, 0.0)) for k in RATIO_FIELDS])
 
 
 def _vec3(v) -> list:
