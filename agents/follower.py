@@ -232,6 +232,11 @@ def _load_kernels(f) -> None:
     d = est._orient.shape[0]
     _consensus_update(0.0, z3, z3, np.zeros((d, 3)), np.zeros((d, 3)), np.ones(d), est._orient,
                       est._edges.copy(), False, est._prm)
+    rows = np.zeros((1, 3))
+    _all_finite_rows(rows, rows)
+    filt = f.filter
+    if filt is not None:
+        _filtered_average(filt._kind, rows, rows, np.zeros(3), np.zeros(3), filt._c, f._measured)
     _kernels_loaded = True
 
 

@@ -23,6 +23,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from agents.controllers import make_controller
 from launch.progress import ProgressBar
 from protocol import wire
 from protocol.keys import SERVER_ROLE, follower_name
@@ -199,6 +200,9 @@ def run_processes(sc, *, scenario_arg: str, seed: int, duration: float | None, o
             net_server, net_follower = net_server + ["--no-gossip"], net_follower + ["--no-gossip"]
             own, peers = graph_endpoints(sc.neighbors)
             per_follower = [["--listen", own[i]] + [a for ep in peers[i] for a in ("--peer", ep)] for i in range(n)]
+    # compile the followers' step kernels here, once, into numba's on-disk cache: N followers starting
+    # together on a fresh checkout would otherwise each compile them (seconds each), all at once
+    make_controller(scenario=sc, follower=0)
     base = dict(os.environ if opt.env is None else opt.env, PYTHONUNBUFFERED="1")
     router_env = child_env(base, lockstep=False)
     env = child_env(base, lockstep=True)

@@ -70,6 +70,19 @@ def test_setpoint_known_bytes():
     assert len(buf) == 10 + length + 2
 
 
+def test_every_setpoint_packs_as_a_freshly_built_pymavlink_message():
+    """encode_setpoint refills one message object per endpoint: the bytes must be a new message's."""
+    ep = wire.MavlinkEndpoint(system=3, component=wire.ONBOARD_COMPONENT)
+    rng = np.random.default_rng(7)
+    for _ in range(200):
+        follower, t, accel = int(rng.integers(0, 5)), float(rng.uniform(0.0, 30.0)), rng.normal(size=3) * 5.0
+        an, ae, ad = wire.world_to_ned(accel)
+        fresh = ep.mav.set_position_target_local_ned_encode(
+            int(round(t * 1000.0)), follower + 1, wire.AUTOPILOT_COMPONENT, wire.MAV_FRAME_LOCAL_NED,
+            wire.ACCEL_ONLY_TYPE_MASK, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, an, ae, ad, 0.0, 0.0).pack(ep.mav)
+        assert wire.encode_setpoint(ep, follower=follower, t=t, accel=accel) == fresh
+
+
 @pytest.mark.parametrize("reason", sorted(set(bad_setpoints()) - {"valid"}))
 def test_bad_setpoints_are_refused_by_reason(reason):
     ep = wire.MavlinkEndpoint(system=250, component=1)
