@@ -10,7 +10,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["FollowerObservation", "LeaderLookahead", "ConsensusMessage", "FollowerStatus", "mavlink_float", "merge_counters"]
+__all__ = ["FollowerObservation", "LeaderLookahead", "TeamObservation", "ConsensusMessage", "FollowerStatus",
+           "mavlink_float", "merge_counters"]
 
 
 def mavlink_float(x: np.ndarray) -> np.ndarray:
@@ -69,6 +70,50 @@ class FollowerObservation:
     """Their velocities, shape (|N_i^l|, 3) [m/s; world]; shape (0, 3) when not measured."""
     ahead: LeaderLookahead | None = None
     """The observed leaders of step k + 1 (lockstep sensors only; None at the last step)."""
+
+
+@dataclass(frozen=True, slots=True)
+class TeamObservation:
+    """Every follower's FollowerObservation of step k, stacked: what the sim server sends at step k.
+
+    One array per kind of row for the whole team, so the world fills it and the wire encodes it
+    with a few numpy calls per step instead of a few per follower; :meth:`observation` unstacks
+    follower i's (equal, field for field, to World.observe_all()[i]).
+    """
+
+    step: int
+    t: float
+    """Sample time [s]."""
+    position: np.ndarray
+    """p^f, shape (N, 3) [m; world], float32-rounded (as FollowerObservation.position)."""
+    velocity: np.ndarray
+    """v^f, shape (N, 3) [m/s; world], float32-rounded."""
+    detections: np.ndarray
+    """Follower 0's detections, then follower 1's, ..., shape (sum of detection_counts, 3) [m; world]."""
+    detection_counts: list
+    """How many rows of ``detections`` are follower i's, (N,) ints."""
+    leader_rows: np.ndarray
+    """Per follower in id order: its observed leaders' positions, their velocities, then (with the
+    look-ahead) the same two of step k + 1; shape (sum of leader_counts, 3) [m, m/s; world]."""
+    leader_counts: list
+    """Per follower, the row counts of those blocks: (|N_i^l|, velocities, next positions, next velocities)."""
+    ahead_t: float | None = None
+    """t_{k+1} [s] when the rows carry the look-ahead, else None (the last step)."""
+
+    def observation(self, i: int) -> FollowerObservation:
+        """Follower i's observation, as its own FollowerObservation (views of the stacked rows)."""
+        d0 = sum(self.detection_counts[:i])
+        r0 = sum(sum(c) for c in self.leader_counts[:i])
+        n_lp, n_lv, n_lp1, n_lv1 = self.leader_counts[i]
+        r1 = r0 + n_lp
+        r2 = r1 + n_lv
+        r3 = r2 + n_lp1
+        rows = self.leader_rows
+        ahead = None if self.ahead_t is None else LeaderLookahead(self.ahead_t, rows[r2:r3], rows[r3:r3 + n_lv1])
+        return FollowerObservation(
+            follower=i, step=self.step, t=self.t, position=self.position[i].copy(), velocity=self.velocity[i].copy(),
+            detections=self.detections[d0:d0 + self.detection_counts[i]], leader_positions=rows[r0:r1],
+            leader_velocities=rows[r1:r2], ahead=ahead)
 
 
 @dataclass(frozen=True, slots=True)

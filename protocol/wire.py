@@ -19,11 +19,12 @@ from __future__ import annotations
 import math
 import struct
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 from pymavlink.dialects.v20 import common as _mav2
 
-from protocol.messages import ConsensusMessage, FollowerObservation, FollowerStatus, LeaderLookahead
+from protocol.messages import ConsensusMessage, FollowerObservation, FollowerStatus, LeaderLookahead, TeamObservation
 
 __all__ = [
     "WIRE_VERSION", "WireError", "Kind", "Header",
@@ -34,6 +35,7 @@ __all__ = [
     "peek_kind", "WAKE", "format_progress", "parse_progress",
     "encode_status", "decode_status", "COUNTER_FIELDS", "RATIO_FIELDS",
     "encode_setpoint", "decode_setpoint",
+    "encode_sensors_team",
 ]
 
 WIRE_VERSION = 3
@@ -170,6 +172,69 @@ def encode_sensors(obs: FollowerObservation, endpoint: MavlinkEndpoint) -> bytes
         blocks = (det, lp, lv, lp1, lv1)
     return b"".join((_header(Kind.SENSORS, obs.follower, obs.step), _SENSORS_T.pack(obs.t, len(frame)), frame,
                      counts, *[b.tobytes() for b in blocks]))
+
+
+# The sim server's encoder for the whole team. It frames LOCAL_POSITION_NED itself, as pymavlink's
+# pack does (MAVLink 2, unsigned: header, the payload without its trailing zero bytes, CRC-16/MCRF4XX
+# of all but the magic plus the message's CRC extra): building and packing a pymavlink message
+# costs ~3.4 us a follower, this ~0.3. The message's id, layout and CRC extra come from pymavlink.
+_LPN = _mav2.MAVLink_local_position_ned_message  # payload <Iffffff: time_boot_ms, x, y, z, vx, vy, vz
+_MAV2_HEAD = struct.Struct("<BBBBBBBHB")  # magic 0xFD, payload length, incompat, compat, seq, system, component, id
+_SENSORS_HEAD = struct.Struct(_HEADER.format + _SENSORS_T.format[1:])  # header, t, frame length
+_SENSORS_TAIL = struct.Struct("<H" + _BLOCKS.format[1:])  # the frame's CRC, then the row counts
+_NED6 = np.array([1, 0, 2, 4, 3, 5])  # world (position, velocity) columns in NED order; z's sign flips after
+if _mav2.mcrf4xx is not None:
+    _crc16 = _mav2.mcrf4xx
+else:  # pymavlink without fastcrc: its pure-Python CRC
+    def _crc16(data: bytes, crc: int) -> int:
+        acc = _mav2.x25crc()
+        acc.crc = crc
+        acc.accumulate(bytes(data))
+        return acc.crc
+
+
+@lru_cache(maxsize=256)
+def _mav2_head(msg_id: int, length: int, seq: int, system: int, component: int) -> tuple[bytes, int]:
+    """An unsigned MAVLink 2 header, and the CRC-16 state after it (the CRC covers all but its magic)."""
+    head = _MAV2_HEAD.pack(0xFD, length, 0, 0, seq, system, component, msg_id & 0xFFFF, msg_id >> 16)
+    return head, _crc16(head[1:], 0xFFFF)
+
+
+def encode_sensors_team(team: TeamObservation, endpoint: MavlinkEndpoint) -> list[bytes]:
+    """:func:`encode_sensors` of every follower's observation in ``team``, byte for byte, in follower order.
+
+    One numpy pass builds the N LOCAL_POSITION_NED payloads (float32, NED); each follower's message is
+    then three struct packs and one join over slices of the team's row blocks.
+    """
+    mav = endpoint.mav
+    n = team.position.shape[0]
+    if mav.signing.sign_outgoing:  # a signed frame: pymavlink signs it
+        return [encode_sensors(team.observation(i), endpoint) for i in range(n)]
+    pay = np.empty((n, 7), dtype="<f4")
+    pay.view("<u4")[:, 0] = int(round(team.t * 1000.0)) & 0xFFFFFFFF  # time_boot_ms
+    pay[:, 1:] = np.concatenate((team.position, team.velocity), axis=1)[:, _NED6]  # exact: float32 values
+    down = pay[:, 3::3]
+    np.negative(down, out=down)  # a sign flip, as world_to_ned's -z
+    payloads = pay.tobytes()
+    det = _rows(team.detections).tobytes()
+    rows = _rows(team.leader_rows).tobytes()
+    ahead, t1 = (0, 0.0) if team.ahead_t is None else (1, team.ahead_t)
+    step, t, n_det = team.step, team.t, team.detection_counts
+    seq, system, component = mav.seq, mav.srcSystem, mav.srcComponent
+    head, sensors, tail, extra = _SENSORS_HEAD.pack, Kind.SENSORS, _SENSORS_TAIL.pack, bytes((_LPN.crc_extra,))
+    size = _LPN.unpacker.size
+    out = []
+    d0 = r0 = 0
+    for i, (n_lp, n_lv, n_lp1, n_lv1) in enumerate(team.leader_counts):
+        p = payloads[size * i:size * (i + 1)].rstrip(b"\0") or b"\0"  # MAVLink 2 keeps at least one byte
+        mav_head, crc = _mav2_head(_LPN.id, len(p), seq, system, component)
+        d1 = d0 + 24 * n_det[i]
+        r1 = r0 + 24 * (n_lp + n_lv + n_lp1 + n_lv1)
+        out.append(b"".join((head(_MAGIC, WIRE_VERSION, sensors, i, step, 0, t, len(p) + 12), mav_head, p,
+                             tail(_crc16(p + extra, crc), n_det[i], n_lp, n_lv, ahead, t1, n_lp1, n_lv1),
+                             det[d0:d1], rows[r0:r1])))
+        d0, r0 = d1, r1
+    return out
 
 
 def decode_sensors(buf: bytes, endpoint: MavlinkEndpoint) -> FollowerObservation:

@@ -196,12 +196,12 @@ class LockstepServer:
         world, ep = self.world, self._ep
         steps = self.sc.steps
         pubs = self._pubs
-        enc = wire.encode_sensors
+        enc = wire.encode_sensors_team
         walls = self.stats.step_wall_s
 
         def send_sensors(k: int) -> None:  # step k's, with the leaders of k + 1 if it is served
-            for pub, obs in zip(pubs, world.observe_all(ahead=k < steps)):
-                pub.put(enc(obs, ep))
+            for pub, buf in zip(pubs, enc(world.observe_team(ahead=k < steps), ep)):
+                pub.put(buf)
 
         # The sample of step k is handed out after the sensors of step k + 1 are sent: recording is
         # then done while the followers compute, off the lockstep's critical path.

@@ -12,7 +12,7 @@ import math
 import numpy as np
 from scipy.interpolate import CubicSpline
 
-from protocol.messages import FollowerObservation, LeaderLookahead, mavlink_float
+from protocol.messages import FollowerObservation, LeaderLookahead, TeamObservation, mavlink_float
 from protocol.scenario import Scenario
 
 __all__ = [
@@ -266,6 +266,7 @@ class World:
         self._noise_s = [-1] * self.n
         self._noise_cur = [np.zeros((len(s), 3)) for s in self._leader_sets]
         self._no_vel = np.zeros((0, 3))
+        self._team_rows_init()
 
         self._not_self = ~np.eye(self.n, self.n + self.m, dtype=bool)  # follower i never detects itself
         self._leader_blk = -1
@@ -320,6 +321,34 @@ class World:
         vel.flags.writeable = False
         self._pos, self._vel = pos, vel
         self._cache_step = -1
+
+    def _team_rows_init(self) -> None:
+        """Constant layout of observe_team's leader rows: which source row goes where.
+
+        The source rows of a step are every follower's observed leaders stacked in follower
+        order (L = sum |N_i^l| rows), those of step k + 1 after them, then the leaders' velocity
+        of k and of k + 1 (one row each: the formation translates rigidly). ``_team_pick``
+        gathers follower 0's blocks (positions, velocities, then the look-ahead's two), then
+        follower 1's, ...: the order of FollowerObservation's fields and of the SENSORS rows.
+        """
+        flat = [int(j) for s in self._leader_sets for j in s]
+        self._team_offsets = self.leaders.offsets[np.array(flat, dtype=np.intp)].reshape(-1, 3)
+        n_rows = len(flat)
+        pick, pick_ahead, counts, counts_ahead = [], [], [], []
+        start = 0
+        for s in self._leader_sets:
+            a = len(s)
+            own = list(range(start, start + a))
+            vel = a if self._measured_vel else 0
+            pick += own + [n_rows] * vel
+            pick_ahead += own + [2 * n_rows] * vel + [n_rows + r for r in own] + [2 * n_rows + 1] * vel
+            counts.append((a, vel, 0, 0))
+            counts_ahead.append((a, vel, a, vel))
+            start += a
+        self._team_pick = np.array(pick, dtype=np.intp)
+        self._team_pick_ahead = np.array(pick_ahead, dtype=np.intp)
+        self._team_counts, self._team_counts_ahead = counts, counts_ahead
+        self._team_noise_blk = -1
 
     def _leader_sample(self, step: int) -> tuple[np.ndarray, np.ndarray]:
         """Formation centre and its velocity at t = step * dt, (3,) each, from the block cache."""
@@ -376,18 +405,35 @@ class World:
     def _noise(self, i: int, s: int) -> np.ndarray:
         """Follower i's held leader-noise sample number s, (|N_i^l|, 3) [m]."""
         if s != self._noise_s[i]:
-            blk = s // _NOISE_BLOCK
-            if blk < self._noise_block_idx[i]:
-                raise RuntimeError("leader noise: time went backwards")
-            rng = self._noise_rng[i]
-            shape = (_NOISE_BLOCK, len(self._leader_sets[i]), 3)
-            while self._noise_block_idx[i] < blk:
-                # Skipped blocks are still drawn so sample s is always the same number.
-                self._noise_block[i] = rng.uniform(-self._noise_a, self._noise_a, size=shape)
-                self._noise_block_idx[i] += 1
+            self._draw_noise(i, s // _NOISE_BLOCK)
             self._noise_cur[i] = self._noise_block[i][s % _NOISE_BLOCK]
             self._noise_s[i] = s
         return self._noise_cur[i]
+
+    def _draw_noise(self, i: int, blk: int) -> None:
+        """Bring follower i's noise stream to block number blk."""
+        if blk < self._noise_block_idx[i]:
+            raise RuntimeError("leader noise: time went backwards")
+        rng = self._noise_rng[i]
+        shape = (_NOISE_BLOCK, len(self._leader_sets[i]), 3)
+        while self._noise_block_idx[i] < blk:
+            # Skipped blocks are still drawn so sample s is always the same number.
+            self._noise_block[i] = rng.uniform(-self._noise_a, self._noise_a, size=shape)
+            self._noise_block_idx[i] += 1
+
+    def _team_noise(self, s: int) -> np.ndarray:
+        """Every follower's held noise sample s, stacked in follower order, (sum |N_i^l|, 3) [m].
+
+        The same numbers as _noise(i, s) for each i: the followers' blocks side by side, joined
+        once a block (every _NOISE_BLOCK samples) rather than gathered every step.
+        """
+        blk = s // _NOISE_BLOCK
+        if blk != self._team_noise_blk:
+            for i in range(self.n):
+                self._draw_noise(i, blk)
+            self._team_noise_block = np.concatenate(self._noise_block, axis=1)
+            self._team_noise_blk = blk
+        return self._team_noise_block[s % _NOISE_BLOCK]
 
     # ---- sensors ----------------------------------------------------------
     def observe(self, i: int) -> FollowerObservation:
@@ -431,6 +477,35 @@ class World:
             t1 = step1 * self.dt  # = self.t at the next step
             nxt = (t1, self._sensor_sample(t1), *self._leader_frame(step1))
         return [self._observe(i, nxt) for i in range(self.n)]
+
+    def observe_team(self, *, ahead: bool = False) -> TeamObservation:
+        """observe_all(ahead=ahead), stacked for the whole team: the same numbers, a few numpy calls.
+
+        The sim server's path: its encoder (protocol.wire.encode_sensors_team) reads the stacked rows
+        directly. Observed leader j of follower i is (c + offset_j) + noise, as in observe_all.
+        """
+        if self._cache_step != self._step:
+            self._refresh()
+        c, cv = self._leader_sample(self._step)
+        off = self._team_offsets
+        now = c + off + self._team_noise(self._sensor_s)
+        t1 = None
+        if ahead:
+            step1 = self._step + 1
+            t1 = step1 * self.dt  # = self.t at the next step
+            c1, cv1 = self._leader_sample(step1)
+            nxt = c1 + off + self._team_noise(self._sensor_sample(t1))
+            rows = np.concatenate((now, nxt, cv[None], cv1[None]))[self._team_pick_ahead]
+            counts = self._team_counts_ahead
+        else:
+            rows = np.concatenate((now, cv[None]))[self._team_pick]
+            counts = self._team_counts
+        # np.nonzero walks the rows in order, each row's columns in id order: the order of centres[within[i]]
+        hit, col = np.nonzero(self._within)
+        return TeamObservation(
+            step=self._step, t=self._t, position=self._pos32, velocity=self._vel32, detections=self._centres[col],
+            detection_counts=np.bincount(hit, minlength=self.n).tolist(), leader_rows=rows, leader_counts=counts,
+            ahead_t=t1)
 
     def leader_positions_true(self) -> np.ndarray:
         """True leader positions at the current t, (M, 3) [m; world]."""

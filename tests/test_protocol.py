@@ -155,3 +155,34 @@ def test_pre_assigned_endpoints_are_distinct_and_outside_the_ephemeral_range():
     ports = [int(free_loopback_endpoint().rsplit(":", 1)[1]) for _ in range(1000)]
     assert len(set(ports)) == len(ports)
     assert not any(lo <= p <= hi for p in ports)
+
+
+@pytest.mark.parametrize("scenario", ["paper-tuned", "paper"])
+def test_the_team_sensors_are_encode_sensors_byte_for_byte(scenario):
+    """The sim server's path (World.observe_team + wire.encode_sensors_team, which frames LOCAL_POSITION_NED
+    itself) sends exactly the bytes of encode_sensors(observe_all()) with pymavlink: over a closed loop
+    whose followers meet (detections), past the 1024-step noise block, with other sequence numbers and
+    with payloads whose trailing zero bytes MAVLink 2 trims (down to the one byte it always keeps)."""
+    sc = load_scenario(scenario)
+    team_world, plain = World(sc, 7), World(sc, 7)
+    fast = wire.MavlinkEndpoint(system=1, component=wire.AUTOPILOT_COMPONENT)
+    ref = wire.MavlinkEndpoint(system=1, component=wire.AUTOPILOT_COMPONENT)
+    lengths = set()
+    for k in range(1100):
+        if k == 0:  # velocities (0, 0, -0.0): +0.0 in NED, trimmed; follower 5 also at (0, 0, -0.0): all zero at t = 0
+            still = np.array([0.0, 0.0, -0.0])
+            for w in (team_world, plain):
+                pos = w.positions.copy()
+                pos[4] = still
+                w.positions = pos
+                w.velocities = np.tile(still, (5, 1))
+        if k in (3, 700):
+            fast.mav.seq = ref.mav.seq = 41 * k % 256
+        ahead = k % 9 != 8
+        got = wire.encode_sensors_team(team_world.observe_team(ahead=ahead), fast)
+        assert got == [wire.encode_sensors(o, ref) for o in plain.observe_all(ahead=ahead)], k
+        lengths |= {b[20] for b in got}  # the LOCAL_POSITION_NED frame length: 12 + payload bytes
+        u = -4.0 * (plain.positions - plain.leader_positions_true().mean(axis=0)) - 3.0 * plain.velocities
+        team_world.step_plant(u)
+        plain.step_plant(u)
+    assert {12 + 1, 12 + 16, 12 + 28} <= lengths

@@ -384,3 +384,41 @@ def test_the_leaders_sent_ahead_are_the_next_steps_observation_bit_for_bit(senso
         u = rng.normal(size=(base.team.followers, 3))
         looking.step_plant(u)
         plain.step_plant(u)
+
+
+def _gathering_u(world: World) -> np.ndarray:
+    """A plain PD pull of every follower to one point near the leaders: they meet, so they detect each other."""
+    goal = world.leader_positions_true().mean(axis=0)
+    return -4.0 * (world.positions - goal) - 3.0 * world.velocities
+
+
+@pytest.mark.parametrize("sensor_rate_hz,velocity", [(1000.0, "measured"), (300.0, "differentiator")])
+def test_the_team_observation_is_every_followers_observation_bit_for_bit(sensor_rate_hz, velocity):
+    """World.observe_team (the sim server's one pass) unstacks to exactly observe_all's observations,
+    with and without the look-ahead, across held-noise samples and the 1024-step noise and spline blocks."""
+    over = {"sensing.leader_sensor_rate_hz": sensor_rate_hz, "sensing.leader_velocity": velocity}
+    if velocity == "differentiator":
+        over["sensing.leader_filter.kind"] = "tracking_differentiator"
+    base = load_scenario("paper-tuned").replace(**over)
+    team_world, plain = World(base, 6), World(base, 6)
+    detected = 0
+    for k in range(1300):
+        ahead = k % 5 != 4
+        team = team_world.observe_team(ahead=ahead)
+        for i, ref in enumerate(plain.observe_all(ahead=ahead)):
+            got = team.observation(i)
+            assert (got.follower, got.step, got.t) == (ref.follower, ref.step, ref.t)
+            for f in ("position", "velocity", "detections", "leader_positions", "leader_velocities"):
+                a, b = getattr(got, f), getattr(ref, f)
+                assert a.shape == b.shape and a.tobytes() == b.tobytes(), (k, i, f)
+            assert (got.ahead is None) == (ref.ahead is None) == (not ahead)
+            if ahead:
+                assert got.ahead.t == ref.ahead.t
+                for f in ("leader_positions", "leader_velocities"):
+                    a, b = getattr(got.ahead, f), getattr(ref.ahead, f)
+                    assert a.shape == b.shape and a.tobytes() == b.tobytes(), (k, i, f)
+        detected += len(team.detections)
+        u = _gathering_u(plain)
+        team_world.step_plant(u)
+        plain.step_plant(u)
+    assert detected > 300  # the detections were exercised, not only empty blocks
