@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from protocol.messages import TeamStatus
 from sim_server.world import hull_centre, hull_inradius, inside_hull
 
 __all__ = ["Recorder", "write_outputs", "SUMMARY_KEYS"]
@@ -24,6 +25,9 @@ SUMMARY_KEYS = (
     "distance_breaches", "velocity_breaches", "peak_accel_mps2", "finite", "trajectory_digest",
 )
 
+
+# the FollowerStatus fields stored per follower at the record rate
+_STATUS_SERIES = ("distance_error", "distance_funnel", "velocity_error", "velocity_funnel", "consensus_ratio")
 
 _isfinite = math.isfinite
 _sqrt = math.sqrt
@@ -145,6 +149,8 @@ class Recorder:
     def record(self, k, t, positions, leaders, *, estimates=None, target=None, statuses=None, accel=None):
         """One control sample: ground truth (positions (N,3), leaders (M,3)) and the followers' internals.
 
+        ``statuses``: the followers' FollowerStatus in id order, or one TeamStatus (the sim server's).
+
         The per-sample metrics are computed on Python floats (a handful of 3-vectors: cheaper than
         numpy calls), in numpy's order of operations: |x| = sqrt((x0^2 + x1^2) + x2^2) as
         np.linalg.norm computes it, and min |x| as sqrt(min |x|^2) (sqrt is monotone and
@@ -206,15 +212,13 @@ class Recorder:
             nan = np.full(self.n, np.nan)
             s["estimates"].append(np.array(estimates) if estimates is not None else np.full((self.n, 3), np.nan))
             s["target"].append(np.array(target) if target is not None else np.full(3, np.nan))
-            if statuses is not None:
-                s["distance_error"].append([st.distance_error for st in statuses])
-                s["distance_funnel"].append([st.distance_funnel for st in statuses])
-                s["velocity_error"].append([st.velocity_error for st in statuses])
-                s["velocity_funnel"].append([st.velocity_funnel for st in statuses])
-                s["consensus_ratio"].append([st.consensus_ratio for st in statuses])
-            else:
-                for key in ("distance_error", "distance_funnel", "velocity_error", "velocity_funnel", "consensus_ratio"):
+            for key in _STATUS_SERIES:
+                if statuses is None:
                     s[key].append(nan)
+                elif isinstance(statuses, TeamStatus):
+                    s[key].append(getattr(statuses, key))
+                else:
+                    s[key].append([getattr(st, key) for st in statuses])
             s["accel_norm"].append(np.array(a_norm) if a_norm is not None else nan)
 
     @property

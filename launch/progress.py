@@ -9,6 +9,8 @@ from __future__ import annotations
 import sys
 import time
 
+from protocol.messages import TeamStatus
+
 __all__ = ["ProgressBar", "StatusProgress"]
 
 
@@ -45,11 +47,17 @@ class StatusProgress:
         self.t0 = time.perf_counter()
 
     def __call__(self, k, t, statuses) -> None:
-        for s in statuses:
-            rd = s.distance_error / s.distance_funnel
-            rv = s.velocity_error / s.velocity_funnel
+        """``statuses``: the followers' FollowerStatus in id order, or one TeamStatus."""
+        if isinstance(statuses, TeamStatus):
+            ratios_d = (statuses.distance_error / statuses.distance_funnel).tolist()
+            ratios_v = (statuses.velocity_error / statuses.velocity_funnel).tolist()
+        else:
+            ratios_d = [s.distance_error / s.distance_funnel for s in statuses]
+            ratios_v = [s.velocity_error / s.velocity_funnel for s in statuses]
+        for rd in ratios_d:
             if rd > self.worst_d:
                 self.worst_d = rd
+        for rv in ratios_v:
             if rv > self.worst_v:
                 self.worst_v = rv
         if k % self.every == 0:

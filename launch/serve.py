@@ -67,8 +67,8 @@ def serve(sc, *, seed: int, run_id: str, out: Path, zenoh_cfg, stall_timeout_s: 
         stream = open_recording(run_id, "world", rerun_dir, send_properties=True, url=rerun_url)
         world_log = WorldLogger(stream, sc)
 
-    def on_sample(k, t, positions, leaders, statuses, u):
-        estimates = np.array([s.estimate for s in statuses])
+    def on_sample(k, t, positions, leaders, statuses, u):  # statuses: the step's TeamStatus
+        estimates = statuses.estimate
         rec.record(k, t, positions, leaders, estimates=estimates,
                    target=_estimate_target(leader_sets, leaders.tolist()), statuses=statuses, accel=u)
         if world_log is not None:

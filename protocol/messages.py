@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = ["FollowerObservation", "LeaderLookahead", "TeamObservation", "ConsensusMessage", "FollowerStatus",
-           "mavlink_float", "merge_counters"]
+           "TeamStatus", "mavlink_float", "merge_counters"]
 
 
 def mavlink_float(x: np.ndarray) -> np.ndarray:
@@ -72,13 +72,14 @@ class FollowerObservation:
     """The observed leaders of step k + 1 (lockstep sensors only; None at the last step)."""
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class TeamObservation:
     """Every follower's FollowerObservation of step k, stacked: what the sim server sends at step k.
 
     One array per kind of row for the whole team, so the world fills it and the wire encodes it
     with a few numpy calls per step instead of a few per follower; :meth:`observation` unstacks
-    follower i's (equal, field for field, to World.observe_all()[i]).
+    follower i's (equal, field for field, to World.observe_all()[i]). Not frozen: one is built
+    every step, and a frozen dataclass's __init__ (object.__setattr__ per field) costs ~2 us.
     """
 
     step: int
@@ -152,3 +153,44 @@ class FollowerStatus:
     """v_i^col [m/s; world] (eq. 8)."""
     consensus_ratio: float
     """max |p_i^d - p_j^d| / rho_ij over edges and axes at this sample."""
+
+
+@dataclass(slots=True)
+class TeamStatus:
+    """Every follower's FollowerStatus at one step, as columns: row i is follower i's.
+
+    What the sim server decodes from the N status attachments at once (protocol.wire.decode_team_status);
+    the fields mean what FollowerStatus's do, with a leading axis of length N. Not frozen, as
+    TeamObservation (one every step).
+    """
+
+    estimate: np.ndarray
+    """p^d, (N, 3) [m; world]."""
+    leader_average: np.ndarray
+    """z, (N, 3) [m; world]."""
+    distance_error: np.ndarray
+    """e^d, (N,) [m]."""
+    distance_funnel: np.ndarray
+    """rho^d, (N,) [m]."""
+    velocity_error: np.ndarray
+    """e^v, (N,) [m/s]."""
+    velocity_funnel: np.ndarray
+    """rho^v, (N,) [m/s]."""
+    command: np.ndarray
+    """u^f, (N, 3) [m/s^2; world]."""
+    repulsive_velocity: np.ndarray
+    """v^col, (N, 3) [m/s; world]."""
+    consensus_ratio: np.ndarray
+    """(N,)."""
+
+    def __len__(self) -> int:
+        return self.distance_error.shape[0]
+
+    def status(self, i: int) -> FollowerStatus:
+        """Follower i's row as a FollowerStatus."""
+        return FollowerStatus(
+            estimate=self.estimate[i].copy(), leader_average=self.leader_average[i].copy(),
+            distance_error=float(self.distance_error[i]), distance_funnel=float(self.distance_funnel[i]),
+            velocity_error=float(self.velocity_error[i]), velocity_funnel=float(self.velocity_funnel[i]),
+            command=self.command[i].copy(), repulsive_velocity=self.repulsive_velocity[i].copy(),
+            consensus_ratio=float(self.consensus_ratio[i]))

@@ -24,7 +24,8 @@ from functools import lru_cache
 import numpy as np
 from pymavlink.dialects.v20 import common as _mav2
 
-from protocol.messages import ConsensusMessage, FollowerObservation, FollowerStatus, LeaderLookahead, TeamObservation
+from protocol.messages import (ConsensusMessage, FollowerObservation, FollowerStatus, LeaderLookahead, TeamObservation,
+                               TeamStatus)
 
 __all__ = [
     "WIRE_VERSION", "WireError", "Kind", "Header",
@@ -35,7 +36,7 @@ __all__ = [
     "peek_kind", "WAKE", "format_progress", "parse_progress",
     "encode_status", "decode_status", "COUNTER_FIELDS", "RATIO_FIELDS",
     "encode_setpoint", "decode_setpoint",
-    "encode_sensors_team",
+    "encode_sensors_team", "read_setpoint", "check_status", "decode_team_status",
 ]
 
 WIRE_VERSION = 3
@@ -361,6 +362,63 @@ def decode_setpoint(buf: bytes, endpoint: MavlinkEndpoint, *, follower: int) -> 
     if not (math.isfinite(msg.afx) and math.isfinite(msg.afy) and math.isfinite(msg.afz)):
         raise WireError("nonfinite", f"setpoint: acceleration ({msg.afx}, {msg.afy}, {msg.afz})")
     return np.array(ned_to_world((msg.afx, msg.afy, msg.afz)), dtype=np.float64)
+
+
+# The sim server's decoder: every valid setpoint of a step is one whole MAVLink 2 frame (the payload
+# ends in coordinate_frame = 1, so it is never trimmed), read with one struct call; pymavlink's decode
+# (~5 us, a message object each) is left for the frames this does not accept, so every refusal
+# still comes from decode_setpoint with its reason.
+_SP = _mav2.MAVLink_set_position_target_local_ned_message
+_SP_FRAME = struct.Struct(_MAV2_HEAD.format + _SP.unpacker.format[1:] + "H")  # header, whole payload, CRC
+
+
+def read_setpoint(buf: bytes, endpoint: MavlinkEndpoint, *, follower: int) -> tuple[float, float, float]:
+    """:func:`decode_setpoint`'s acceleration [m/s^2; world] as a tuple; WireError for the same refusals."""
+    if len(buf) == _SP_FRAME.size:
+        (magic, length, incompat, _compat, _seq, _system, _component, id_lo, id_hi, _boot_ms, _x, _y, _z, _vx, _vy, _vz,
+         afx, afy, afz, _yaw, _yaw_rate, type_mask, target_system, target_component, frame, crc) = _SP_FRAME.unpack(buf)
+        if (magic == 0xFD and length == _SP.unpacker.size and incompat == 0 and (id_hi << 16 | id_lo) == _SP.id
+                and frame == MAV_FRAME_LOCAL_NED and type_mask == ACCEL_ONLY_TYPE_MASK
+                and target_system == vehicle_system_id(follower) and target_component == AUTOPILOT_COMPONENT
+                and math.isfinite(afx) and math.isfinite(afy) and math.isfinite(afz)
+                and crc == _crc16(bytes((_SP.crc_extra,)), _crc16(buf[1:-2], 0xFFFF))):
+            return afy, afx, -afz  # ned_to_world
+    return tuple(decode_setpoint(buf, endpoint, follower=follower).tolist())
+
+
+_STATUS_SIZE = _HEADER.size + _STATUS.size
+_STATUS_PREFIX = _MAGIC + bytes((WIRE_VERSION, Kind.STATUS))
+_STATUS_ROW = np.dtype([("header", "V12"), ("floats", "<f8", (_STATUS_FLOATS,)),
+                        ("counters", "<u8", (len(COUNTER_FIELDS),)), ("ratios", "<f8", (len(RATIO_FIELDS),))])
+assert _STATUS_ROW.itemsize == _STATUS_SIZE
+
+
+def check_status(buf: bytes, *, follower: int, step: int) -> bytes:
+    """``buf`` when it is a well-formed STATUS of ``follower`` for ``step``; WireError otherwise.
+
+    The reasons are decode_status's (truncated, bad_magic, bad_version, wrong_kind), then
+    wrong_follower and wrong_step. Decode the accepted ones of a step with :func:`decode_team_status`.
+    """
+    if len(buf) != _STATUS_SIZE or buf[:4] != _STATUS_PREFIX:
+        decode_status(buf)  # it raises, naming what is wrong (length, magic, version or kind)
+    _magic, _version, _kind, f, k, _exchange = _HEADER.unpack_from(buf)
+    if f != follower:
+        raise WireError("wrong_follower", f"status of follower {f}, expected {follower}")
+    if k != step:
+        raise WireError("wrong_step", f"status of step {k} while serving step {step}")
+    return buf
+
+
+def decode_team_status(bufs: list[bytes]) -> TeamStatus:
+    """Follower i's STATUS as row i of the columns, for N messages checked by :func:`check_status`.
+
+    One numpy view of the N messages joined: the same float64 numbers as decode_status's.
+    """
+    f = np.frombuffer(b"".join(bufs), dtype=_STATUS_ROW)["floats"]
+    return TeamStatus(
+        estimate=f[:, 0:3], leader_average=f[:, 3:6], distance_error=f[:, 6], distance_funnel=f[:, 7],
+        velocity_error=f[:, 8], velocity_funnel=f[:, 9], command=f[:, 10:13], repulsive_velocity=f[:, 13:16],
+        consensus_ratio=f[:, 16])
 
 
 def encode_status(*, follower: int, step: int, status: FollowerStatus, counters: dict) -> bytes:

@@ -27,7 +27,7 @@ import zenoh
 
 from protocol import wire
 from protocol.keys import SERVER_ROLE, RunKeys, follower_name, parse_follower_name
-from protocol.messages import merge_counters
+from protocol.messages import TeamStatus, merge_counters
 from protocol.transport import undeclare_all
 from sim_server.world import World
 
@@ -63,7 +63,8 @@ class LockstepServer:
         self.stall_timeout_s = stall_timeout_s
         self.startup_timeout_s = startup_timeout_s
         self.stats = ServerStats()
-        self.counters: list[dict] = [{} for _ in range(self.n)]
+        self._last_status: list[bytes | None] = [None] * self.n  # each follower's last accepted STATUS
+        self._setpoint_keys = {keys.setpoint(i): i for i in range(self.n)}
         self._alive: set[str] = set()
         self._lost: list[str] = []
         self._deadline: float | None = None
@@ -136,7 +137,12 @@ class LockstepServer:
             time.sleep(0.01)
 
     # -- the loop ----------------------------------------------------------------
-    def _collect(self, k: int) -> tuple[list, list]:
+    def _collect(self, k: int) -> tuple[np.ndarray, TeamStatus]:
+        """Step k's setpoints u (N, 3) [m/s^2; world] and statuses, once every follower's valid one is in.
+
+        Each message is checked on its own (a refused one is counted and never touches the others);
+        the statuses are decoded together once all are in.
+        """
         n = self.n
         us: list = [None] * n
         statuses: list = [None] * n
@@ -145,6 +151,8 @@ class LockstepServer:
         recv = self._sub.recv
         rejected = self.stats.rejected
         keys = self.keys
+        index = self._setpoint_keys
+        read_setpoint, check_status = wire.read_setpoint, wire.check_status
         wake_key = keys.server_wake()
         WAKE = wire.WAKE
         while pending:
@@ -163,15 +171,13 @@ class LockstepServer:
                 continue
             att = smp.attachment
             try:
-                i = keys.follower_of(key)
-                if i >= n:
-                    raise wire.WireError("unknown_follower", f"{key}: no such follower")
-                u = wire.decode_setpoint(payload, self._ep, follower=i)
-                head, status, counters = wire.decode_status(att.to_bytes() if att is not None else b"")
-                if head.follower != i:
-                    raise wire.WireError("wrong_follower", f"{key}: status of follower {head.follower}")
-                if head.step != k:
-                    raise wire.WireError("wrong_step", f"{key}: step {head.step} while serving step {k}")
+                i = index.get(key)
+                if i is None:  # not a follower's setpoint key: parse it for the reason
+                    i = keys.follower_of(key)
+                    if i >= n:
+                        raise wire.WireError("unknown_follower", f"{key}: no such follower")
+                u = read_setpoint(payload, self._ep, follower=i)
+                status = check_status(att.to_bytes() if att is not None else b"", follower=i, step=k)
             except wire.WireError as err:
                 rejected[err.reason] += 1
                 continue
@@ -183,13 +189,15 @@ class LockstepServer:
                 continue
             us[i] = u
             statuses[i] = status
-            self.counters[i] = counters
+            self._last_status[i] = status
             pending -= 1
         self._deadline = None
-        return us, statuses
+        return np.array(us), wire.decode_team_status(statuses)
 
     def run(self, on_sample) -> None:
         """Serve every step; ``on_sample(k, t, positions, leaders, statuses, u)`` before each plant step.
+
+        ``statuses`` is the step's TeamStatus (row i: follower i's), ``u`` the (N, 3) setpoints.
 
         Raises RunStopped on a lost or stalled follower (the samples so far were handed out).
         """
@@ -209,8 +217,7 @@ class LockstepServer:
         send_sensors(0)
         for k in range(steps + 1):
             t, positions, leaders = world.t, world.positions, world.leader_positions_true()
-            us, statuses = self._collect(k)
-            u = np.array(us)
+            u, statuses = self._collect(k)
             t1 = time.perf_counter()
             walls.append(t1 - t0)
             t0 = t1
@@ -218,6 +225,11 @@ class LockstepServer:
                 world.step_plant(u)
                 send_sensors(k + 1)
             on_sample(k, t, positions, leaders, statuses, u)
+
+    @property
+    def counters(self) -> list[dict]:
+        """Each follower's running counters, from its last accepted status ({} before its first)."""
+        return [{} if b is None else wire.decode_status(b)[2] for b in self._last_status]
 
     def merged_counters(self) -> dict:
         """The followers' last reported counters: sums, and maxima for the worst_* ratios."""

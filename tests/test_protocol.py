@@ -186,3 +186,40 @@ def test_the_team_sensors_are_encode_sensors_byte_for_byte(scenario):
         team_world.step_plant(u)
         plain.step_plant(u)
     assert {12 + 1, 12 + 16, 12 + 28} <= lengths
+
+
+def test_the_servers_setpoint_and_status_readers_agree_with_the_decoders_and_refuse_alike():
+    ep = wire.MavlinkEndpoint(system=1, component=wire.AUTOPILOT_COMPONENT)
+    fep = wire.MavlinkEndpoint(system=3, component=wire.ONBOARD_COMPONENT)
+    for accel in ([0.1, -2.7, 3.3], [0.0, -0.0, 1e-30], [2.5e3, 1.5, -3.5]):
+        buf = wire.encode_setpoint(fep, follower=2, t=1.234, accel=accel)
+        assert wire.read_setpoint(buf, ep, follower=2) == tuple(wire.decode_setpoint(buf, ep, follower=2).tolist())
+    samples = bad_setpoints(system=3)
+    assert wire.read_setpoint(samples.pop("valid"), ep, follower=2) == tuple(
+        np.float32(x) for x in (0.2, 0.1, -0.3))  # world (east, north, up) from NED (0.1, 0.2, 0.3)
+    good = wire.encode_setpoint(fep, follower=2, t=0.0, accel=[1.0, 2.0, 3.0])
+    samples["undecodable"] = good[:-1] + bytes([good[-1] ^ 1])  # full length, bad CRC
+    samples["wrong_target"] = good  # addressed to follower 2's vehicle, read as follower 1's
+    for reason, buf in samples.items():
+        with pytest.raises(wire.WireError) as err:
+            wire.read_setpoint(buf, ep, follower=2 if reason != "wrong_target" else 1)
+        assert err.value.reason == reason
+
+    st = FollowerStatus(estimate=np.array([1 / 3, 2, 3]), leader_average=np.array([4.0, 5, 6]), distance_error=0.1,
+                        distance_funnel=0.2, velocity_error=0.3, velocity_funnel=0.4, command=np.array([7.0, 8, 9]),
+                        repulsive_velocity=np.array([0.5, 0.6, 0.7]), consensus_ratio=0.8)
+    bufs = [wire.encode_status(follower=i, step=9, status=st, counters={"contacts": i}) for i in range(3)]
+    team = wire.decode_team_status([wire.check_status(b, follower=i, step=9) for i, b in enumerate(bufs)])
+    assert len(team) == 3
+    for i, b in enumerate(bufs):
+        one = wire.decode_status(b)[1]
+        for f in FollowerStatus.__slots__:
+            assert np.asarray(getattr(team.status(i), f)).tobytes() == np.asarray(getattr(one, f)).tobytes(), f
+    est = wire.encode_estimate(ConsensusMessage(follower=0, step=9, estimate=np.zeros(3), drift=np.zeros(3), degree=1))
+    for reason, buf, follower, step in [
+            ("truncated", bufs[0][:-1], 0, 9), ("truncated", b"", 0, 9), ("bad_magic", b"XX" + bufs[0][2:], 0, 9),
+            ("bad_version", bufs[0][:2] + bytes([9]) + bufs[0][3:], 0, 9), ("wrong_kind", est, 0, 9),
+            ("wrong_follower", bufs[1], 0, 9), ("wrong_step", bufs[0], 0, 10)]:
+        with pytest.raises(wire.WireError) as err:
+            wire.check_status(buf, follower=follower, step=step)
+        assert err.value.reason == reason
