@@ -9,7 +9,6 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-from itertools import chain as _chain
 from pathlib import Path
 
 import numpy as np
@@ -29,58 +28,48 @@ SUMMARY_KEYS = (
 # the FollowerStatus fields stored per follower at the record rate
 _STATUS_SERIES = ("distance_error", "distance_funnel", "velocity_error", "velocity_funnel", "consensus_ratio")
 
-_isfinite = math.isfinite
-_sqrt = math.sqrt
+_BATCH = 512  # control samples whose metrics one vectorised pass computes (~0.5 ms at N = 5)
 
 
-def _norm3(x: float, y: float, z: float) -> float:
-    """|(x, y, z)| as np.linalg.norm computes it: sqrt((x^2 + y^2) + z^2)."""
-    return _sqrt(x * x + y * y + z * z)
+def _norms(v: np.ndarray) -> np.ndarray:
+    """|v| over the last axis as np.linalg.norm computes it: sqrt((v0^2 + v1^2) + v2^2)."""
+    q = v * v
+    return np.sqrt(q[..., 0] + q[..., 1] + q[..., 2])
 
 
-def _max_norm_of(norms: list) -> float:
-    """max of a list, NaN-propagating (as numpy's max); -inf when empty is never needed here."""
-    m = norms[0]
-    for v in norms:
-        if v != v:
-            return v
-        if v > m:
-            m = v
-    return m
+def _max_rows(a: np.ndarray) -> np.ndarray:
+    """Per sample, the max over followers, NaN if any is NaN (as numpy's max)."""
+    return a.max(axis=1)
 
 
-def _max_norm(rows: list) -> float:
-    return _max_norm_of([_norm3(*r) for r in rows])
+def _pairs(n: int, m: int) -> tuple[np.ndarray, np.ndarray, int]:
+    """Rows (I, J) into [followers; leaders] of every follower-follower pair a < b, then every
+    follower-leader pair, and the number of follower-follower pairs."""
+    a, b = np.triu_indices(n, 1)
+    I = np.concatenate((a, np.repeat(np.arange(n), m))).astype(np.intp)
+    J = np.concatenate((b, n + np.tile(np.arange(m), n))).astype(np.intp)
+    return I, J, a.size
 
 
-def _min_distances(P: list, L: list) -> tuple[float, float]:
-    """(min follower-follower, min follower-leader) centre distance over finite positions; inf if no pair."""
-    n = len(P)
-    m_ff = math.inf
-    for a in range(n):
-        xa, ya, za = P[a]
-        for b in range(a + 1, n):
-            xb, yb, zb = P[b]
-            dx = xa - xb
-            dy = ya - yb
-            dz = za - zb
-            s2 = dx * dx + dy * dy + dz * dz
-            if s2 < m_ff:
-                m_ff = s2
-    m_fl = math.inf
-    for xa, ya, za in P:
-        for xb, yb, zb in L:
-            dx = xa - xb
-            dy = ya - yb
-            dz = za - zb
-            s2 = dx * dx + dy * dy + dz * dz
-            if s2 < m_fl:
-                m_fl = s2
-    return _sqrt(m_ff), _sqrt(m_fl)
+def _min_distances(P: np.ndarray, L: np.ndarray, pairs: tuple) -> tuple[np.ndarray, np.ndarray]:
+    """Per sample (P (B, N, 3), L (B, M, 3)): min follower-follower and follower-leader centre distance.
+
+    sqrt of the least squared distance (sqrt is monotone and correctly rounded: the same as the
+    least distance); inf where there is no such pair. ``pairs``: _pairs(N, M).
+    """
+    I, J, n_ff = pairs
+    C = np.concatenate((P, L), axis=1)
+    d = C[:, I] - C[:, J]
+    q = d * d
+    s2 = q[..., 0] + q[..., 1] + q[..., 2]  # (B, pairs)
+    inf = np.full(P.shape[0], math.inf)
+    ff = np.sqrt(s2[:, :n_ff].min(axis=1)) if n_ff else inf
+    fl = np.sqrt(s2[:, n_ff:].min(axis=1)) if s2.shape[1] > n_ff else inf
+    return ff, fl
 
 
 def _min_distances_np(positions: np.ndarray, leaders: np.ndarray) -> tuple[float, float]:
-    """The same with numpy (NaN-propagating), for samples with non-finite positions."""
+    """The same for one sample with np.linalg.norm (NaN-propagating), for samples with non-finite positions."""
     n = positions.shape[0]
     d_ff = np.linalg.norm(positions[:, None, :] - positions[None, :, :], axis=2)
     d_ff = d_ff[np.triu_indices(n, 1)]
@@ -90,35 +79,38 @@ def _min_distances_np(positions: np.ndarray, leaders: np.ndarray) -> tuple[float
     return mff, mfl
 
 
-def _inside_tetrahedron(P: list, V: list) -> list | None:
-    """inside_hull(P, V) for a tetrahedron V (4 vertices): barycentric coordinates all > 0.
+def _inside_tetrahedra(P: np.ndarray, V: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per sample, which followers lie strictly inside the tetrahedron V (B, 4, 3): (B, N) bool, and det (B,).
 
-    The 3x3 system (columns v0 - v3, v1 - v3, v2 - v3) is solved by its adjugate
-    (Cramer's rule) instead of LAPACK: the same coordinates up to rounding.
+    inside_hull's barycentric test, with the 3x3 system (columns v0 - v3, v1 - v3, v2 - v3) solved
+    by its adjugate (Cramer's rule) instead of LAPACK: the same coordinates up to rounding. Where
+    det == 0 (a degenerate hull) the flags mean nothing: the caller asks inside_hull.
     """
-    (x0, y0, z0), (x1, y1, z1), (x2, y2, z2), (x3, y3, z3) = V
-    a0, a1, a2 = x0 - x3, y0 - y3, z0 - z3  # column 0
-    b0, b1, b2 = x1 - x3, y1 - y3, z1 - z3  # column 1
-    c0, c1, c2 = x2 - x3, y2 - y3, z2 - z3  # column 2
-    # rows of the adjugate: cross products of the columns
-    r00, r01, r02 = b1 * c2 - b2 * c1, b2 * c0 - b0 * c2, b0 * c1 - b1 * c0
-    r10, r11, r12 = c1 * a2 - c2 * a1, c2 * a0 - c0 * a2, c0 * a1 - c1 * a0
-    r20, r21, r22 = a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
-    det = a0 * r00 + a1 * r01 + a2 * r02
-    if det == 0.0:
-        return None  # degenerate hull: inside_hull (LAPACK) reports it
-    out = []
-    for x, y, z in P:
-        px, py, pz = x - x3, y - y3, z - z3
-        l0 = (r00 * px + r01 * py + r02 * pz) / det
-        l1 = (r10 * px + r11 * py + r12 * pz) / det
-        l2 = (r20 * px + r21 * py + r22 * pz) / det
-        out.append(l0 > 0.0 and l1 > 0.0 and l2 > 0.0 and 1.0 - (l0 + l1 + l2) > 0.0)
-    return out
+    v3 = V[:, 3:4, :]
+    cols = V[:, :3, :] - v3  # rows a, b, c: the columns v0 - v3, v1 - v3, v2 - v3
+    a, b, c = cols[:, 0], cols[:, 1], cols[:, 2]
+    # the adjugate's rows: cross products b x c, c x a, a x b, each component written out
+    adj = np.empty((V.shape[0], 3, 3))
+    for row, (u, w) in enumerate(((b, c), (c, a), (a, b))):
+        adj[:, row, 0] = u[:, 1] * w[:, 2] - u[:, 2] * w[:, 1]
+        adj[:, row, 1] = u[:, 2] * w[:, 0] - u[:, 0] * w[:, 2]
+        adj[:, row, 2] = u[:, 0] * w[:, 1] - u[:, 1] * w[:, 0]
+    r0 = adj[:, 0]
+    det = a[:, 0] * r0[:, 0] + a[:, 1] * r0[:, 1] + a[:, 2] * r0[:, 2]
+    q = adj[:, None, :, :] * (P - v3)[:, :, None, :]  # (B, N, 3, 3)
+    lam = (q[..., 0] + q[..., 1] + q[..., 2]) / det[:, None, None]
+    l0, l1, l2 = lam[..., 0], lam[..., 1], lam[..., 2]
+    return (l0 > 0.0) & (l1 > 0.0) & (l2 > 0.0) & (1.0 - (l0 + l1 + l2) > 0.0), det
 
 
 class Recorder:
-    """Accumulates a run's measurements; ``summary()`` and ``timeseries()`` read them out."""
+    """Accumulates a run's measurements; ``summary()`` and ``timeseries()`` read them out.
+
+    :meth:`record` only copies a sample into a buffer; every _BATCH samples (and before any
+    read-out: :meth:`flush`) one vectorised pass computes their metrics, elementwise in the order
+    of operations the per-sample formulas had, so the numbers are the same bit for bit. The
+    running values (min_ff ... peak_accel, finite) are current after a flush.
+    """
 
     def __init__(self, scenario, *, engine: str, seed: int, steps: int, dt: float):
         self.sc = scenario
@@ -126,7 +118,7 @@ class Recorder:
         self.seed = seed
         self.steps = steps
         self.dt = dt
-        self.n = scenario.team.followers
+        self.n = n = scenario.team.followers
         self.two_r = 2.0 * scenario.team.radius_m
         every = scenario.run.control_rate_hz / scenario.run.record_rate_hz
         self.record_every = max(1, int(round(every)))
@@ -139,66 +131,50 @@ class Recorder:
         self.contained_since = None
         self.error_tail = 0.0
         self.peak_accel = 0.0
-        self.finite = True
+        self._finite = True
         self.t_last = 0.0
         self.series: dict[str, list] = {k: [] for k in (
             "t", "positions", "leaders", "centre", "estimates", "target", "distance_error", "distance_funnel",
             "velocity_error", "velocity_funnel", "accel_norm", "consensus_ratio", "min_distance",
             "max_centre_distance", "inside")}
+        m = scenario.team.leaders
+        self._pairs = _pairs(n, m)
+        self._pos = np.empty((_BATCH, n, 3))
+        self._lead = np.empty((_BATCH, m, 3))
+        self._est = np.zeros((_BATCH, n, 3))
+        self._target = np.zeros((_BATCH, 3))
+        self._accel = np.zeros((_BATCH, n, 3))
+        self._t: list = []
+        self._err_on: list = []  # the sample counts for the estimate-error tail
+        self._accel_on: list = []
+        self._deferred: list = []  # (sample in the buffer, its index in the series) of recorded samples
+
+    @property
+    def finite(self) -> bool:
+        """Every position and command so far was finite."""
+        self.flush()
+        return self._finite
 
     def record(self, k, t, positions, leaders, *, estimates=None, target=None, statuses=None, accel=None):
         """One control sample: ground truth (positions (N,3), leaders (M,3)) and the followers' internals.
 
         ``statuses``: the followers' FollowerStatus in id order, or one TeamStatus (the sim server's).
-
-        The per-sample metrics are computed on Python floats (a handful of 3-vectors: cheaper than
-        numpy calls), in numpy's order of operations: |x| = sqrt((x0^2 + x1^2) + x2^2) as
-        np.linalg.norm computes it, and min |x| as sqrt(min |x|^2) (sqrt is monotone and
-        correctly rounded, so the two are equal).
+        Everything is copied: the caller may reuse its arrays.
         """
         self.samples += 1
         self.t_last = t
-        pos = np.ascontiguousarray(positions, dtype=np.float64)
-        self._digest.update(pos.tobytes())
-        lead = np.asarray(leaders, dtype=np.float64)
-        P = pos.tolist()
-        L = lead.tolist()
-        pos_finite = all(map(_isfinite, _chain(*P)))
-        if not pos_finite:
-            self.finite = False
-        inside = None
-        if pos_finite and all(map(_isfinite, _chain(*L))):
-            mff, mfl = _min_distances(P, L)
-            if lead.shape == (4, 3):
-                inside = _inside_tetrahedron(P, L)
-        else:
-            mff, mfl = _min_distances_np(pos, lead)
-        if inside is None:
-            inside = inside_hull(pos, lead).tolist()
-        self.min_ff = min(self.min_ff, mff)
-        self.min_fl = min(self.min_fl, mfl)
-        mind = min(mff, mfl)
-        if mind < self.two_r:
-            self.collisions += 1
-        if all(inside):
-            if not self.contained_now:
-                self.contained_since = t
-            self.contained_now = True
-        else:
-            self.contained_now = False
-        if estimates is not None and target is not None and k >= self.steps // 2:
-            tx, ty, tz = np.asarray(target, dtype=np.float64).tolist()
-            err = _max_norm([(x - tx, y - ty, z - tz)
-                             for x, y, z in np.asarray(estimates, dtype=np.float64).tolist()])
-            self.error_tail = max(self.error_tail, err) if math.isfinite(err) else math.inf
-        a_norm = None
+        b = len(self._t)
+        self._pos[b] = positions
+        self._lead[b] = leaders
+        self._t.append(t)
+        on = estimates is not None and target is not None and k >= self.steps // 2
+        self._err_on.append(on)
+        if on:
+            self._est[b] = estimates
+            self._target[b] = target
+        self._accel_on.append(accel is not None)
         if accel is not None:
-            a_norm = [_norm3(*row) for row in np.asarray(accel, dtype=np.float64).tolist()]
-            a = _max_norm_of(a_norm)
-            if not math.isfinite(a):
-                self.finite = False
-            else:
-                self.peak_accel = max(self.peak_accel, a)
+            self._accel[b] = accel
         if k % self.record_every == 0:
             s = self.series
             c = hull_centre(leaders)
@@ -206,9 +182,7 @@ class Recorder:
             s["positions"].append(np.array(positions))
             s["leaders"].append(np.array(leaders))
             s["centre"].append(c)
-            s["min_distance"].append(mind)
             s["max_centre_distance"].append(float(np.linalg.norm(positions - c, axis=1).max()))
-            s["inside"].append(np.array(inside, dtype=bool))
             nan = np.full(self.n, np.nan)
             s["estimates"].append(np.array(estimates) if estimates is not None else np.full((self.n, 3), np.nan))
             s["target"].append(np.array(target) if target is not None else np.full(3, np.nan))
@@ -219,14 +193,87 @@ class Recorder:
                     s[key].append(getattr(statuses, key))
                 else:
                     s[key].append([getattr(st, key) for st in statuses])
-            s["accel_norm"].append(np.array(a_norm) if a_norm is not None else nan)
+            for key in ("min_distance", "inside", "accel_norm"):
+                s[key].append(None)  # filled in by the flush
+            self._deferred.append((b, len(s["t"]) - 1))
+        if b + 1 == _BATCH:
+            self.flush()
+
+    def flush(self) -> None:
+        """Compute the metrics of the buffered samples and empty the buffer."""
+        f = len(self._t)
+        if f == 0:
+            return
+        P, L = self._pos[:f], self._lead[:f]
+        self._digest.update(P.tobytes())  # the samples' (N, 3) float64 blocks, one after the other
+        with np.errstate(all="ignore"):  # non-finite samples are redone below, one by one
+            pos_ok = np.isfinite(P).all(axis=(1, 2))
+            ok = pos_ok & np.isfinite(L).all(axis=(1, 2))
+            mff, mfl = _min_distances(P, L, self._pairs)
+            if L.shape[1] == 4:
+                inside, det = _inside_tetrahedra(P, L)
+                redo = np.flatnonzero(~ok | (det == 0.0))
+            else:
+                inside = np.zeros((f, self.n), dtype=bool)
+                redo = np.arange(f)
+            for b in redo.tolist():
+                if not ok[b]:
+                    mff[b], mfl[b] = _min_distances_np(P[b], L[b])
+                try:
+                    inside[b] = inside_hull(P[b], L[b])
+                except np.linalg.LinAlgError:  # a flat hull has no interior: nobody is strictly inside
+                    inside[b] = False
+            if not pos_ok.all():
+                self._finite = False
+            # Python's min(a, b) keeps a unless b < a (a NaN never replaces a number)
+            self.min_ff = min(self.min_ff, float(np.fmin.reduce(mff)))
+            self.min_fl = min(self.min_fl, float(np.fmin.reduce(mfl)))
+            mind = np.where(mfl < mff, mfl, mff)
+            self.collisions += int(np.count_nonzero(mind < self.two_r))
+            self._contain(inside.all(axis=1))
+            err_on = np.array(self._err_on)
+            if err_on.any():
+                err = _max_rows(_norms(self._est[:f][err_on] - self._target[:f][err_on][:, None, :]))
+                self.error_tail = max(self.error_tail, float(err.max())) if np.isfinite(err).all() else math.inf
+            accel_on = np.array(self._accel_on)
+            a_norm = _norms(self._accel[:f])
+            if accel_on.any():
+                a = _max_rows(a_norm[accel_on])
+                fin = np.isfinite(a)
+                if not fin.all():
+                    self._finite = False
+                if fin.any():
+                    self.peak_accel = max(self.peak_accel, float(a[fin].max()))
+        s = self.series
+        nan = np.full(self.n, np.nan)
+        for b, i in self._deferred:
+            s["min_distance"][i] = float(mind[b])
+            s["inside"][i] = inside[b].copy()
+            s["accel_norm"][i] = a_norm[b].copy() if self._accel_on[b] else nan
+        self._deferred.clear()
+        self._t.clear()
+        self._err_on.clear()
+        self._accel_on.clear()
+
+    def _contain(self, all_inside: np.ndarray) -> None:
+        """Containment state after these samples: contained since the first of the last unbroken run inside."""
+        out = np.flatnonzero(~all_inside)
+        if out.size and out[-1] == all_inside.size - 1:
+            self.contained_now = False
+            return
+        start = int(out[-1]) + 1 if out.size else 0
+        if start > 0 or not self.contained_now:
+            self.contained_since = self._t[start]
+        self.contained_now = True
 
     @property
     def digest(self) -> str:
+        self.flush()
         return self._digest.hexdigest()
 
     def summary(self, *, wall_s: float, counters: dict, status: str = "ok", error: str | None = None,
                 extra: dict | None = None) -> dict:
+        self.flush()
         sc = self.sc
         duration = self.t_last
         out = {
@@ -265,6 +312,7 @@ class Recorder:
         return out
 
     def timeseries(self) -> dict[str, np.ndarray]:
+        self.flush()
         return {k: np.asarray(v, dtype=bool if k == "inside" else float) for k, v in self.series.items()}
 
 
