@@ -155,6 +155,11 @@ class Recorder:
         self.flush()
         return self._finite
 
+    def uses_target(self, k: int) -> bool:
+        """Whether :meth:`record` reads ``target`` at step k (the error tail's half and the record rate):
+        a caller may skip computing it for the other steps and pass None."""
+        return k >= self.steps // 2 or k % self.record_every == 0
+
     def record(self, k, t, positions, leaders, *, estimates=None, target=None, statuses=None, accel=None):
         """One control sample: ground truth (positions (N,3), leaders (M,3)) and the followers' internals.
 

@@ -69,8 +69,8 @@ def serve(sc, *, seed: int, run_id: str, out: Path, zenoh_cfg, stall_timeout_s: 
 
     def on_sample(k, t, positions, leaders, statuses, u):  # statuses: the step's TeamStatus
         estimates = statuses.estimate
-        rec.record(k, t, positions, leaders, estimates=estimates,
-                   target=_estimate_target(leader_sets, leaders.tolist()), statuses=statuses, accel=u)
+        target = _estimate_target(leader_sets, leaders.tolist()) if rec.uses_target(k) else None
+        rec.record(k, t, positions, leaders, estimates=estimates, target=target, statuses=statuses, accel=u)
         if world_log is not None:
             world_log.step(k, t, positions, leaders, estimates=estimates)
         if progress is not None:

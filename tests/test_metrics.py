@@ -130,3 +130,20 @@ def test_batched_metrics_equal_the_per_sample_formulas(steps, faults):
     np.testing.assert_array_equal(ts["accel_norm"], ref.accel_norm[::every])
     if not faults and steps >= 1000:
         assert ref.contained_now or ref.contained_since is not None  # containment was exercised
+
+
+def test_a_target_skipped_where_it_is_not_used_changes_nothing():
+    sc = load_scenario("paper-tuned")
+    steps = 400
+    every, lazy = (Recorder(sc, engine="test", seed=0, steps=steps, dt=sc.dt) for _ in range(2))
+    rng = np.random.default_rng(3)
+    for k in range(steps + 1):
+        lead = tetrahedron_offsets(2.0)
+        pos, est, accel = rng.normal(size=(3, 5, 3)) * 0.2
+        target = rng.normal(size=3) * 0.01
+        every.record(k, k * sc.dt, pos, lead, estimates=est, target=target, accel=accel)
+        lazy.record(k, k * sc.dt, pos, lead, estimates=est, target=target if lazy.uses_target(k) else None,
+                    accel=accel)
+    assert every.summary(wall_s=1.0, counters={}) == lazy.summary(wall_s=1.0, counters={})
+    a, b = every.timeseries(), lazy.timeseries()
+    assert all(a[key].tobytes() == b[key].tobytes() for key in a)
