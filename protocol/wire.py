@@ -46,6 +46,7 @@ _F64x3 = struct.Struct("<3d")
 _ESTIMATE = struct.Struct("<H6d")  # degree, estimate (3), drift (3)
 _ESTIMATE_MSG = struct.Struct(_HEADER.format + _ESTIMATE.format[1:])  # the whole message, read in one call
 _SENSORS_T = struct.Struct("<dH")  # t, length of the LOCAL_POSITION_NED frame
+_SENSORS_HEAD = struct.Struct(_HEADER.format + _SENSORS_T.format[1:])  # header, t, frame length: one call
 # row counts: detections, leader positions, leader velocities; look-ahead flag, t_{k+1}, its two counts
 _BLOCKS = struct.Struct("<HHHBdHH")
 _COUNT = struct.Struct("<H")
@@ -181,7 +182,6 @@ def encode_sensors(obs: FollowerObservation, endpoint: MavlinkEndpoint) -> bytes
 # costs ~3.4 us a follower, this ~0.3. The message's id, layout and CRC extra come from pymavlink.
 _LPN = _mav2.MAVLink_local_position_ned_message  # payload <Iffffff: time_boot_ms, x, y, z, vx, vy, vz
 _MAV2_HEAD = struct.Struct("<BBBBBBBHB")  # magic 0xFD, payload length, incompat, compat, seq, system, component, id
-_SENSORS_HEAD = struct.Struct(_HEADER.format + _SENSORS_T.format[1:])  # header, t, frame length
 _SENSORS_TAIL = struct.Struct("<H" + _BLOCKS.format[1:])  # the frame's CRC, then the row counts
 _NED6 = np.array([1, 0, 2, 4, 3, 5])  # world (position, velocity) columns in NED order; z's sign flips after
 if _mav2.mcrf4xx is not None:
