@@ -67,10 +67,10 @@ def serve(sc, *, seed: int, run_id: str, out: Path, zenoh_cfg, stall_timeout_s: 
         stream = open_recording(run_id, "world", rerun_dir, send_properties=True, url=rerun_url)
         world_log = WorldLogger(stream, sc)
 
-    def on_sample(k, t, positions, leaders, statuses, u):
-        estimates = np.array([s.estimate for s in statuses])
-        rec.record(k, t, positions, leaders, estimates=estimates,
-                   target=_estimate_target(leader_sets, leaders.tolist()), statuses=statuses, accel=u)
+    def on_sample(k, t, positions, leaders, statuses, u):  # statuses: the step's TeamStatus
+        estimates = statuses.estimate
+        target = _estimate_target(leader_sets, leaders.tolist()) if rec.uses_target(k) else None
+        rec.record(k, t, positions, leaders, estimates=estimates, target=target, statuses=statuses, accel=u)
         if world_log is not None:
             world_log.step(k, t, positions, leaders, estimates=estimates)
         if progress is not None:

@@ -10,7 +10,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["FollowerObservation", "LeaderLookahead", "ConsensusMessage", "FollowerStatus", "mavlink_float", "merge_counters"]
+__all__ = ["FollowerObservation", "LeaderLookahead", "TeamObservation", "ConsensusMessage", "FollowerStatus",
+           "TeamStatus", "mavlink_float", "merge_counters"]
 
 
 def mavlink_float(x: np.ndarray) -> np.ndarray:
@@ -71,6 +72,51 @@ class FollowerObservation:
     """The observed leaders of step k + 1 (lockstep sensors only; None at the last step)."""
 
 
+@dataclass(slots=True)
+class TeamObservation:
+    """Every follower's FollowerObservation of step k, stacked: what the sim server sends at step k.
+
+    One array per kind of row for the whole team, so the world fills it and the wire encodes it
+    with a few numpy calls per step instead of a few per follower; :meth:`observation` unstacks
+    follower i's (equal, field for field, to World.observe_all()[i]). Not frozen: one is built
+    every step, and a frozen dataclass's __init__ (object.__setattr__ per field) costs ~2 us.
+    """
+
+    step: int
+    t: float
+    """Sample time [s]."""
+    position: np.ndarray
+    """p^f, shape (N, 3) [m; world], float32-rounded (as FollowerObservation.position)."""
+    velocity: np.ndarray
+    """v^f, shape (N, 3) [m/s; world], float32-rounded."""
+    detections: np.ndarray
+    """Follower 0's detections, then follower 1's, ..., shape (sum of detection_counts, 3) [m; world]."""
+    detection_counts: list
+    """How many rows of ``detections`` are follower i's, (N,) ints."""
+    leader_rows: np.ndarray
+    """Per follower in id order: its observed leaders' positions, their velocities, then (with the
+    look-ahead) the same two of step k + 1; shape (sum of leader_counts, 3) [m, m/s; world]."""
+    leader_counts: list
+    """Per follower, the row counts of those blocks: (|N_i^l|, velocities, next positions, next velocities)."""
+    ahead_t: float | None = None
+    """t_{k+1} [s] when the rows carry the look-ahead, else None (the last step)."""
+
+    def observation(self, i: int) -> FollowerObservation:
+        """Follower i's observation, as its own FollowerObservation (views of the stacked rows)."""
+        d0 = sum(self.detection_counts[:i])
+        r0 = sum(sum(c) for c in self.leader_counts[:i])
+        n_lp, n_lv, n_lp1, n_lv1 = self.leader_counts[i]
+        r1 = r0 + n_lp
+        r2 = r1 + n_lv
+        r3 = r2 + n_lp1
+        rows = self.leader_rows
+        ahead = None if self.ahead_t is None else LeaderLookahead(self.ahead_t, rows[r2:r3], rows[r3:r3 + n_lv1])
+        return FollowerObservation(
+            follower=i, step=self.step, t=self.t, position=self.position[i].copy(), velocity=self.velocity[i].copy(),
+            detections=self.detections[d0:d0 + self.detection_counts[i]], leader_positions=rows[r0:r1],
+            leader_velocities=rows[r1:r2], ahead=ahead)
+
+
 @dataclass(frozen=True, slots=True)
 class ConsensusMessage:
     """What follower j tells its G^f neighbours at step k (see docs/discretization.md)."""
@@ -107,3 +153,44 @@ class FollowerStatus:
     """v_i^col [m/s; world] (eq. 8)."""
     consensus_ratio: float
     """max |p_i^d - p_j^d| / rho_ij over edges and axes at this sample."""
+
+
+@dataclass(slots=True)
+class TeamStatus:
+    """Every follower's FollowerStatus at one step, as columns: row i is follower i's.
+
+    What the sim server decodes from the N status attachments at once (protocol.wire.decode_team_status);
+    the fields mean what FollowerStatus's do, with a leading axis of length N. Not frozen, as
+    TeamObservation (one every step).
+    """
+
+    estimate: np.ndarray
+    """p^d, (N, 3) [m; world]."""
+    leader_average: np.ndarray
+    """z, (N, 3) [m; world]."""
+    distance_error: np.ndarray
+    """e^d, (N,) [m]."""
+    distance_funnel: np.ndarray
+    """rho^d, (N,) [m]."""
+    velocity_error: np.ndarray
+    """e^v, (N,) [m/s]."""
+    velocity_funnel: np.ndarray
+    """rho^v, (N,) [m/s]."""
+    command: np.ndarray
+    """u^f, (N, 3) [m/s^2; world]."""
+    repulsive_velocity: np.ndarray
+    """v^col, (N, 3) [m/s; world]."""
+    consensus_ratio: np.ndarray
+    """(N,)."""
+
+    def __len__(self) -> int:
+        return self.distance_error.shape[0]
+
+    def status(self, i: int) -> FollowerStatus:
+        """Follower i's row as a FollowerStatus."""
+        return FollowerStatus(
+            estimate=self.estimate[i].copy(), leader_average=self.leader_average[i].copy(),
+            distance_error=float(self.distance_error[i]), distance_funnel=float(self.distance_funnel[i]),
+            velocity_error=float(self.velocity_error[i]), velocity_funnel=float(self.velocity_funnel[i]),
+            command=self.command[i].copy(), repulsive_velocity=self.repulsive_velocity[i].copy(),
+            consensus_ratio=float(self.consensus_ratio[i]))

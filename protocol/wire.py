@@ -19,11 +19,13 @@ from __future__ import annotations
 import math
 import struct
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 from pymavlink.dialects.v20 import common as _mav2
 
-from protocol.messages import ConsensusMessage, FollowerObservation, FollowerStatus, LeaderLookahead
+from protocol.messages import (ConsensusMessage, FollowerObservation, FollowerStatus, LeaderLookahead, TeamObservation,
+                               TeamStatus)
 
 __all__ = [
     "WIRE_VERSION", "WireError", "Kind", "Header",
@@ -35,6 +37,7 @@ __all__ = [
     "encode_status", "encode_status_values", "decode_status", "COUNTER_FIELDS", "RATIO_FIELDS",
     "read_sensors", "read_estimate", "estimate_message",
     "encode_setpoint", "decode_setpoint",
+    "encode_sensors_team", "read_setpoint", "check_status", "decode_team_status",
 ]
 
 WIRE_VERSION = 3
@@ -173,6 +176,68 @@ def encode_sensors(obs: FollowerObservation, endpoint: MavlinkEndpoint) -> bytes
         blocks = (det, lp, lv, lp1, lv1)
     return b"".join((_header(Kind.SENSORS, obs.follower, obs.step), _SENSORS_T.pack(obs.t, len(frame)), frame,
                      counts, *[b.tobytes() for b in blocks]))
+
+
+# The sim server's encoder for the whole team. It frames LOCAL_POSITION_NED itself, as pymavlink's
+# pack does (MAVLink 2, unsigned: header, the payload without its trailing zero bytes, CRC-16/MCRF4XX
+# of all but the magic plus the message's CRC extra): building and packing a pymavlink message
+# costs ~3.4 us a follower, this ~0.3. The message's id, layout and CRC extra come from pymavlink.
+_LPN = _mav2.MAVLink_local_position_ned_message  # payload <Iffffff: time_boot_ms, x, y, z, vx, vy, vz
+_MAV2_HEAD = struct.Struct("<BBBBBBBHB")  # magic 0xFD, payload length, incompat, compat, seq, system, component, id
+_SENSORS_TAIL = struct.Struct("<H" + _BLOCKS.format[1:])  # the frame's CRC, then the row counts
+_NED6 = np.array([1, 0, 2, 4, 3, 5])  # world (position, velocity) columns in NED order; z's sign flips after
+if _mav2.mcrf4xx is not None:
+    _crc16 = _mav2.mcrf4xx
+else:  # pymavlink without fastcrc: its pure-Python CRC
+    def _crc16(data: bytes, crc: int) -> int:
+        acc = _mav2.x25crc()
+        acc.crc = crc
+        acc.accumulate(bytes(data))
+        return acc.crc
+
+
+@lru_cache(maxsize=256)
+def _mav2_head(msg_id: int, length: int, seq: int, system: int, component: int) -> tuple[bytes, int]:
+    """An unsigned MAVLink 2 header, and the CRC-16 state after it (the CRC covers all but its magic)."""
+    head = _MAV2_HEAD.pack(0xFD, length, 0, 0, seq, system, component, msg_id & 0xFFFF, msg_id >> 16)
+    return head, _crc16(head[1:], 0xFFFF)
+
+
+def encode_sensors_team(team: TeamObservation, endpoint: MavlinkEndpoint) -> list[bytes]:
+    """:func:`encode_sensors` of every follower's observation in ``team``, byte for byte, in follower order.
+
+    One numpy pass builds the N LOCAL_POSITION_NED payloads (float32, NED); each follower's message is
+    then three struct packs and one join over slices of the team's row blocks.
+    """
+    mav = endpoint.mav
+    n = team.position.shape[0]
+    if mav.signing.sign_outgoing:  # a signed frame: pymavlink signs it
+        return [encode_sensors(team.observation(i), endpoint) for i in range(n)]
+    pay = np.empty((n, 7), dtype="<f4")
+    pay.view("<u4")[:, 0] = int(round(team.t * 1000.0)) & 0xFFFFFFFF  # time_boot_ms
+    pay[:, 1:] = np.concatenate((team.position, team.velocity), axis=1)[:, _NED6]  # exact: float32 values
+    down = pay[:, 3::3]
+    np.negative(down, out=down)  # a sign flip, as world_to_ned's -z
+    payloads = pay.tobytes()
+    det = _rows(team.detections).tobytes()
+    rows = _rows(team.leader_rows).tobytes()
+    ahead, t1 = (0, 0.0) if team.ahead_t is None else (1, team.ahead_t)
+    step, t, n_det = team.step, team.t, team.detection_counts
+    seq, system, component = mav.seq, mav.srcSystem, mav.srcComponent
+    head, sensors, tail, extra = _SENSORS_HEAD.pack, Kind.SENSORS, _SENSORS_TAIL.pack, bytes((_LPN.crc_extra,))
+    size = _LPN.unpacker.size
+    out = []
+    d0 = r0 = 0
+    for i, (n_lp, n_lv, n_lp1, n_lv1) in enumerate(team.leader_counts):
+        p = payloads[size * i:size * (i + 1)].rstrip(b"\0") or b"\0"  # MAVLink 2 keeps at least one byte
+        mav_head, crc = _mav2_head(_LPN.id, len(p), seq, system, component)
+        d1 = d0 + 24 * n_det[i]
+        r1 = r0 + 24 * (n_lp + n_lv + n_lp1 + n_lv1)
+        out.append(b"".join((head(_MAGIC, WIRE_VERSION, sensors, i, step, 0, t, len(p) + 12), mav_head, p,
+                             tail(_crc16(p + extra, crc), n_det[i], n_lp, n_lv, ahead, t1, n_lp1, n_lv1),
+                             det[d0:d1], rows[r0:r1])))
+        d0, r0 = d1, r1
+    return out
 
 
 def decode_sensors(buf: bytes, endpoint: MavlinkEndpoint) -> FollowerObservation:
@@ -327,6 +392,63 @@ def decode_setpoint(buf: bytes, endpoint: MavlinkEndpoint, *, follower: int) -> 
     if not (math.isfinite(msg.afx) and math.isfinite(msg.afy) and math.isfinite(msg.afz)):
         raise WireError("nonfinite", f"setpoint: acceleration ({msg.afx}, {msg.afy}, {msg.afz})")
     return np.array(ned_to_world((msg.afx, msg.afy, msg.afz)), dtype=np.float64)
+
+
+# The sim server's decoder: every valid setpoint of a step is one whole MAVLink 2 frame (the payload
+# ends in coordinate_frame = 1, so it is never trimmed), read with one struct call; pymavlink's decode
+# (~5 us, a message object each) is left for the frames this does not accept, so every refusal
+# still comes from decode_setpoint with its reason.
+_SP = _mav2.MAVLink_set_position_target_local_ned_message
+_SP_FRAME = struct.Struct(_MAV2_HEAD.format + _SP.unpacker.format[1:] + "H")  # header, whole payload, CRC
+
+
+def read_setpoint(buf: bytes, endpoint: MavlinkEndpoint, *, follower: int) -> tuple[float, float, float]:
+    """:func:`decode_setpoint`'s acceleration [m/s^2; world] as a tuple; WireError for the same refusals."""
+    if len(buf) == _SP_FRAME.size:
+        (magic, length, incompat, _compat, _seq, _system, _component, id_lo, id_hi, _boot_ms, _x, _y, _z, _vx, _vy, _vz,
+         afx, afy, afz, _yaw, _yaw_rate, type_mask, target_system, target_component, frame, crc) = _SP_FRAME.unpack(buf)
+        if (magic == 0xFD and length == _SP.unpacker.size and incompat == 0 and (id_hi << 16 | id_lo) == _SP.id
+                and frame == MAV_FRAME_LOCAL_NED and type_mask == ACCEL_ONLY_TYPE_MASK
+                and target_system == vehicle_system_id(follower) and target_component == AUTOPILOT_COMPONENT
+                and math.isfinite(afx) and math.isfinite(afy) and math.isfinite(afz)
+                and crc == _crc16(bytes((_SP.crc_extra,)), _crc16(buf[1:-2], 0xFFFF))):
+            return afy, afx, -afz  # ned_to_world
+    return tuple(decode_setpoint(buf, endpoint, follower=follower).tolist())
+
+
+_STATUS_SIZE = _HEADER.size + _STATUS.size
+_STATUS_PREFIX = _MAGIC + bytes((WIRE_VERSION, Kind.STATUS))
+_STATUS_ROW = np.dtype([("header", "V12"), ("floats", "<f8", (_STATUS_FLOATS,)),
+                        ("counters", "<u8", (len(COUNTER_FIELDS),)), ("ratios", "<f8", (len(RATIO_FIELDS),))])
+assert _STATUS_ROW.itemsize == _STATUS_SIZE
+
+
+def check_status(buf: bytes, *, follower: int, step: int) -> bytes:
+    """``buf`` when it is a well-formed STATUS of ``follower`` for ``step``; WireError otherwise.
+
+    The reasons are decode_status's (truncated, bad_magic, bad_version, wrong_kind), then
+    wrong_follower and wrong_step. Decode the accepted ones of a step with :func:`decode_team_status`.
+    """
+    if len(buf) != _STATUS_SIZE or buf[:4] != _STATUS_PREFIX:
+        decode_status(buf)  # it raises, naming what is wrong (length, magic, version or kind)
+    _magic, _version, _kind, f, k, _exchange = _HEADER.unpack_from(buf)
+    if f != follower:
+        raise WireError("wrong_follower", f"status of follower {f}, expected {follower}")
+    if k != step:
+        raise WireError("wrong_step", f"status of step {k} while serving step {step}")
+    return buf
+
+
+def decode_team_status(bufs: list[bytes]) -> TeamStatus:
+    """Follower i's STATUS as row i of the columns, for N messages checked by :func:`check_status`.
+
+    One numpy view of the N messages joined: the same float64 numbers as decode_status's.
+    """
+    f = np.frombuffer(b"".join(bufs), dtype=_STATUS_ROW)["floats"]
+    return TeamStatus(
+        estimate=f[:, 0:3], leader_average=f[:, 3:6], distance_error=f[:, 6], distance_funnel=f[:, 7],
+        velocity_error=f[:, 8], velocity_funnel=f[:, 9], command=f[:, 10:13], repulsive_velocity=f[:, 13:16],
+        consensus_ratio=f[:, 16])
 
 
 def encode_status(*, follower: int, step: int, status: FollowerStatus, counters: dict) -> bytes:
