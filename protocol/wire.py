@@ -259,9 +259,13 @@ def read_sensors(buf: bytes, endpoint: MavlinkEndpoint) -> tuple:
     if magic != _MAGIC or version != WIRE_VERSION or kind != Kind.SENSORS:
         _read_header(buf, Kind.SENSORS, "sensors")
     off = _SENSORS_HEAD.size
-    msg = endpoint.decode(buf[off:off + flen], "sensors.LOCAL_POSITION_NED")
-    if msg.get_type() != "LOCAL_POSITION_NED":
-        raise WireError("wrong_message", f"sensors: carries {msg.get_type()}, expected LOCAL_POSITION_NED")
+    frame = buf[off:off + flen]
+    ned = _read_local_position(frame)
+    if ned is None:  # anything but a whole unsigned frame: pymavlink decides, and names the refusal
+        msg = endpoint.decode(frame, "sensors.LOCAL_POSITION_NED")
+        if msg.get_type() != "LOCAL_POSITION_NED":
+            raise WireError("wrong_message", f"sensors: carries {msg.get_type()}, expected LOCAL_POSITION_NED")
+        ned = (msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz)
     off += flen
     if off + _BLOCKS.size > len(buf):
         raise WireError("truncated", "sensors: row counts missing")
@@ -281,9 +285,10 @@ def read_sensors(buf: bytes, endpoint: MavlinkEndpoint) -> tuple:
     if has_ahead:
         b3 = b2 + n_lp1
         ahead = (t1, rows[b2:b3], rows[b3:])
+    x, y, z, vx, vy, vz = ned
     # LOCAL_NED -> world, as ned_to_world
-    return (follower, step, t, np.array((msg.y, msg.x, -msg.z), dtype=np.float64),
-            np.array((msg.vy, msg.vx, -msg.vz), dtype=np.float64), rows[:n_det], rows[n_det:b1], rows[b1:b2], ahead)
+    return (follower, step, t, np.array((y, x, -z), dtype=np.float64), np.array((vy, vx, -vz), dtype=np.float64),
+            rows[:n_det], rows[n_det:b1], rows[b1:b2], ahead)
 
 
 # ---- follower -> G^f neighbours ----------------------------------------------------
@@ -414,6 +419,24 @@ def read_setpoint(buf: bytes, endpoint: MavlinkEndpoint, *, follower: int) -> tu
                 and crc == _crc16(bytes((_SP.crc_extra,)), _crc16(buf[1:-2], 0xFFFF))):
             return afy, afx, -afz  # ned_to_world
     return tuple(decode_setpoint(buf, endpoint, follower=follower).tolist())
+
+
+# The follower's reader of its own state, the same way: a whole unsigned LOCAL_POSITION_NED frame in one
+# struct call, anything else (a trimmed payload, a signed frame, another message) through pymavlink.
+_LPN_FRAME = struct.Struct(_MAV2_HEAD.format + _LPN.unpacker.format[1:] + "H")  # header, whole payload, CRC
+_LPN_CRC_EXTRA = bytes((_LPN.crc_extra,))
+
+
+def _read_local_position(frame: bytes) -> tuple | None:
+    """(x, y, z, vx, vy, vz) [NED] of a whole, unsigned, CRC-valid LOCAL_POSITION_NED frame; None otherwise."""
+    if len(frame) != _LPN_FRAME.size:
+        return None
+    magic, length, incompat, _compat, _seq, _system, _component, id_lo, id_hi, _boot_ms, *ned, crc = \
+        _LPN_FRAME.unpack(frame)
+    if (magic == 0xFD and length == _LPN.unpacker.size and incompat == 0 and (id_hi << 16 | id_lo) == _LPN.id
+            and crc == _crc16(_LPN_CRC_EXTRA, _crc16(frame[1:-2], 0xFFFF))):
+        return ned
+    return None
 
 
 _STATUS_SIZE = _HEADER.size + _STATUS.size

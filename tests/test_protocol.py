@@ -236,3 +236,48 @@ def test_the_servers_setpoint_and_status_readers_agree_with_the_decoders_and_ref
         with pytest.raises(wire.WireError) as err:
             wire.check_status(buf, follower=follower, step=step)
         assert err.value.reason == reason
+
+
+def _flip_a_bit(rng, frame: bytes) -> bytes:
+    b = bytearray(frame)
+    b[int(rng.integers(0, len(b)))] ^= 1 << int(rng.integers(0, 8))
+    return bytes(b)
+
+
+def test_the_one_call_mavlink_readers_agree_with_pymavlink_on_good_trimmed_and_corrupted_frames():
+    """wire.read_setpoint (server) and the LOCAL_POSITION_NED reader of wire.read_sensors (follower) take
+    whole unsigned frames in one struct call: each frame they accept, pymavlink accepts with the same
+    numbers, and each one they do not goes to pymavlink (so refusals keep its verdict)."""
+    rng = np.random.default_rng(11)
+    server = wire.MavlinkEndpoint(system=1, component=wire.AUTOPILOT_COMPONENT)
+    vehicle = wire.MavlinkEndpoint(system=3, component=wire.ONBOARD_COMPONENT)
+    parser = wire.MavlinkEndpoint(system=9, component=1)
+    fast = {"setpoint": 0, "lpn": 0}
+    for i in range(1500):
+        accel = rng.normal(size=3) * 10.0
+        if i % 9 == 0:
+            accel[:] = 0.0
+        sp = wire.encode_setpoint(vehicle, follower=2, t=float(rng.uniform(0, 50)), accel=accel)
+        v = rng.normal(size=6).astype(np.float32).astype(np.float64)
+        if i % 7 == 0:
+            v[3:] = 0.0  # trailing zeros: a trimmed payload, which only pymavlink reads
+        lpn = server.mav.local_position_ned_encode(int(rng.integers(0, 2**32)), *v).pack(server.mav)
+        if i % 3 == 0:
+            sp, lpn = _flip_a_bit(rng, sp), _flip_a_bit(rng, lpn)
+        try:
+            want = tuple(wire.decode_setpoint(sp, server, follower=2).tolist())
+        except wire.WireError as err:
+            want = err.reason
+        try:
+            got = wire.read_setpoint(sp, server, follower=2)
+        except wire.WireError as err:
+            got = err.reason
+        assert got == want
+        ned = wire._read_local_position(lpn)
+        if ned is not None:
+            msg = parser.decode(lpn, "lpn")
+            assert msg.get_type() == "LOCAL_POSITION_NED"
+            assert tuple(ned) == (msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz)
+            fast["lpn"] += 1
+        fast["setpoint"] += isinstance(want, tuple)
+    assert fast["lpn"] > 500 and fast["setpoint"] > 500  # the fast paths were exercised, not only the fallbacks
