@@ -64,7 +64,9 @@ class _Step0:
     """
 
     def __init__(self, sc):
-        self.obs = World(sc, sc.seed).observe_all(ahead=True)[0]
+        world = World(sc, sc.seed)
+        self.team = world.observe_team(ahead=True)
+        self.obs = world.observe_all(ahead=True)[0]
         ctrl = make_controller(scenario=sc, follower=0)
         self.msg = ctrl.begin(self.obs)
         self.counters = ctrl.report()
@@ -72,23 +74,30 @@ class _Step0:
             estimate=self.obs.position, leader_average=self.obs.position, distance_error=0.1, distance_funnel=1.0,
             velocity_error=0.1, velocity_funnel=1.0, command=self.obs.velocity, repulsive_velocity=self.obs.velocity,
             consensus_ratio=0.5)
+        self.values = [*self.obs.position.tolist(), *self.obs.position.tolist(), 0.1, 1.0, 0.1, 1.0,
+                       *self.obs.velocity.tolist(), *self.obs.velocity.tolist(), 0.5]
         self.server_ep = wire.MavlinkEndpoint(system=wire.vehicle_system_id(0), component=wire.AUTOPILOT_COMPONENT)
         self.own_ep = wire.MavlinkEndpoint(system=wire.vehicle_system_id(0), component=wire.ONBOARD_COMPONENT)
 
-    def sensors(self) -> bytes:
-        return wire.encode_sensors(self.obs, self.server_ep)
+    def sensors(self) -> list[bytes]:
+        """Every follower's SENSORS of the step, as the sim server encodes them (one pass for the team)."""
+        return wire.encode_sensors_team(self.team, self.server_ep)
 
-    def read_setpoint(self, setpoint: bytes, status: bytes) -> None:
-        wire.decode_setpoint(setpoint, self.server_ep, follower=0)
-        wire.decode_status(status)
+    def read_setpoint(self, setpoint: bytes, status: bytes, k: int) -> bytes:
+        """The server's check of one follower's answer; returns the status for :meth:`read_statuses`."""
+        wire.read_setpoint(setpoint, self.server_ep, follower=0)
+        return wire.check_status(status, follower=0, step=k)
+
+    def read_statuses(self, statuses: list) -> None:
+        wire.decode_team_status(statuses)
 
     def answer(self, sensors: bytes, estimates: list, k: int) -> tuple[bytes, bytes]:
         """A follower's wire work of one step with a fixed answer: every decode and encode, no control law."""
-        obs = wire.decode_sensors(sensors, self.own_ep)
+        obs = wire.read_sensors(sensors, self.own_ep)
         for buf in estimates:
-            wire.decode_estimate(buf)
-        return (wire.encode_setpoint(self.own_ep, follower=0, t=obs.t, accel=obs.velocity),
-                wire.encode_status(follower=0, step=k, status=self.status, counters=self.counters))
+            wire.read_estimate(buf)
+        return (wire.encode_setpoint(self.own_ep, follower=0, t=obs[2], accel=obs[4].tolist()),
+                wire.encode_status_values(follower=0, step=k, values=self.values, counters=self.counters))
 
     def estimate(self) -> bytes:
         return wire.encode_estimate(self.msg, 0)
@@ -100,7 +109,7 @@ def _server(a) -> dict:
     n, steps = a.followers, a.steps
     pre, each, post = (f * a.server_work_us * 1e-6 for f in SERVER_SPLIT)
     each /= n
-    sensors = step0.sensors()
+    sensors = step0.sensors()  # one per follower
     with zenoh.open(zenoh_config(listen=[a.listen], gossip=False)) as s:
         pubs = [s.declare_publisher(keys.sensors(i), **_OPTS) for i in range(n)]
         sub = s.declare_subscriber(keys.all_setpoints())
@@ -114,16 +123,19 @@ def _server(a) -> dict:
             time.sleep(0.01)
         time.sleep(0.5)  # the neighbours' subscriptions travel over links that exist already
         t0, c0 = time.perf_counter(), time.process_time()
-        for _ in range(steps):
+        for k in range(steps):
             _busy(pre)
-            for p in pubs:
-                p.put(step0.sensors() if a.codecs else sensors)
+            for p, buf in zip(pubs, step0.sensors() if a.codecs else sensors):
+                p.put(buf)
             _busy(post)
+            statuses = []
             for _ in range(n):
                 smp = sub.recv()
                 if a.codecs:
-                    step0.read_setpoint(smp.payload.to_bytes(), smp.attachment.to_bytes())
+                    statuses.append(step0.read_setpoint(smp.payload.to_bytes(), smp.attachment.to_bytes(), k))
                 _busy(each)
+            if a.codecs:
+                step0.read_statuses(statuses)
         wall, cpu = time.perf_counter() - t0, time.process_time() - c0
         for x in (tokens, sub, *pubs):
             x.undeclare()
@@ -135,7 +147,7 @@ def _follower(a) -> dict:
     i, steps = a.follower, a.steps
     before, after = (f * a.follower_work_us * 1e-6 for f in FOLLOWER_SPLIT)
     step0 = _Step0(load_scenario(a.scenario))  # before the clock starts
-    setpoint, status = step0.answer(step0.sensors(), [], 0)
+    setpoint, status = step0.answer(step0.sensors()[i], [], 0)
     estimate = step0.estimate()
     with zenoh.open(zenoh_config(listen=[a.listen], connect=[a.server, *a.peer], gossip=False)) as s:
         pub_sp = s.declare_publisher(keys.setpoint(i), **_OPTS)
