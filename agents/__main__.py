@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import resource
 import sys
 import time
 
@@ -85,7 +84,7 @@ def main(argv: list[str] | None = None) -> int:
     import zenoh
 
     from agents.runtime import FollowerProcess, FollowerStopped
-    from protocol.transport import zenoh_config
+    from protocol.transport import peak_rss_mib, zenoh_config
 
     cfg = zenoh_config(listen=[args.listen or "tcp/127.0.0.1:0"],
                        connect=args.connect or (args.server + args.peer),
@@ -107,7 +106,7 @@ def main(argv: list[str] | None = None) -> int:
             proc.wait_server_gone(args.timeout)
             cpu = time.process_time()
             loop = cpu - (proc.loop_cpu_start or 0.0)
-            rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+            rss = peak_rss_mib()
             print(f"done: {answered} steps answered, cpu {cpu:.3f} s, loop cpu {loop:.3f} s "
                   f"({1e6 * loop / max(answered, 1):.0f} us/step), "
                   f"peak RSS {rss:.1f} MiB, "

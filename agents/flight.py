@@ -42,7 +42,6 @@ import argparse
 import json
 import math
 import os
-import resource
 import signal
 import sys
 import time
@@ -51,7 +50,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from protocol.transport import undeclare_all
+from protocol.transport import peak_rss_mib, undeclare_all
 
 __all__ = ["main", "routes_here", "without_zenoh_link", "FlightFollower", "aged_message", "clamp_accel"]
 
@@ -624,7 +623,7 @@ def main(argv: list[str] | None = None) -> int:
             summary = f.report(t_end)
             f.close()
         cpu = time.process_time()
-        rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+        rss = peak_rss_mib()
         summary.update(cpu_s=round(cpu, 3), peak_rss_mib=round(rss, 1), wall_s=round(t_end, 3))
         print(("done: " if code == 0 else "stopped: ") + json.dumps(summary), flush=True)
         return code

@@ -9,44 +9,16 @@ the same trajectory bit for bit.
 
 from __future__ import annotations
 
-import math
 import time
 
 import numpy as np
 
 from agents.controllers import make_controller
-from launch.metrics import Recorder
+from launch.metrics import Recorder, _estimate_target, true_estimate_target
 from protocol.messages import mavlink_float, merge_counters
 from sim_server.world import World
 
 __all__ = ["run_inprocess", "true_estimate_target"]
-
-
-def true_estimate_target(scenario, leaders: np.ndarray) -> np.ndarray:
-    """(1/N) sum_i (1/|N_i^l|) sum_{j in N_i^l} p_j^l: the point Theorem 1 says every p_i^d reaches.
-
-    On Python floats, summed in numpy's order (from 0, rows in turn, then divided by the count),
-    so it equals ``np.mean([leaders[s].mean(axis=0) for s in leader_sets], axis=0)`` bit for bit.
-    """
-    return _estimate_target(scenario.leader_sets, np.asarray(leaders, dtype=np.float64).tolist())
-
-
-def _estimate_target(leader_sets: list[list[int]], rows: list) -> np.ndarray:
-    """:func:`true_estimate_target` from the 0-based leader sets and the leaders as lists of rows."""
-    a0 = a1 = a2 = 0.0
-    for s in leader_sets:
-        x = y = z = 0.0
-        for j in s:
-            r = rows[j]
-            x += r[0]
-            y += r[1]
-            z += r[2]
-        k = len(s) or math.nan  # an empty set has no mean (numpy: NaN)
-        a0 += x / k
-        a1 += y / k
-        a2 += z / k
-    n = len(leader_sets)
-    return np.array([a0 / n, a1 / n, a2 / n], dtype=np.float64)
 
 
 def run_inprocess(scenario, *, seed: int, progress=None, logger=None) -> tuple[Recorder, dict, float, str | None]:

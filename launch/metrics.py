@@ -16,7 +16,7 @@ import numpy as np
 from protocol.messages import TeamStatus
 from sim_server.world import hull_centre, hull_inradius, inside_hull
 
-__all__ = ["Recorder", "write_outputs", "SUMMARY_KEYS"]
+__all__ = ["Recorder", "write_outputs", "SUMMARY_KEYS", "true_estimate_target"]
 
 SUMMARY_KEYS = (
     "scenario", "engine", "seed", "duration_s", "dt_s", "steps", "wall_s", "rtf", "min_distance_m",
@@ -101,6 +101,33 @@ def _inside_tetrahedra(P: np.ndarray, V: np.ndarray) -> tuple[np.ndarray, np.nda
     lam = (q[..., 0] + q[..., 1] + q[..., 2]) / det[:, None, None]
     l0, l1, l2 = lam[..., 0], lam[..., 1], lam[..., 2]
     return (l0 > 0.0) & (l1 > 0.0) & (l2 > 0.0) & (1.0 - (l0 + l1 + l2) > 0.0), det
+
+
+def true_estimate_target(scenario, leaders: np.ndarray) -> np.ndarray:
+    """(1/N) sum_i (1/|N_i^l|) sum_{j in N_i^l} p_j^l: the point Theorem 1 says every p_i^d reaches.
+
+    On Python floats, summed in numpy's order (from 0, rows in turn, then divided by the count),
+    so it equals ``np.mean([leaders[s].mean(axis=0) for s in leader_sets], axis=0)`` bit for bit.
+    """
+    return _estimate_target(scenario.leader_sets, np.asarray(leaders, dtype=np.float64).tolist())
+
+
+def _estimate_target(leader_sets: list[list[int]], rows: list) -> np.ndarray:
+    """:func:`true_estimate_target` from the 0-based leader sets and the leaders as lists of rows."""
+    a0 = a1 = a2 = 0.0
+    for s in leader_sets:
+        x = y = z = 0.0
+        for j in s:
+            r = rows[j]
+            x += r[0]
+            y += r[1]
+            z += r[2]
+        k = len(s) or math.nan  # an empty set has no mean (numpy: NaN)
+        a0 += x / k
+        a1 += y / k
+        a2 += z / k
+    n = len(leader_sets)
+    return np.array([a0 / n, a1 / n, a2 / n], dtype=np.float64)
 
 
 class Recorder:

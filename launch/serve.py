@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import resource
 import sys
 import time
 from pathlib import Path
@@ -46,11 +45,11 @@ def serve(sc, *, seed: int, run_id: str, out: Path, zenoh_cfg, stall_timeout_s: 
     """Run the server to the end (or to a fault); write the outputs; return (exit code, summary)."""
     import zenoh
 
-    from launch.inprocess import _estimate_target
-    from launch.metrics import Recorder, write_outputs
+    from launch.metrics import Recorder, _estimate_target, write_outputs
     from launch.progress import StatusProgress
     from protocol import wire
     from protocol.keys import RunKeys
+    from protocol.transport import peak_rss_mib
     from sim_server.server import LockstepServer, RunStopped
 
     keys = RunKeys(run_id)
@@ -119,7 +118,7 @@ def serve(sc, *, seed: int, run_id: str, out: Path, zenoh_cfg, stall_timeout_s: 
         "server_pid": os.getpid(),
         "server_cpu_s": time.process_time(),
         "server_loop_cpu_s": time.process_time() - cpu0 if cpu0 is not None else None,
-        "server_peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+        "server_peak_rss_mib": peak_rss_mib(),
     }
     summary = rec.summary(wall_s=wall, counters=server.merged_counters(), status="failed" if error else "ok",
                           error=error, extra=extra)

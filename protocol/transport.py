@@ -31,7 +31,8 @@ import socket
 
 import zenoh
 
-__all__ = ["zenoh_config", "free_loopback_endpoint", "die_with_parent", "undeclare_all", "LOCKSTEP_ZENOH_RUNTIME"]
+__all__ = ["zenoh_config", "free_loopback_endpoint", "die_with_parent", "undeclare_all", "LOCKSTEP_ZENOH_RUNTIME",
+           "peak_rss_mib"]
 
 LOCKSTEP_ZENOH_RUNTIME = ("(rx: (handover: app), tx: (handover: app), acc: (handover: app), "
                           "net: (handover: app), app: (worker_threads: 1))")
@@ -145,3 +146,21 @@ def die_with_parent(expected_parent: int | None = None) -> None:
         return
     if expected_parent is not None and os.getppid() != expected_parent:
         os.kill(os.getpid(), signal.SIGTERM)
+
+
+def peak_rss_mib() -> float:
+    """This process's own peak resident set size [MiB]: VmHWM of /proc/self/status.
+
+    Not getrusage's ru_maxrss: Linux keeps the larger of it and the parent's at fork across exec,
+    so every child of a launcher that holds 200 MiB would report at least 200 MiB.
+    """
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0

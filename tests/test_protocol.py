@@ -281,3 +281,16 @@ def test_the_one_call_mavlink_readers_agree_with_pymavlink_on_good_trimmed_and_c
             fast["lpn"] += 1
         fast["setpoint"] += isinstance(want, tuple)
     assert fast["lpn"] > 500 and fast["setpoint"] > 500  # the fast paths were exercised, not only the fallbacks
+
+
+def test_a_child_reports_its_own_peak_rss_not_its_parents():
+    # getrusage's ru_maxrss would carry this process's 400 MiB over to the child it forks
+    import subprocess
+    import sys
+
+    ballast = bytearray(400 * 1024 * 1024)  # zero-filled, so every page is resident
+    code = "from protocol.transport import peak_rss_mib; import resource; " \
+           "print(peak_rss_mib(), resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
+    own, inherited = (float(x) for x in out.stdout.split())
+    assert len(ballast) and own < 200.0 < 400.0 <= inherited
