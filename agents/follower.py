@@ -81,7 +81,10 @@ def _finite_rows(a) -> bool:
 @kernel
 def _all_finite(pos, vel, det) -> bool:
     """Own state (3,) (3,) and detections (K, 3) all finite."""
-    return _finite_rows(pos.reshape(1, 3)) and _finite_rows(vel.reshape(1, 3)) and _finite_rows(det)
+    for m in range(3):
+        if not (math.isfinite(pos[m]) and math.isfinite(vel[m])):
+            return False
+    return _finite_rows(det)
 
 
 @kernel
