@@ -440,16 +440,20 @@ class Follower:
         barrier of rho_v(t_k + h), so a sampled step can never carry the predicted error past the
         funnel, however stiff the barrier is there. As h -> 0 this is eq. (10) at t_k.
         """
-        out = self.command_values()
-        u = out[0:3].copy()
-        status = FollowerStatus(
+        self.command_values()
+        status = self.last_status()
+        return status.command, status
+
+    def last_status(self) -> FollowerStatus:
+        """The FollowerStatus of the last :meth:`command_values` (new arrays, not views of its buffer)."""
+        out = self._out
+        return FollowerStatus(
             estimate=self.estimate_k, leader_average=np.array(self._z, dtype=np.float64),
             distance_error=float(out[_O_E_D]), distance_funnel=float(out[_O_RHO_D]),
-            velocity_error=float(out[_O_E_V]), velocity_funnel=float(out[_O_RHO_V]), command=u,
+            velocity_error=float(out[_O_E_V]), velocity_funnel=float(out[_O_RHO_V]), command=out[0:3].copy(),
             repulsive_velocity=out[_O_VCOL:_O_VCOL + 3].copy(),
             consensus_ratio=float(self.estimator.last_ratio_max),
         )
-        return u, status
 
     def command_values(self) -> np.ndarray:
         """:meth:`command` without the objects: u (3), e_d, rho_d, e_v, rho_v, v_col (3), in a

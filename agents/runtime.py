@@ -30,6 +30,7 @@ import zenoh
 
 from agents.controllers import make_controller
 from protocol import wire
+from protocol.messages import FollowerObservation
 from protocol.keys import SERVER_ROLE, RunKeys, follower_name
 from protocol.transport import undeclare_all
 
@@ -217,8 +218,8 @@ class FollowerProcess:
         sent: for logging, which must not and cannot change what was sent.
         """
         ctrl = self.controller
-        if on_step is None and hasattr(ctrl, "exchange_received") and ctrl.substeps == 1:
-            return self._run_arrays()
+        if hasattr(ctrl, "exchange_received") and ctrl.substeps == 1:
+            return self._run_arrays(on_step)
         buf = self.join()
         self.loop_cpu_start = time.process_time()
         steps = self.sc.steps
@@ -268,9 +269,9 @@ class FollowerProcess:
                 return answered
             buf = self._recv(self._sub_sensors)
 
-    def _run_arrays(self) -> int:
-        """:meth:`run` for the proposed controller with one exchange per step and no logging: the same
-        calls of the same step code, fed from the wire's arrays instead of message objects."""
+    def _run_arrays(self, on_step) -> int:
+        """:meth:`run` for the proposed controller with one exchange per step: the same calls of the
+        same step code, fed from the wire's arrays instead of message objects (built for ``on_step`` only)."""
         ctrl = self.controller
         est = ctrl.estimator
         nb_estimate, nb_drift, nb_degree = est.received
@@ -302,14 +303,20 @@ class FollowerProcess:
                 nb_degree[r] = deg
             ctrl.exchange_received()
             u = ctrl.command_values()[0:3].tolist()
+            counters = ctrl.report()
             pub_sp.put(wire.encode_setpoint(ep, follower=me, t=t, accel=u),
                        attachment=wire.encode_status_values(follower=me, step=k, values=ctrl.status_values(),
-                                                            counters=ctrl.report()))
+                                                            counters=counters))
             answered += 1
+            status = ctrl.last_status() if on_step is not None else None  # before prepare() moves on to k + 1
             if ahead is not None and k < steps:
                 t1, lp1, lv1 = ahead
                 pub_est.put(encode_estimate(ctrl.prepare(k + 1, t1, lp1, lv1), 0))
                 prepared = k + 1
+            if on_step is not None:
+                on_step(k, t, FollowerObservation(follower=me, step=k, t=t, position=pos, velocity=vel,
+                                                  detections=det, leader_positions=lp, leader_velocities=lv),
+                        status, counters)
             if k >= steps:
                 return answered
             buf = self._recv(sub_sensors)
