@@ -17,10 +17,10 @@ rho_ij(t) (element-wise, Table 1). The sampled scheme (docs/discretization.md):
 * so sum_i p_i^d moves by sum_i D_i exactly: 1^T B = 0 survives sampling and the
   average tracks (1/N) sum z_i as in Theorem 1.
 
-The estimator runs on Python floats (a follower has at most a few edges times
-three axes: numpy's per-call overhead would dominate); every element (edge,
-axis) is computed from its own numbers only, so both ends of an edge obtain
-the same root and flow bit for bit, whatever their degrees.
+The estimator's exchange is one compiled kernel over a few scalars per element (a
+follower has at most a few edges times three axes: numpy's per-call overhead would
+dominate); every element (edge, axis) is computed from its own numbers only, so both
+ends of an edge obtain the same root and flow bit for bit, whatever their degrees.
 """
 
 from __future__ import annotations

@@ -14,6 +14,11 @@ One control step k, in this order (the tick order of every engine):
                              ``consensus_substeps`` exchanges are done;
   3. ``command()``        -> (u_k, FollowerStatus): the acceleration to hold over
                              [t_k, t_k + h).
+
+The arithmetic of each step is in compiled kernels (``_physical_command`` here,
+``_consensus_update`` in agents/consensus.py, the leader filters'), transliterated
+from the float code they replaced so every number is unchanged; ``NUMBA_DISABLE_JIT=1``
+runs the same source as plain Python (tests/test_engines.py compares the two).
 """
 
 from __future__ import annotations
@@ -246,9 +251,11 @@ def _load_kernels(f) -> None:
 class Follower:
     """Follower ``follower`` of ``scenario``: the whole per-agent controller.
 
-    The step runs on Python floats (3-vectors as lists): the observation's arrays
-    are read once in :meth:`begin`, and numpy arrays are built only for what
-    leaves the follower (messages, command, status).
+    The step's arithmetic runs in compiled kernels (agents._jit) over the state arrays
+    ``_phys``, ``_cnt`` and the estimator's; the methods only move numbers in and out.
+    Besides the object interface above, a transport may call the same steps on arrays
+    (``sense_state``, ``exchange_received``, ``command_values``, ``status_values``,
+    ``last_status``): agents/runtime.py does, and gets the same numbers.
     """
 
     def __init__(self, *, scenario, follower: int):

@@ -62,11 +62,11 @@ def complementary_step(y, v, x1, x2, c) -> None:
 
 
 class _FlatState:
-    """x1 (position) and x2 (velocity) as flat lists, shaped like the samples on read-out."""
+    """x1 (position) and x2 (velocity) as flat float64 arrays, shaped like the samples on read-out."""
 
     _shape: tuple = (0, 3)
-    _x1: list | None = None
-    _x2: list | None = None
+    _x1: np.ndarray | None = None
+    _x2: np.ndarray | None = None
 
     @property
     def position(self) -> np.ndarray | None:
