@@ -30,6 +30,7 @@ import math
 import numpy as np
 
 from agents._jit import kernel
+from agents.funnels import initial_width, recovered_width
 from protocol.messages import ConsensusMessage
 
 __all__ = ["ConsensusEstimator", "solve_edge_barrier", "node_drift"]
@@ -155,11 +156,11 @@ def _consensus_update(t, p, dr, nb_estimate, nb_drift, nb_degree, orient, edges,
                 if ratio >= ratio_max:
                     # re-initialise the breached element's funnel from the current error, as Table 1 does at t = 0
                     breaches += 1
-                    r0 = abs(delta) / widen_ratio if widen else gain * abs(delta) + offset
+                    r0 = recovered_width(delta, gain, offset, widen, widen_ratio)
                     edges[0, e] = r0
                     edges[1, e] = t0 = t
             else:
-                edges[0, e] = r0 = gain * abs(delta) + offset  # Table 1's rho(0)
+                edges[0, e] = r0 = initial_width(delta, gain, offset)  # Table 1's rho(0)
                 edges[1, e] = t0 = t
             if t0 != t0_next:
                 t0_next = t0

@@ -14,6 +14,8 @@ import math
 
 import numpy as np
 
+from agents._jit import kernel
+
 __all__ = [
     "error_map",
     "error_map_jacobian",
@@ -23,6 +25,9 @@ __all__ = [
     "initial_funnel",
     "recovered_funnel",
     "transformed_distance",
+    "initial_width",
+    "recovered_width",
+    "transformed_scalar",
 ]
 
 
@@ -77,16 +82,38 @@ def exponential_funnel(t, rho0, rho_inf, lam):
     return (rho0 - rho_inf) * np.exp(-lam * t) + rho_inf
 
 
+@kernel
+def initial_width(error: float, gain: float, offset: float) -> float:
+    """:func:`initial_funnel` of one scalar error (the step kernels call this one)."""
+    return gain * abs(error) + offset
+
+
+@kernel
+def recovered_width(error: float, gain: float, offset: float, widen: bool, ratio: float) -> float:
+    """:func:`recovered_funnel` of one scalar error; ``widen`` is mode == "widen"."""
+    return abs(error) / ratio if widen else gain * abs(error) + offset
+
+
+@kernel
+def transformed_scalar(ratio: float) -> float:
+    """:func:`transformed_distance` of one scalar ratio: inf at 1, NaN past it (numpy's log1p there)."""
+    if ratio < 1.0:
+        return -math.log1p(-ratio)
+    return math.inf if ratio == 1.0 else math.nan
+
+
 def initial_funnel(error, gain, offset):
     """Table 1's rho(0) = gain * |e(0)| + offset, so the error starts strictly inside."""
     if isinstance(error, float):
-        return gain * abs(error) + offset
+        return initial_width(error, gain, offset)
     return gain * np.abs(error) + offset
 
 
 def recovered_funnel(error, gain, offset, mode, ratio):
     """A breached funnel's new width: Table 1's initial rule, or the error widened to e/rho = ratio."""
-    mag = abs(error) if isinstance(error, float) else np.abs(error)
+    if isinstance(error, float):
+        return recovered_width(error, gain, offset, mode != "reinitialise", ratio)
+    mag = np.abs(error)
     if mode == "reinitialise":
         return gain * mag + offset
     return mag / ratio
@@ -95,7 +122,5 @@ def recovered_funnel(error, gain, offset, mode, ratio):
 def transformed_distance(ratio):
     """epsilon = ln(1/(1 - e/rho)) for e/rho in [0, 1) (eqs. 7, 9, 10)."""
     if isinstance(ratio, float):
-        if ratio < 1.0:
-            return -math.log1p(-ratio)
-        return math.inf if ratio == 1.0 else math.nan
+        return transformed_scalar(ratio)
     return -np.log1p(-ratio)
