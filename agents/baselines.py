@@ -202,8 +202,8 @@ class PrescribedTimeContainment:
             if filt is not None:
                 (filt._reset_flat if obs.step == 0 else filt._update_flat)(lp, lv)
                 y = filt._x1
-            self._z = _mean_rows(y)
-            self._zdot = _mean_rows(lv if self._measured else filt._x2)
+            self._z = _mean_rows(np.asarray(y, dtype=np.float64))
+            self._zdot = _mean_rows(np.asarray(lv if self._measured else filt._x2, dtype=np.float64))
         else:
             self.counters["rejected_observations"] += 1
             if self.obs is None:

@@ -28,6 +28,7 @@ import numpy as np
 
 from agents._jit import kernel
 from agents.consensus import ConsensusEstimator, _consensus_update
+from agents.funnels import initial_width, recovered_width, transformed_scalar
 from agents.leader_filter import KIND_COMPLEMENTARY, complementary_step, differentiator_step, make_leader_filter
 from agents.tracking import _hold_eps, _reference_gain, _repulsive, _unit3
 from protocol.messages import ConsensusMessage, FollowerObservation, FollowerStatus
@@ -35,20 +36,7 @@ from protocol.messages import ConsensusMessage, FollowerObservation, FollowerSta
 __all__ = ["Follower", "FollowerStatus"]
 
 
-_isfinite = math.isfinite
 
-
-def _mean_rows(flat: list) -> list:
-    """Mean over the rows of a flat (K, 3) list exactly as numpy's mean(axis=0): 0 + rows in order, / K."""
-    k = len(flat) // 3
-    if k == 0:
-        return [math.nan, math.nan, math.nan]
-    s0 = s1 = s2 = 0.0
-    for r in range(0, 3 * k, 3):
-        s0 += flat[r]
-        s1 += flat[r + 1]
-        s2 += flat[r + 2]
-    return [s0 / k, s1 / k, s2 / k]
 
 # The physical layer's state between samples (Follower._phys), its constants (Follower._prm_phys), its
 # counters (Follower._cnt) and what a sample reports (_physical_command's ``out``): index names.
@@ -57,20 +45,6 @@ _N_PHYS = 9
 _C_DIST, _C_VEL, _C_CONTACT, _C_NONFINITE = 0, 1, 2, 3
 _O_U, _O_E_D, _O_RHO_D, _O_E_V, _O_RHO_V, _O_VCOL = 0, 3, 4, 5, 6, 7  # _O_U and _O_VCOL: 3 each
 _N_OUT = 10
-
-
-@kernel
-def _recovered(e: float, gain: float, offset: float, widen: float, ratio: float) -> float:
-    """agents.funnels.recovered_funnel for a scalar error: widen (1.0) to e/rho = ratio, or re-initialise."""
-    return abs(e) / ratio if widen != 0.0 else gain * abs(e) + offset
-
-
-@kernel
-def _transformed(ratio: float) -> float:
-    """agents.funnels.transformed_distance for a scalar ratio: ln(1/(1 - r)), inf at 1, NaN past it."""
-    if ratio < 1.0:
-        return -math.log1p(-ratio)
-    return math.inf if ratio == 1.0 else math.nan
 
 
 @kernel
@@ -99,7 +73,7 @@ def _all_finite_rows(a, b) -> bool:
 
 
 @kernel
-def _mean3(x) -> tuple[float, float, float]:
+def _mean_rows(x) -> tuple[float, float, float]:
     """Mean over the rows of a flat (K, 3) array exactly as numpy's mean(axis=0): 0 + rows in order, / K."""
     k = x.shape[0] // 3
     if k == 0:
@@ -119,11 +93,11 @@ def _filtered_average(kind, lp, lv, x1, x2, c, measured):
         complementary_step(lp, lv, x1, x2, c)
     else:
         differentiator_step(lp, x1, x2, c)
-    z0, z1, z2 = _mean3(x1)
+    z0, z1, z2 = _mean_rows(x1)
     if measured:
-        zd0, zd1, zd2 = _mean3(lv.ravel())
+        zd0, zd1, zd2 = _mean_rows(lv.ravel())
     else:
-        zd0, zd1, zd2 = _mean3(x2)
+        zd0, zd1, zd2 = _mean_rows(x2)
     return z0, z1, z2, zd0, zd1, zd2
 
 
@@ -135,9 +109,11 @@ def _physical_command(step, t, h, pd, pn, pos, vel, det, st, prm, cnt, out):
     st, cnt updated in place; out: u (3), e_d, rho_d, e_v, rho_v, v_col (3).
     """
     (ratio_max, d0_gain, d0_offset, k_d, lambda_d, rho_d_inf, eta, v0_gain, v0_offset, rho_v_inf, lambda_v,
-     k_v, gamma, two_r, gap_floor, far_gain, decay, hk_v, d_widen, v_widen, recovery_ratio) = (
+     k_v, gamma, two_r, gap_floor, far_gain, decay, hk_v, recovery_ratio) = (
         prm[0], prm[1], prm[2], prm[3], prm[4], prm[5], prm[6], prm[7], prm[8], prm[9], prm[10], prm[11],
-        prm[12], prm[13], prm[14], prm[15], prm[16], prm[17], prm[18], prm[19], prm[20])
+        prm[12], prm[13], prm[14], prm[15], prm[16], prm[17], prm[20])
+    d_widen = prm[18] != 0.0
+    v_widen = prm[19] != 0.0
     r0 = (pn[0] - pd[0]) / h
     r1 = (pn[1] - pd[1]) / h
     r2 = (pn[2] - pd[2]) / h
@@ -151,18 +127,18 @@ def _physical_command(step, t, h, pd, pn, pos, vel, det, st, prm, cnt, out):
         cnt[_C_CONTACT] += contacts
         predict = False
     if step == 0:
-        st[_RHO_D] = d0_gain * abs(e_d) + d0_offset  # Table 1's rho(0)
+        st[_RHO_D] = initial_width(e_d, d0_gain, d0_offset)  # Table 1's rho(0)
     rho_d = st[_RHO_D]
     r_d = e_d / rho_d
     if r_d > st[_PEAK_D]:
         st[_PEAK_D] = r_d
     if r_d >= ratio_max:
         cnt[_C_DIST] += 1
-        rho_d = _recovered(e_d, d0_gain, d0_offset, d_widen, recovery_ratio)
+        rho_d = recovered_width(e_d, d0_gain, d0_offset, d_widen, recovery_ratio)
         st[_RHO_D] = rho_d
         r_d = e_d / rho_d
         predict = False
-    eps_d = _transformed(r_d)
+    eps_d = transformed_scalar(r_d)
     s = _reference_gain(eps_d, r_d, rho_d, k_d, lambda_d, rho_d_inf)
     vr0 = s * ud0 + r0 + eta * c0
     vr1 = s * ud1 + r1 + eta * c1
@@ -172,7 +148,7 @@ def _physical_command(step, t, h, pd, pn, pos, vel, det, st, prm, cnt, out):
     w2 = vr2 - vel[2]
     e_v = math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
     if step == 0:
-        st[_RHO_V0] = v0_gain * abs(e_v) + v0_offset
+        st[_RHO_V0] = initial_width(e_v, v0_gain, v0_offset)
         st[_T_V0] = t
     rho_v = (st[_RHO_V0] - rho_v_inf) * math.exp(-lambda_v * (t - st[_T_V0])) + rho_v_inf
     r_v = e_v / rho_v
@@ -180,7 +156,7 @@ def _physical_command(step, t, h, pd, pn, pos, vel, det, st, prm, cnt, out):
         st[_PEAK_V] = r_v
     if r_v >= ratio_max:
         cnt[_C_VEL] += 1
-        st[_RHO_V0] = _recovered(e_v, v0_gain, v0_offset, v_widen, recovery_ratio)
+        st[_RHO_V0] = recovered_width(e_v, v0_gain, v0_offset, v_widen, recovery_ratio)
         st[_T_V0] = t
         rho_v = st[_RHO_V0]
     # eq. (10) at t_k + h: w = (v_r - v)(t_k) + predicted step of v_r; u = k_v eps(e+/rho_v+) w/|w|
@@ -313,15 +289,6 @@ class Follower:
         self._measured = self.velocity_source == "measured"
         _load_kernels(self)
 
-    @property
-    def rho_d(self) -> float:
-        """The distance funnel rho_d for the coming sample [m]."""
-        return float(self._phys[_RHO_D])
-
-    @property
-    def peak_ratio(self) -> dict:
-        return {"distance": float(self._phys[_PEAK_D]), "velocity": float(self._phys[_PEAK_V])}
-
     # -- counters, with the estimator's -----------------------------------------------
     def report(self) -> dict:
         c = self._cnt.tolist()
@@ -346,17 +313,14 @@ class Follower:
     def _leader_average(self, step: int, lp: np.ndarray, lv: np.ndarray):
         """z_i and its velocity from the observed leaders (L, 3) each, through the leader filter."""
         filt = self.filter
-        if filt is not None and step == 0:
-            filt._reset_flat(lp, lv)
-            x1, x2 = filt._x1, filt._x2
-            z = _mean_rows(x1.tolist())
-            zdot = _mean_rows(lv.ravel().tolist() if self._measured else x2.tolist())
-            return z, zdot
         if filt is None:
-            return _mean_rows(lp.ravel().tolist()), _mean_rows(lv.ravel().tolist())
+            return _mean_rows(lp.ravel()), _mean_rows(lv.ravel())
+        if step == 0:
+            filt._reset_flat(lp, lv)
+            return _mean_rows(filt._x1), _mean_rows(lv.ravel() if self._measured else filt._x2)
         z0, z1, z2, zd0, zd1, zd2 = _filtered_average(filt._kind, lp, lv, filt._x1, filt._x2, filt._c,
                                                       self._measured)
-        return [z0, z1, z2], [zd0, zd1, zd2]
+        return (z0, z1, z2), (zd0, zd1, zd2)
 
     def begin(self, obs: FollowerObservation) -> ConsensusMessage:
         """Take step k's observation; return exchange 0's message for the G^f neighbours.
