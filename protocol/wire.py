@@ -399,44 +399,49 @@ def decode_setpoint(buf: bytes, endpoint: MavlinkEndpoint, *, follower: int) -> 
     return np.array(ned_to_world((msg.afx, msg.afy, msg.afz)), dtype=np.float64)
 
 
-# The sim server's decoder: every valid setpoint of a step is one whole MAVLink 2 frame (the payload
-# ends in coordinate_frame = 1, so it is never trimmed), read with one struct call; pymavlink's decode
-# (~5 us, a message object each) is left for the frames this does not accept, so every refusal
-# still comes from decode_setpoint with its reason.
-_SP = _mav2.MAVLink_set_position_target_local_ned_message
-_SP_FRAME = struct.Struct(_MAV2_HEAD.format + _SP.unpacker.format[1:] + "H")  # header, whole payload, CRC
+# The one-call MAVLink readers of the two per-step messages: a whole (untrimmed), unsigned MAVLink 2
+# frame of the expected message whose CRC checks is read with one struct call over pymavlink's own
+# layout and CRC extra; pymavlink's decode (~5 us, a message object each) is left for every other
+# frame, so each refusal still comes from it, with its reason.
+def _frame_reader(msg) -> tuple[struct.Struct, bytes]:
+    """The struct of a whole frame of pymavlink message class ``msg`` (header, payload, CRC) and its CRC extra."""
+    return struct.Struct(_MAV2_HEAD.format + msg.unpacker.format[1:] + "H"), bytes((msg.crc_extra,))
+
+
+def _whole_frame(buf: bytes, msg, frame: struct.Struct, crc_extra: bytes) -> tuple | None:
+    """The payload fields of ``buf`` if it is a whole, unsigned, CRC-valid frame of ``msg``; None otherwise."""
+    if len(buf) != frame.size:
+        return None
+    magic, length, incompat, _compat, _seq, _system, _component, id_lo, id_hi, *fields, crc = frame.unpack(buf)
+    if (magic == 0xFD and length == msg.unpacker.size and incompat == 0 and (id_hi << 16 | id_lo) == msg.id
+            and crc == _crc16(crc_extra, _crc16(buf[1:-2], 0xFFFF))):
+        return fields
+    return None
+
+
+_SP = _mav2.MAVLink_set_position_target_local_ned_message  # its payload ends in coordinate_frame = 1: never trimmed
+_SP_FRAME, _SP_CRC_EXTRA = _frame_reader(_SP)
+_LPN_FRAME, _LPN_CRC_EXTRA = _frame_reader(_LPN)
 
 
 def read_setpoint(buf: bytes, endpoint: MavlinkEndpoint, *, follower: int) -> tuple[float, float, float]:
     """:func:`decode_setpoint`'s acceleration [m/s^2; world] as a tuple; WireError for the same refusals."""
-    if len(buf) == _SP_FRAME.size:
-        (magic, length, incompat, _compat, _seq, _system, _component, id_lo, id_hi, _boot_ms, _x, _y, _z, _vx, _vy, _vz,
-         afx, afy, afz, _yaw, _yaw_rate, type_mask, target_system, target_component, frame, crc) = _SP_FRAME.unpack(buf)
-        if (magic == 0xFD and length == _SP.unpacker.size and incompat == 0 and (id_hi << 16 | id_lo) == _SP.id
-                and frame == MAV_FRAME_LOCAL_NED and type_mask == ACCEL_ONLY_TYPE_MASK
+    f = _whole_frame(buf, _SP, _SP_FRAME, _SP_CRC_EXTRA)
+    if f is not None:
+        _boot_ms, _x, _y, _z, _vx, _vy, _vz, afx, afy, afz, _yaw, _yaw_rate, type_mask, target_system, \
+            target_component, frame = f
+        if (frame == MAV_FRAME_LOCAL_NED and type_mask == ACCEL_ONLY_TYPE_MASK
                 and target_system == vehicle_system_id(follower) and target_component == AUTOPILOT_COMPONENT
-                and math.isfinite(afx) and math.isfinite(afy) and math.isfinite(afz)
-                and crc == _crc16(bytes((_SP.crc_extra,)), _crc16(buf[1:-2], 0xFFFF))):
+                and math.isfinite(afx) and math.isfinite(afy) and math.isfinite(afz)):
             return afy, afx, -afz  # ned_to_world
     return tuple(decode_setpoint(buf, endpoint, follower=follower).tolist())
 
 
-# The follower's reader of its own state, the same way: a whole unsigned LOCAL_POSITION_NED frame in one
-# struct call, anything else (a trimmed payload, a signed frame, another message) through pymavlink.
-_LPN_FRAME = struct.Struct(_MAV2_HEAD.format + _LPN.unpacker.format[1:] + "H")  # header, whole payload, CRC
-_LPN_CRC_EXTRA = bytes((_LPN.crc_extra,))
-
-
 def _read_local_position(frame: bytes) -> tuple | None:
-    """(x, y, z, vx, vy, vz) [NED] of a whole, unsigned, CRC-valid LOCAL_POSITION_NED frame; None otherwise."""
-    if len(frame) != _LPN_FRAME.size:
-        return None
-    magic, length, incompat, _compat, _seq, _system, _component, id_lo, id_hi, _boot_ms, *ned, crc = \
-        _LPN_FRAME.unpack(frame)
-    if (magic == 0xFD and length == _LPN.unpacker.size and incompat == 0 and (id_hi << 16 | id_lo) == _LPN.id
-            and crc == _crc16(_LPN_CRC_EXTRA, _crc16(frame[1:-2], 0xFFFF))):
-        return ned
-    return None
+    """(x, y, z, vx, vy, vz) [NED] of a whole, unsigned, CRC-valid LOCAL_POSITION_NED frame; None otherwise
+    (the follower's own state: a trimmed payload, a signed frame or another message go to pymavlink)."""
+    f = _whole_frame(frame, _LPN, _LPN_FRAME, _LPN_CRC_EXTRA)
+    return None if f is None else f[1:]
 
 
 _STATUS_SIZE = _HEADER.size + _STATUS.size
