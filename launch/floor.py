@@ -33,7 +33,6 @@ from agents.controllers import make_controller
 from launch.processes import child_env, graph_endpoints
 from protocol import wire
 from protocol.keys import RunKeys, follower_name
-from protocol.messages import FollowerStatus
 from protocol.scenario import load_scenario
 from protocol.transport import die_with_parent, free_loopback_endpoint, zenoh_config
 from sim_server.world import World
@@ -70,10 +69,8 @@ class _Step0:
         ctrl = make_controller(scenario=sc, follower=0)
         self.msg = ctrl.begin(self.obs)
         self.counters = ctrl.report()
-        self.status = FollowerStatus(
-            estimate=self.obs.position, leader_average=self.obs.position, distance_error=0.1, distance_funnel=1.0,
-            velocity_error=0.1, velocity_funnel=1.0, command=self.obs.velocity, repulsive_velocity=self.obs.velocity,
-            consensus_ratio=0.5)
+        # a STATUS's 17 numbers in wire order (estimate, leader average, e_d, rho_d, e_v, rho_v, u, v_col,
+        # consensus ratio), fixed: the probe measures their packing, not their values
         self.values = [*self.obs.position.tolist(), *self.obs.position.tolist(), 0.1, 1.0, 0.1, 1.0,
                        *self.obs.velocity.tolist(), *self.obs.velocity.tolist(), 0.5]
         self.server_ep = wire.MavlinkEndpoint(system=wire.vehicle_system_id(0), component=wire.AUTOPILOT_COMPONENT)
