@@ -71,16 +71,39 @@ def test_setpoint_known_bytes():
 
 
 def test_every_setpoint_packs_as_a_freshly_built_pymavlink_message():
-    """encode_setpoint refills one message object per endpoint: the bytes must be a new message's."""
-    ep = wire.MavlinkEndpoint(system=3, component=wire.ONBOARD_COMPONENT)
+    """encode_setpoint frames the message itself: the bytes must be pymavlink's pack of a new message,
+    for any endpoint and sequence number, zeros and float32 overflow included; a signing endpoint's
+    frames are pymavlink's own (signed, 13 bytes longer)."""
     rng = np.random.default_rng(7)
-    for _ in range(200):
-        follower, t, accel = int(rng.integers(0, 5)), float(rng.uniform(0.0, 30.0)), rng.normal(size=3) * 5.0
-        an, ae, ad = wire.world_to_ned(accel)
-        fresh = ep.mav.set_position_target_local_ned_encode(
-            int(round(t * 1000.0)), follower + 1, wire.AUTOPILOT_COMPONENT, wire.MAV_FRAME_LOCAL_NED,
-            wire.ACCEL_ONLY_TYPE_MASK, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, an, ae, ad, 0.0, 0.0).pack(ep.mav)
-        assert wire.encode_setpoint(ep, follower=follower, t=t, accel=accel) == fresh
+    specials = [np.zeros(3), np.array([0.0, -0.0, 1e-45]), np.array([3.4e38, -3.4e38, 1e-300])]
+    for system, component, seq in ((3, wire.ONBOARD_COMPONENT, 0), (1, 1, 255), (250, 191, 17)):
+        ep = wire.MavlinkEndpoint(system=system, component=component)
+        ref = wire.MavlinkEndpoint(system=system, component=component)
+        ep.mav.seq = ref.mav.seq = seq
+        for n in range(200):
+            follower, t = int(rng.integers(0, 5)), float(rng.uniform(0.0, 5e6))
+            accel = specials[n] if n < len(specials) else rng.normal(size=3) * 10.0 ** rng.integers(-3, 3)
+            an, ae, ad = wire.world_to_ned(accel)
+            fresh = ref.mav.set_position_target_local_ned_encode(
+                int(round(t * 1000.0)) & 0xFFFFFFFF, follower + 1, wire.AUTOPILOT_COMPONENT, wire.MAV_FRAME_LOCAL_NED,
+                wire.ACCEL_ONLY_TYPE_MASK, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, an, ae, ad, 0.0, 0.0).pack(ref.mav)
+            assert wire.encode_setpoint(ep, follower=follower, t=t, accel=accel) == fresh
+    for huge in (3.5e38, -1e300):  # beyond float32: refused by both, never sent as inf
+        with pytest.raises(OverflowError):
+            ref.mav.set_position_target_local_ned_encode(0, 1, 1, 1, 3135, 0, 0, 0, 0, 0, 0, huge, 0, 0, 0, 0).pack(ref.mav)
+        with pytest.raises(OverflowError):
+            wire.encode_setpoint(ep, follower=0, t=0.0, accel=[0.0, huge, 0.0])
+    signed = wire.MavlinkEndpoint(system=2, component=wire.ONBOARD_COMPONENT)
+    signed.mav.signing.secret_key = bytes(range(32))
+    signed.mav.signing.sign_outgoing = True
+    signed.mav.signing.link_id = 1
+    signed.mav.signing.timestamp = 1000
+    buf = wire.encode_setpoint(signed, follower=1, t=0.25, accel=[1.0, 2.0, 3.0])
+    plain = wire.encode_setpoint(wire.MavlinkEndpoint(system=2, component=wire.ONBOARD_COMPONENT),
+                                 follower=1, t=0.25, accel=[1.0, 2.0, 3.0])
+    assert buf[2] & 0x01 and len(buf) == len(plain) + 13  # MAVLINK_IFLAG_SIGNED, a 13-byte signature
+    assert buf[10:-15] == plain[10:-2]  # the same payload
+    assert signed.mav.signing.timestamp > 1000  # pymavlink signed it (its timestamp moved on)
 
 
 @pytest.mark.parametrize("reason", sorted(set(bad_setpoints()) - {"valid"}))
