@@ -18,6 +18,8 @@ __all__ = ["main"]
 
 
 def _parser() -> argparse.ArgumentParser:
+    from protocol.transport import SCHEDULING
+
     ap = argparse.ArgumentParser(prog="corral agent", description="One follower of a corral run, over Zenoh.")
     ap.add_argument("--scenario", default="paper-tuned", help="a TOML path or a bundled name")
     ap.add_argument("--duration", type=float, default=None, help="overrides run.duration_s [s]")
@@ -34,6 +36,8 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
                     help="client mode: a Zenoh router's endpoint (repeatable)")
     ap.add_argument("--zenoh-config", default=None, metavar="FILE", help="a full Zenoh configuration (JSON5)")
+    ap.add_argument("--scheduling", choices=SCHEDULING, default="normal",
+                    help="batch: this process under SCHED_BATCH (its wake-ups never preempt; protocol.transport.SCHEDULING)")
     ap.add_argument("--timeout", type=float, default=30.0,
                     help="give up after this long with nothing from the network [s]")
     ap.add_argument("--hello-period", type=float, default=0.02, help="join handshake repeat period [s]")
@@ -84,8 +88,10 @@ def main(argv: list[str] | None = None) -> int:
     import zenoh
 
     from agents.runtime import FollowerProcess, FollowerStopped
-    from protocol.transport import peak_rss_mib, zenoh_config
+    from protocol.transport import batch_scheduling, peak_rss_mib, zenoh_config
 
+    if args.scheduling == "batch":
+        batch_scheduling()  # before zenoh.open: Zenoh's threads inherit it
     cfg = zenoh_config(listen=[args.listen or "tcp/127.0.0.1:0"],
                        connect=args.connect or (args.server + args.peer),
                        client=bool(args.connect), config_file=args.zenoh_config, gossip=not args.no_gossip)

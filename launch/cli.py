@@ -35,6 +35,8 @@ def _add_run_flags(p: argparse.ArgumentParser) -> None:
 
 
 def _parser() -> argparse.ArgumentParser:
+    from protocol.transport import SCHEDULING
+
     ap = argparse.ArgumentParser(prog="corral", description="Distributed containment control (Bechlioulis 2024).")
     sub = ap.add_subparsers(dest="command", required=True)
     run = sub.add_parser("run", help="the sampled closed loop: each follower's own step code")
@@ -59,6 +61,9 @@ def _parser() -> argparse.ArgumentParser:
                      help="processes on one machine: graph (peers linked along G^f and to the server), "
                           "mesh (every pair of peers linked) or router (every process a client of a local router)")
     run.add_argument("--run-id", default=None, help="processes: the run's key namespace (default: fresh)")
+    run.add_argument("--scheduling", choices=SCHEDULING, default="batch",
+                     help="processes: batch (followers and the server's Zenoh threads under SCHED_BATCH; the "
+                          "default, docs/performance.md) or normal (the kernel's defaults)")
     ref = sub.add_parser("reference", help="the continuous-time closed loop, solved to tight tolerances")
     _add_run_flags(ref)
     bench = sub.add_parser("bench", help="benchmarks that print numbers (docs/performance.md)")
@@ -202,7 +207,8 @@ def _launch_options(args):
     from launch.processes import LaunchOptions
 
     return LaunchOptions(stall_timeout_s=args.stall_timeout, connect=args.connect, zenoh_config=args.zenoh_config,
-                         listen=args.listen, run_id=args.run_id, topology=args.topology)
+                         listen=args.listen, run_id=args.run_id, topology=args.topology,
+                         scheduling=args.scheduling)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -27,7 +27,7 @@ from agents.controllers import make_controller
 from launch.progress import ProgressBar
 from protocol import wire
 from protocol.keys import SERVER_ROLE, follower_name
-from protocol.transport import LOCKSTEP_ZENOH_RUNTIME, free_loopback_endpoint
+from protocol.transport import LOCKSTEP_ZENOH_RUNTIME, SCHEDULING, free_loopback_endpoint
 
 __all__ = ["run_processes", "LaunchOptions", "new_run_id", "TOPOLOGIES", "graph_endpoints", "child_env"]
 
@@ -82,6 +82,8 @@ class LaunchOptions:
     """Every process saves its part of the Rerun recording under this folder's rerun/."""
     rerun_url: str | None = None
     """Every process streams its part to the Rerun viewer at this URL."""
+    scheduling: str = "batch"
+    """One of protocol.transport.SCHEDULING: how the server and the followers ask to be scheduled."""
 
 
 class _Lines:
@@ -183,6 +185,9 @@ def run_processes(sc, *, scenario_arg: str, seed: int, duration: float | None, o
     router_cmd = None
     if opt.topology not in TOPOLOGIES:
         raise ValueError(f"topology: {opt.topology!r} is not one of {', '.join(TOPOLOGIES)}")
+    if opt.scheduling not in SCHEDULING:
+        raise ValueError(f"scheduling: {opt.scheduling!r} is not one of {', '.join(SCHEDULING)}")
+    common += ["--scheduling", opt.scheduling]
     per_follower: list[list[str]] = [[] for _ in range(n)]
     if opt.zenoh_config:
         net_server = net_follower = ["--zenoh-config", opt.zenoh_config]

@@ -19,6 +19,8 @@ __all__ = ["main", "serve"]
 
 
 def _parser() -> argparse.ArgumentParser:
+    from protocol.transport import SCHEDULING
+
     ap = argparse.ArgumentParser(prog="corral sim-server", description="The lockstep sim server of a corral run.")
     ap.add_argument("--scenario", default="paper-tuned")
     ap.add_argument("--duration", type=float, default=None)
@@ -30,6 +32,8 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--no-gossip", action="store_true",
                     help="peer mode: no gossip scouting (the followers link to their G^f neighbours themselves)")
     ap.add_argument("--zenoh-config", default=None, metavar="FILE")
+    ap.add_argument("--scheduling", choices=SCHEDULING, default="normal",
+                    help="batch: Zenoh's threads under SCHED_BATCH, the serving thread not (protocol.transport.SCHEDULING)")
     ap.add_argument("--stall-timeout", type=float, default=2.0,
                     help="a follower with no setpoint for this long has stalled [s]")
     ap.add_argument("--startup-timeout", type=float, default=60.0, help="all followers must join within this [s]")
@@ -41,7 +45,7 @@ def _parser() -> argparse.ArgumentParser:
 
 def serve(sc, *, seed: int, run_id: str, out: Path, zenoh_cfg, stall_timeout_s: float,
           startup_timeout_s: float, scenario_file: str, progress_out=None, rerun_dir=None,
-          rerun_url=None) -> tuple[int, dict]:
+          rerun_url=None, scheduling: str = "normal") -> tuple[int, dict]:
     """Run the server to the end (or to a fault); write the outputs; return (exit code, summary)."""
     import zenoh
 
@@ -49,7 +53,7 @@ def serve(sc, *, seed: int, run_id: str, out: Path, zenoh_cfg, stall_timeout_s: 
     from launch.progress import StatusProgress
     from protocol import wire
     from protocol.keys import RunKeys
-    from protocol.transport import peak_rss_mib
+    from protocol.transport import batch_scheduling, normal_scheduling, peak_rss_mib
     from sim_server.server import LockstepServer, RunStopped
 
     keys = RunKeys(run_id)
@@ -78,7 +82,10 @@ def serve(sc, *, seed: int, run_id: str, out: Path, zenoh_cfg, stall_timeout_s: 
     error = None
     wall = 0.0
     cpu0 = None
+    batch = scheduling == "batch" and batch_scheduling()  # Zenoh's threads, started by zenoh.open, inherit it
     with zenoh.open(zenoh_cfg) as session:
+        if batch:
+            normal_scheduling()  # this thread runs each step's serial section: it is not to wait for a wake-up
         server = LockstepServer(sc, seed=seed, session=session, keys=keys, stall_timeout_s=stall_timeout_s,
                                 startup_timeout_s=startup_timeout_s)
         server.open()
@@ -154,7 +161,7 @@ def main(argv: list[str] | None = None) -> int:
     code, summary = serve(sc, seed=seed, run_id=args.run_id, out=args.out, zenoh_cfg=cfg,
                           stall_timeout_s=args.stall_timeout, startup_timeout_s=args.startup_timeout,
                           scenario_file=args.scenario, progress_out=sys.stdout, rerun_dir=args.rerun_dir,
-                          rerun_url=args.rerun_url)
+                          rerun_url=args.rerun_url, scheduling=args.scheduling)
     if code:
         print(f"stopped: {summary['error']}", file=sys.stderr, flush=True)
     else:

@@ -32,7 +32,7 @@ import socket
 import zenoh
 
 __all__ = ["zenoh_config", "free_loopback_endpoint", "die_with_parent", "undeclare_all", "LOCKSTEP_ZENOH_RUNTIME",
-           "peak_rss_mib"]
+           "peak_rss_mib", "SCHEDULING", "batch_scheduling", "normal_scheduling"]
 
 LOCKSTEP_ZENOH_RUNTIME = ("(rx: (handover: app), tx: (handover: app), acc: (handover: app), "
                           "net: (handover: app), app: (worker_threads: 1))")
@@ -41,6 +41,33 @@ worker thread. A lockstep process has one message in flight at a time, so more t
 hand-offs: measured on 2 cores, RTF 0.40 vs 0.33 and 570 vs 720 us of CPU per follower step
 (docs/performance.md). Not for a router: a router process with it stopped forwarding after a few
 dozen steps (reproduced twice)."""
+
+
+SCHEDULING = ("batch", "normal")
+"""How the lockstep processes ask the kernel to schedule them (``corral run --scheduling``).
+
+``batch`` (the default): each follower process, and the sim server's Zenoh threads, run under
+SCHED_BATCH; the sim server's main thread, the serial section of every step, stays SCHED_OTHER.
+A thread woken under SCHED_BATCH does not preempt the running one, so a put that wakes its
+receiver no longer costs the sender an involuntary context switch: measured, 0.5-1.2 -> 0.02-0.16
+involuntary switches per step per main thread, 270 -> 220 us of CPU per follower step, RTF +11 %
+at N = 5, 1 kHz (docs/performance.md). Nothing but timing changes; no privilege is needed.
+``normal``: the kernel's defaults."""
+
+
+def batch_scheduling() -> bool:
+    """SCHED_BATCH for the calling thread and every thread it starts from now on (Zenoh's, once
+    ``zenoh.open`` runs after this). False where the platform has no such policy."""
+    if not hasattr(os, "SCHED_BATCH"):
+        return False
+    os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))
+    return True
+
+
+def normal_scheduling() -> None:
+    """SCHED_OTHER for the calling thread only (threads it started keep theirs)."""
+    if hasattr(os, "SCHED_OTHER"):
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
 
 
 def zenoh_config(*, listen: list[str] | None = None, connect: list[str] | None = None,

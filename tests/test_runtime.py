@@ -79,6 +79,18 @@ def _gone(pid: int) -> bool:
         return True
 
 
+def _policies(pid: int) -> dict[str, set[int]]:
+    """Scheduling policy of each thread of ``pid``, by thread name: {"main": {policy}, "app-0": {...}, ...}."""
+    out: dict[str, set[int]] = {}
+    for tid in os.listdir(f"/proc/{pid}/task"):
+        try:
+            name = "main" if int(tid) == pid else Path(f"/proc/{pid}/task/{tid}/comm").read_text().strip()
+            out.setdefault(name, set()).add(os.sched_getscheduler(int(tid)))
+        except (FileNotFoundError, ProcessLookupError):
+            continue  # a thread that just ended
+    return out
+
+
 def _finish(proc: subprocess.Popen, timeout: float) -> tuple[int, str, str]:
     try:
         o, e = proc.communicate(timeout=timeout)
@@ -116,6 +128,13 @@ def test_a_killed_follower_stops_the_run_with_its_name(tmp_path):
     proc = _launch(out, duration=20.0, run_id="kill")
     _wait_for(lambda: _sim_time(out) >= 0.25, 120, "the run to be under way")
     pids = _pids(out)
+    # the default scheduling (protocol.transport.SCHEDULING): every follower thread SCHED_BATCH; the
+    # server's Zenoh threads SCHED_BATCH, its main thread (each step's serial section) SCHED_OTHER
+    for role, pid in pids.items():
+        pol = _policies(pid)
+        zenoh_threads = set().union(*(p for name, p in pol.items() if name.startswith("app")))
+        assert zenoh_threads == {os.SCHED_BATCH}, (role, pol)
+        assert pol["main"] == {os.SCHED_OTHER if role == "server" else os.SCHED_BATCH}, (role, pol)
     os.kill(pids["f3"], signal.SIGKILL)
     code, _, stderr = _finish(proc, 60)
     assert code != 0
@@ -223,9 +242,10 @@ def test_the_follower_graph_decides_who_hears_whom(tmp_path):
 
 def test_ctrl_c_saves_the_partial_run_and_leaves_nothing(tmp_path):
     out = tmp_path / "run"
-    proc = _launch(out, duration=20.0, run_id="sigint")
+    proc = _launch(out, duration=20.0, run_id="sigint", extra=("--scheduling", "normal"))
     _wait_for(lambda: _joined(out), 120, "the followers to join")
     pids = _pids(out)
+    assert all(set().union(*_policies(p).values()) == {os.SCHED_OTHER} for p in pids.values())  # the kernel's defaults
     proc.send_signal(signal.SIGINT)
     code, _, _ = _finish(proc, 60)
     assert code != 0
