@@ -34,7 +34,8 @@ from launch.processes import child_env, graph_endpoints
 from protocol import wire
 from protocol.keys import RunKeys, follower_name
 from protocol.scenario import load_scenario
-from protocol.transport import die_with_parent, free_loopback_endpoint, zenoh_config
+from protocol.transport import (SCHEDULING, batch_scheduling, die_with_parent, free_loopback_endpoint,
+                                normal_scheduling, zenoh_config)
 from sim_server.world import World
 
 __all__ = ["run_floor", "SERVER_SPLIT", "FOLLOWER_SPLIT"]
@@ -107,7 +108,10 @@ def _server(a) -> dict:
     pre, each, post = (f * a.server_work_us * 1e-6 for f in SERVER_SPLIT)
     each /= n
     sensors = step0.sensors()  # one per follower
+    batch = a.scheduling == "batch" and batch_scheduling()  # as a real run's server (protocol.transport)
     with zenoh.open(zenoh_config(listen=[a.listen], gossip=False)) as s:
+        if batch:
+            normal_scheduling()
         pubs = [s.declare_publisher(keys.sensors(i), **_OPTS) for i in range(n)]
         sub = s.declare_subscriber(keys.all_setpoints())
         alive: set[str] = set()
@@ -146,6 +150,8 @@ def _follower(a) -> dict:
     step0 = _Step0(load_scenario(a.scenario))  # before the clock starts
     setpoint, status = step0.answer(step0.sensors()[i], [], 0)
     estimate = step0.estimate()
+    if a.scheduling == "batch":
+        batch_scheduling()  # as a real run's follower
     with zenoh.open(zenoh_config(listen=[a.listen], connect=[a.server, *a.peer], gossip=False)) as s:
         pub_sp = s.declare_publisher(keys.setpoint(i), **_OPTS)
         pub_est = s.declare_publisher(keys.estimate(i), **_OPTS)
@@ -180,11 +186,12 @@ def _follower(a) -> dict:
 
 
 def run_floor(sc, *, scenario_arg: str, steps: int, server_work_us: float = 0.0, follower_work_us: float = 0.0,
-              codecs: bool = False, timeout_s: float = 60.0) -> dict:
+              codecs: bool = False, timeout_s: float = 60.0, scheduling: str = "batch") -> dict:
     """One floor run of ``steps`` lockstep steps over ``sc``'s team and G^f; us per step and CPU per step.
 
     ``codecs``: every process also encodes and decodes its messages as a real run does (wire,
     pymavlink), from fixed numbers: the cost of the wire without the control law or the world.
+    ``scheduling``: as a real run's (protocol.transport.SCHEDULING).
     """
     n = sc.team.followers
     run_id = f"floor-{os.getpid()}-{time.monotonic_ns()}"
@@ -192,7 +199,7 @@ def run_floor(sc, *, scenario_arg: str, steps: int, server_work_us: float = 0.0,
     own, peers = graph_endpoints(sc.neighbors)
     common = [sys.executable, "-m", "launch.floor", "--run-id", run_id, "--steps", str(steps),
               "--timeout", repr(timeout_s), "--parent-pid", str(os.getpid()), "--scenario", scenario_arg,
-              *(["--codecs"] if codecs else [])]
+              "--scheduling", scheduling, *(["--codecs"] if codecs else [])]
     env = child_env(os.environ, lockstep=True)
     cmds = [common + ["--role", "server", "--followers", str(n), "--listen", server_ep,
                       "--server-work-us", repr(server_work_us)]]
@@ -230,6 +237,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--listen", required=True)
     ap.add_argument("--scenario", required=True)
     ap.add_argument("--codecs", action="store_true")
+    ap.add_argument("--scheduling", choices=SCHEDULING, default="batch")
     ap.add_argument("--followers", type=int, default=0)
     ap.add_argument("--follower", type=int, default=0)
     ap.add_argument("--server", default="")
