@@ -5,7 +5,8 @@ Sections (``--only`` picks some):
   processes  the distributed engine on paper-tuned at 1 kHz (each topology: graph, mesh, router): RTF, per-step
              latency percentiles, CPU per step of each kind of process, and the same run's digest
              check against the in-process engine; the default topology (graph) ``repeats`` times,
-             its median run shown with the RTF spread;
+             its median run shown with the RTF spread; then the default scheduling (batch) against
+             the kernel's (normal), alternated;
   floor      the transport floor: the processes run's messages with no control math (launch/floor.py), then
              with synthetic work per step at fractions of what the real run spends above that floor:
              how much CPU per step the control step may cost for RTF 1 on this machine;
@@ -62,13 +63,15 @@ def _inprocess(duration: float, repeats: int) -> None:
           f"RTF {duration / best:.2f} (best of {repeats}; target >= 20,000 follower-steps/s, RTF >= 4)")
 
 
-def _processes_run(scenario_arg: str, *, duration: float, topology: str, seed: int, out: Path) -> dict:
+def _processes_run(scenario_arg: str, *, duration: float, topology: str, seed: int, out: Path,
+                   scheduling: str = "batch") -> dict:
     from launch.processes import LaunchOptions, run_processes
 
     sc = load_scenario(scenario_arg, duration_s=duration)
     code, summary = run_processes(sc, scenario_arg=scenario_arg, seed=seed, duration=duration, out=out, quiet=True,
                                   options=LaunchOptions(topology=topology, startup_timeout_s=300.0,
-                                                        follower_timeout_s=300.0, stall_timeout_s=30.0))
+                                                        follower_timeout_s=300.0, stall_timeout_s=30.0,
+                                                        scheduling=scheduling))
     summary["_code"] = code
     return summary
 
@@ -119,7 +122,27 @@ def _processes(duration: float, repeats: int, root: Path) -> None:
         _runs(f"processes  paper-tuned N=5 1 kHz {topology:6s}", "paper-tuned", duration=duration, topology=topology,
               seed=sc.seed, out=root / f"processes-{topology}", repeats=repeats if topology == "graph" else 1,
               ref=ref)
+    _scheduling(duration, repeats, root, seed=sc.seed)
     print("  target: processes RTF >= 1.0 at N = 5, 1 kHz")
+
+
+def _scheduling(duration: float, repeats: int, root: Path, *, seed: int) -> None:
+    """The default scheduling (batch) against the kernel's (normal), runs alternated: their RTF ratio."""
+    rtf: dict[str, list[float]] = {"batch": [], "normal": []}
+    cpu: dict[str, list[float]] = {"batch": [], "normal": []}
+    for r in range(repeats):
+        for mode in ("normal", "batch"):
+            s = _processes_run("paper-tuned", duration=duration, topology="graph", seed=seed,
+                               out=root / f"scheduling-{mode}-{r}", scheduling=mode)
+            if s.get("status") != "ok":
+                print(f"processes  scheduling {mode}: run failed ({s.get('error')})")
+                return
+            rtf[mode].append(s["rtf"])
+            cpu[mode].append(statistics.mean(s["follower_cpu_s"].values()) / (s["steps"] + 1) * 1e6)
+    b, n = statistics.median(rtf["batch"]), statistics.median(rtf["normal"])
+    print(f"processes  paper-tuned N=5 1 kHz graph, scheduling batch vs normal (alternated, {repeats} each): RTF "
+          f"{b:.2f} vs {n:.2f} (x{b / n:.2f}), follower CPU per step {statistics.median(cpu['batch']):.0f} vs "
+          f"{statistics.median(cpu['normal']):.0f} us")
 
 
 def _floor(duration: float, root: Path) -> None:
