@@ -132,6 +132,7 @@ class MavlinkEndpoint:
     def __init__(self, *, system: int, component: int):
         self.mav = _mav2.MAVLink(None, srcSystem=system, srcComponent=component)
         self.parser = _mav2.MAVLink(None)
+        self._setpoint = None  # one SET_POSITION_TARGET_LOCAL_NED, refilled per setpoint (pack reads its fields)
 
     def decode(self, buf: bytes, what: str):
         try:
@@ -182,9 +183,6 @@ def encode_sensors(obs: FollowerObservation, endpoint: MavlinkEndpoint) -> bytes
 # of all but the magic plus the message's CRC extra): building and packing a pymavlink message
 # costs ~3.4 us a follower, this ~0.3. The message's id, layout and CRC extra come from pymavlink.
 _LPN = _mav2.MAVLink_local_position_ned_message  # payload <Iffffff: time_boot_ms, x, y, z, vx, vy, vz
-_SP = _mav2.MAVLink_set_position_target_local_ned_message  # its payload ends in coordinate_frame = 1: never trimmed
-_SP_PAYLOAD = _SP.unpacker.pack
-_CRC16 = struct.Struct("<H")
 _MAV2_HEAD = struct.Struct("<BBBBBBBHB")  # magic 0xFD, payload length, incompat, compat, seq, system, component, id
 _SENSORS_TAIL = struct.Struct("<H" + _BLOCKS.format[1:])  # the frame's CRC, then the row counts
 _NED6 = np.array([1, 0, 2, 4, 3, 5])  # world (position, velocity) columns in NED order; z's sign flips after
@@ -358,27 +356,24 @@ def encode_setpoint(endpoint: MavlinkEndpoint, *, follower: int, t: float, accel
 
     ``accel`` is u [m/s^2; world]; it must be finite (the caller guarantees it: nothing
     non-finite is ever sent to a vehicle).
-
-    The bytes are pymavlink's pack of the message, framed here as encode_sensors_team frames
-    LOCAL_POSITION_NED (pymavlink's payload struct, message id and CRC extra; a signed endpoint's
-    frames are packed and signed by pymavlink): one struct call and one CRC instead of pymavlink's
-    object refill and generic pack, which cost a follower ~20 us a step with caches cold
-    (docs/performance.md). tests/test_protocol.py compares them with pymavlink's, message by message.
     """
     an, ae, ad = world_to_ned(accel)
     if not (math.isfinite(an) and math.isfinite(ae) and math.isfinite(ad)):
         raise ValueError(f"follower {follower}: refusing to send a non-finite setpoint {accel!r}")
     boot_ms = int(round(t * 1000.0)) & 0xFFFFFFFF
     mav = endpoint.mav
-    if mav.signing.sign_outgoing:
-        return mav.set_position_target_local_ned_encode(
+    m = endpoint._setpoint
+    if m is None:
+        m = endpoint._setpoint = mav.set_position_target_local_ned_encode(
             boot_ms, vehicle_system_id(follower), AUTOPILOT_COMPONENT, MAV_FRAME_LOCAL_NED, ACCEL_ONLY_TYPE_MASK,
-            0.0, 0.0, 0.0, 0.0, 0.0, 0.0, an, ae, ad, 0.0, 0.0).pack(mav)
-    # the payload, in pymavlink's field order (sorted by size), ends in coordinate_frame = 1: never trimmed
-    p = _SP_PAYLOAD(boot_ms, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, an, ae, ad, 0.0, 0.0, ACCEL_ONLY_TYPE_MASK,
-                    vehicle_system_id(follower), AUTOPILOT_COMPONENT, MAV_FRAME_LOCAL_NED)
-    head, crc = _mav2_head(_SP.id, len(p), mav.seq, mav.srcSystem, mav.srcComponent)
-    return head + p + _CRC16.pack(_crc16(_SP_CRC_EXTRA, _crc16(p, crc)))
+            0.0, 0.0, 0.0, 0.0, 0.0, 0.0, an, ae, ad, 0.0, 0.0)
+    else:
+        m.time_boot_ms = boot_ms
+        m.target_system = vehicle_system_id(follower)
+        m.afx = an
+        m.afy = ae
+        m.afz = ad
+    return m.pack(mav)
 
 
 def decode_setpoint(buf: bytes, endpoint: MavlinkEndpoint, *, follower: int) -> np.ndarray:
@@ -424,6 +419,7 @@ def _whole_frame(buf: bytes, msg, frame: struct.Struct, crc_extra: bytes) -> tup
     return None
 
 
+_SP = _mav2.MAVLink_set_position_target_local_ned_message  # its payload ends in coordinate_frame = 1: never trimmed
 _SP_FRAME, _SP_CRC_EXTRA = _frame_reader(_SP)
 _LPN_FRAME, _LPN_CRC_EXTRA = _frame_reader(_LPN)
 
