@@ -37,7 +37,8 @@ def _parser() -> argparse.ArgumentParser:
                     help="client mode: a Zenoh router's endpoint (repeatable)")
     ap.add_argument("--zenoh-config", default=None, metavar="FILE", help="a full Zenoh configuration (JSON5)")
     ap.add_argument("--scheduling", choices=SCHEDULING, default="normal",
-                    help="batch: this process under SCHED_BATCH (its wake-ups never preempt; protocol.transport.SCHEDULING)")
+                    help="batch: this process under SCHED_BATCH (its wake-ups never preempt); pinned: that, on one "
+                         "CPU (protocol.transport.SCHEDULING)")
     ap.add_argument("--timeout", type=float, default=30.0,
                     help="give up after this long with nothing from the network [s]")
     ap.add_argument("--hello-period", type=float, default=0.02, help="join handshake repeat period [s]")
@@ -88,10 +89,12 @@ def main(argv: list[str] | None = None) -> int:
     import zenoh
 
     from agents.runtime import FollowerProcess, FollowerStopped
-    from protocol.transport import batch_scheduling, peak_rss_mib, zenoh_config
+    from protocol.transport import batch_scheduling, peak_rss_mib, pin_to_one_cpu, zenoh_config
 
-    if args.scheduling == "batch":
+    if args.scheduling in ("batch", "pinned"):
         batch_scheduling()  # before zenoh.open: Zenoh's threads inherit it
+    if args.scheduling == "pinned":
+        pin_to_one_cpu(i)
     cfg = zenoh_config(listen=[args.listen or "tcp/127.0.0.1:0"],
                        connect=args.connect or (args.server + args.peer),
                        client=bool(args.connect), config_file=args.zenoh_config, gossip=not args.no_gossip)

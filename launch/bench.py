@@ -5,8 +5,8 @@ Sections (``--only`` picks some):
   processes  the distributed engine on paper-tuned at 1 kHz (each topology: graph, mesh, router): RTF, per-step
              latency percentiles, CPU per step of each kind of process, and the same run's digest
              check against the in-process engine; the default topology (graph) ``repeats`` times,
-             its median run shown with the RTF spread; then the default scheduling (batch) against
-             the kernel's (normal), alternated;
+             its median run shown with the RTF spread; then each lockstep scheduling (pinned, the
+             default; batch; normal, the kernel's), alternated;
   floor      the transport floor: the processes run's messages with no control math (launch/floor.py), then
              with synthetic work per step at fractions of what the real run spends above that floor:
              how much CPU per step the control step may cost for RTF 1 on this machine;
@@ -64,7 +64,7 @@ def _inprocess(duration: float, repeats: int) -> None:
 
 
 def _processes_run(scenario_arg: str, *, duration: float, topology: str, seed: int, out: Path,
-                   scheduling: str = "batch") -> dict:
+                   scheduling: str = "pinned") -> dict:
     from launch.processes import LaunchOptions, run_processes
 
     sc = load_scenario(scenario_arg, duration_s=duration)
@@ -127,11 +127,14 @@ def _processes(duration: float, repeats: int, root: Path) -> None:
 
 
 def _scheduling(duration: float, repeats: int, root: Path, *, seed: int) -> None:
-    """The default scheduling (batch) against the kernel's (normal), runs alternated: their RTF ratio."""
-    rtf: dict[str, list[float]] = {"batch": [], "normal": []}
-    cpu: dict[str, list[float]] = {"batch": [], "normal": []}
+    """Each lockstep scheduling (protocol.transport.SCHEDULING: the default first), runs alternated:
+    their RTF, and its ratio to the kernel's defaults (normal)."""
+    from protocol.transport import SCHEDULING
+
+    rtf: dict[str, list[float]] = {m: [] for m in SCHEDULING}
+    cpu: dict[str, list[float]] = {m: [] for m in SCHEDULING}
     for r in range(repeats):
-        for mode in ("normal", "batch"):
+        for mode in SCHEDULING:
             s = _processes_run("paper-tuned", duration=duration, topology="graph", seed=seed,
                                out=root / f"scheduling-{mode}-{r}", scheduling=mode)
             if s.get("status") != "ok":
@@ -139,10 +142,11 @@ def _scheduling(duration: float, repeats: int, root: Path, *, seed: int) -> None
                 return
             rtf[mode].append(s["rtf"])
             cpu[mode].append(statistics.mean(s["follower_cpu_s"].values()) / (s["steps"] + 1) * 1e6)
-    b, n = statistics.median(rtf["batch"]), statistics.median(rtf["normal"])
-    print(f"processes  paper-tuned N=5 1 kHz graph, scheduling batch vs normal (alternated, {repeats} each): RTF "
-          f"{b:.2f} vs {n:.2f} (x{b / n:.2f}), follower CPU per step {statistics.median(cpu['batch']):.0f} vs "
-          f"{statistics.median(cpu['normal']):.0f} us")
+    normal = statistics.median(rtf["normal"])
+    parts = [f"{m} {statistics.median(rtf[m]):.2f} (x{statistics.median(rtf[m]) / normal:.2f}, follower CPU "
+             f"{statistics.median(cpu[m]):.0f} us/step)" for m in SCHEDULING]
+    print(f"processes  paper-tuned N=5 1 kHz graph by scheduling (alternated, median of {repeats} each): RTF "
+          + ", ".join(parts))
 
 
 def _floor(duration: float, root: Path) -> None:

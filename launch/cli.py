@@ -61,9 +61,10 @@ def _parser() -> argparse.ArgumentParser:
                      help="processes on one machine: graph (peers linked along G^f and to the server), "
                           "mesh (every pair of peers linked) or router (every process a client of a local router)")
     run.add_argument("--run-id", default=None, help="processes: the run's key namespace (default: fresh)")
-    run.add_argument("--scheduling", choices=SCHEDULING, default="batch",
-                     help="processes: batch (followers and the server's Zenoh threads under SCHED_BATCH; the "
-                          "default, docs/performance.md) or normal (the kernel's defaults)")
+    run.add_argument("--scheduling", choices=SCHEDULING, default="pinned",
+                     help="processes: pinned (the default: batch, and each follower held to one CPU), batch "
+                          "(followers and the server's Zenoh threads under SCHED_BATCH) or normal (the kernel's "
+                          "defaults); docs/performance.md")
     ref = sub.add_parser("reference", help="the continuous-time closed loop, solved to tight tolerances")
     _add_run_flags(ref)
     bench = sub.add_parser("bench", help="benchmarks that print numbers (docs/performance.md)")

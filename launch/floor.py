@@ -35,7 +35,7 @@ from protocol import wire
 from protocol.keys import RunKeys, follower_name
 from protocol.scenario import load_scenario
 from protocol.transport import (SCHEDULING, batch_scheduling, die_with_parent, free_loopback_endpoint,
-                                normal_scheduling, zenoh_config)
+                                normal_scheduling, pin_to_one_cpu, zenoh_config)
 from sim_server.world import World
 
 __all__ = ["run_floor", "SERVER_SPLIT", "FOLLOWER_SPLIT"]
@@ -108,7 +108,7 @@ def _server(a) -> dict:
     pre, each, post = (f * a.server_work_us * 1e-6 for f in SERVER_SPLIT)
     each /= n
     sensors = step0.sensors()  # one per follower
-    batch = a.scheduling == "batch" and batch_scheduling()  # as a real run's server (protocol.transport)
+    batch = a.scheduling in ("batch", "pinned") and batch_scheduling()  # as a real run's server (protocol.transport)
     with zenoh.open(zenoh_config(listen=[a.listen], gossip=False)) as s:
         if batch:
             normal_scheduling()
@@ -150,8 +150,10 @@ def _follower(a) -> dict:
     step0 = _Step0(load_scenario(a.scenario))  # before the clock starts
     setpoint, status = step0.answer(step0.sensors()[i], [], 0)
     estimate = step0.estimate()
-    if a.scheduling == "batch":
+    if a.scheduling in ("batch", "pinned"):
         batch_scheduling()  # as a real run's follower
+    if a.scheduling == "pinned":
+        pin_to_one_cpu(i)
     with zenoh.open(zenoh_config(listen=[a.listen], connect=[a.server, *a.peer], gossip=False)) as s:
         pub_sp = s.declare_publisher(keys.setpoint(i), **_OPTS)
         pub_est = s.declare_publisher(keys.estimate(i), **_OPTS)
@@ -186,7 +188,7 @@ def _follower(a) -> dict:
 
 
 def run_floor(sc, *, scenario_arg: str, steps: int, server_work_us: float = 0.0, follower_work_us: float = 0.0,
-              codecs: bool = False, timeout_s: float = 60.0, scheduling: str = "batch") -> dict:
+              codecs: bool = False, timeout_s: float = 60.0, scheduling: str = "pinned") -> dict:
     """One floor run of ``steps`` lockstep steps over ``sc``'s team and G^f; us per step and CPU per step.
 
     ``codecs``: every process also encodes and decodes its messages as a real run does (wire,
@@ -237,7 +239,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--listen", required=True)
     ap.add_argument("--scenario", required=True)
     ap.add_argument("--codecs", action="store_true")
-    ap.add_argument("--scheduling", choices=SCHEDULING, default="batch")
+    ap.add_argument("--scheduling", choices=SCHEDULING, default="pinned")
     ap.add_argument("--followers", type=int, default=0)
     ap.add_argument("--follower", type=int, default=0)
     ap.add_argument("--server", default="")

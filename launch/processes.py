@@ -82,7 +82,7 @@ class LaunchOptions:
     """Every process saves its part of the Rerun recording under this folder's rerun/."""
     rerun_url: str | None = None
     """Every process streams its part to the Rerun viewer at this URL."""
-    scheduling: str = "batch"
+    scheduling: str = "pinned"
     """One of protocol.transport.SCHEDULING: how the server and the followers ask to be scheduled."""
 
 

@@ -33,7 +33,8 @@ def _parser() -> argparse.ArgumentParser:
                     help="peer mode: no gossip scouting (the followers link to their G^f neighbours themselves)")
     ap.add_argument("--zenoh-config", default=None, metavar="FILE")
     ap.add_argument("--scheduling", choices=SCHEDULING, default="normal",
-                    help="batch: Zenoh's threads under SCHED_BATCH, the serving thread not (protocol.transport.SCHEDULING)")
+                    help="batch or pinned: Zenoh's threads under SCHED_BATCH, the serving thread not "
+                         "(protocol.transport.SCHEDULING)")
     ap.add_argument("--stall-timeout", type=float, default=2.0,
                     help="a follower with no setpoint for this long has stalled [s]")
     ap.add_argument("--startup-timeout", type=float, default=60.0, help="all followers must join within this [s]")
@@ -82,7 +83,7 @@ def serve(sc, *, seed: int, run_id: str, out: Path, zenoh_cfg, stall_timeout_s: 
     error = None
     wall = 0.0
     cpu0 = None
-    batch = scheduling == "batch" and batch_scheduling()  # Zenoh's threads, started by zenoh.open, inherit it
+    batch = scheduling in ("batch", "pinned") and batch_scheduling()  # Zenoh's threads, started by zenoh.open, inherit it
     with zenoh.open(zenoh_cfg) as session:
         if batch:
             normal_scheduling()  # this thread runs each step's serial section: it is not to wait for a wake-up

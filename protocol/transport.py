@@ -32,7 +32,7 @@ import socket
 import zenoh
 
 __all__ = ["zenoh_config", "free_loopback_endpoint", "die_with_parent", "undeclare_all", "LOCKSTEP_ZENOH_RUNTIME",
-           "peak_rss_mib", "SCHEDULING", "batch_scheduling", "normal_scheduling"]
+           "peak_rss_mib", "SCHEDULING", "batch_scheduling", "normal_scheduling", "pin_to_one_cpu"]
 
 LOCKSTEP_ZENOH_RUNTIME = ("(rx: (handover: app), tx: (handover: app), acc: (handover: app), "
                           "net: (handover: app), app: (worker_threads: 1))")
@@ -43,16 +43,19 @@ hand-offs: measured on 2 cores, RTF 0.40 vs 0.33 and 570 vs 720 us of CPU per fo
 dozen steps (reproduced twice)."""
 
 
-SCHEDULING = ("batch", "normal")
+SCHEDULING = ("pinned", "batch", "normal")
 """How the lockstep processes ask the kernel to schedule them (``corral run --scheduling``).
 
-``batch`` (the default): each follower process, and the sim server's Zenoh threads, run under
-SCHED_BATCH; the sim server's main thread, the serial section of every step, stays SCHED_OTHER.
-A thread woken under SCHED_BATCH does not preempt the running one, so a put that wakes its
-receiver no longer costs the sender an involuntary context switch: measured, 0.5-1.2 -> 0.02-0.16
-involuntary switches per step per main thread, 270 -> 220 us of CPU per follower step, RTF +11 %
-at N = 5, 1 kHz (docs/performance.md). Nothing but timing changes; no privilege is needed.
-``normal``: the kernel's defaults."""
+``batch``: each follower process, and the sim server's Zenoh threads, run under SCHED_BATCH;
+the sim server's main thread, the serial section of every step, stays SCHED_OTHER. A thread
+woken under SCHED_BATCH does not preempt the running one, so a put that wakes its receiver no
+longer costs the sender an involuntary context switch: measured, 0.5-1.2 -> 0.02-0.16
+involuntary switches per step per main thread, 270 -> 220 us of CPU per follower step, RTF
++9-13 % at N = 5, 1 kHz (docs/performance.md).
+``pinned`` (the default): ``batch``, and each follower process held to one CPU of those it may
+use, follower i on the (i mod C)-th of C: its Zenoh thread wakes its main thread on the same CPU,
+with the caches they share warm, and no process migrates. Measured: RTF +13 % over ``batch``.
+``normal``: the kernel's defaults. Nothing but timing changes; no privilege is needed."""
 
 
 def batch_scheduling() -> bool:
@@ -62,6 +65,25 @@ def batch_scheduling() -> bool:
         return False
     os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))
     return True
+
+
+def pin_to_one_cpu(index: int) -> int:
+    """Hold this process (its threads, and every thread started from now on) to the (index mod C)-th
+    of the C CPUs it may use (sorted); returns that CPU (-1 where the platform cannot)."""
+    if not hasattr(os, "sched_setaffinity"):
+        return -1
+    cpus = sorted(os.sched_getaffinity(0))
+    cpu = cpus[index % len(cpus)]
+    try:
+        threads = [int(t) for t in os.listdir("/proc/self/task")]  # those started at import (BLAS's) too
+    except OSError:
+        threads = [0]
+    for tid in threads:
+        try:
+            os.sched_setaffinity(tid, {cpu})
+        except ProcessLookupError:
+            pass  # a thread that ended meanwhile
+    return cpu
 
 
 def normal_scheduling() -> None:

@@ -128,13 +128,20 @@ def test_a_killed_follower_stops_the_run_with_its_name(tmp_path):
     proc = _launch(out, duration=20.0, run_id="kill")
     _wait_for(lambda: _sim_time(out) >= 0.25, 120, "the run to be under way")
     pids = _pids(out)
-    # the default scheduling (protocol.transport.SCHEDULING): every follower thread SCHED_BATCH; the
-    # server's Zenoh threads SCHED_BATCH, its main thread (each step's serial section) SCHED_OTHER
+    # the default scheduling, "pinned" (protocol.transport.SCHEDULING): every follower thread SCHED_BATCH,
+    # and all of follower i's threads on the (i mod C)-th CPU; the server's Zenoh threads SCHED_BATCH, its
+    # main thread (each step's serial section) SCHED_OTHER, and the server free to run anywhere
+    cpus = sorted(os.sched_getaffinity(0))
     for role, pid in pids.items():
         pol = _policies(pid)
         zenoh_threads = set().union(*(p for name, p in pol.items() if name.startswith("app")))
         assert zenoh_threads == {os.SCHED_BATCH}, (role, pol)
         assert pol["main"] == {os.SCHED_OTHER if role == "server" else os.SCHED_BATCH}, (role, pol)
+        placed = {frozenset(os.sched_getaffinity(int(t))) for t in os.listdir(f"/proc/{pid}/task")}
+        if role == "server":
+            assert frozenset(os.sched_getaffinity(pid)) == frozenset(cpus)
+        else:
+            assert placed == {frozenset({cpus[(int(role[1:]) - 1) % len(cpus)]})}, (role, placed)
     os.kill(pids["f3"], signal.SIGKILL)
     code, _, stderr = _finish(proc, 60)
     assert code != 0
