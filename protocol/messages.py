@@ -78,7 +78,7 @@ class TeamObservation:
 
     One array per kind of row for the whole team, so the world fills it and the wire encodes it
     with a few numpy calls per step instead of a few per follower; :meth:`observation` unstacks
-    follower i's (equal, field for field, to World.observe_all()[i]). Not frozen: one is built
+    follower i's (World.observe_all is exactly that, for every engine). Not frozen: one is built
     every step, and a frozen dataclass's __init__ (object.__setattr__ per field) costs ~2 us.
     """
 

@@ -12,7 +12,7 @@ import math
 import numpy as np
 from scipy.interpolate import CubicSpline
 
-from protocol.messages import FollowerObservation, LeaderLookahead, TeamObservation, mavlink_float
+from protocol.messages import FollowerObservation, TeamObservation, mavlink_float
 from protocol.scenario import Scenario
 
 __all__ = [
@@ -257,15 +257,9 @@ class World:
         self._sensor_rate = float(sens.leader_sensor_rate_hz)
         self._measured_vel = sens.leader_velocity == "measured"
         self._leader_sets = [np.asarray(s, dtype=np.intp) for s in scenario.leader_sets]
-        # rows of the leaders follower i observes: a slice where the ids are consecutive (a view, no gather)
-        self._leader_index = [slice(int(s[0]), int(s[-1]) + 1) if len(s) and (np.diff(s) == 1).all() else s
-                              for s in self._leader_sets]
         self._noise_rng = [np.random.default_rng(s) for s in ss_noise.spawn(self.n)]
         self._noise_block = [np.empty((0, len(s), 3)) for s in self._leader_sets]
         self._noise_block_idx = [-1] * self.n
-        self._noise_s = [-1] * self.n
-        self._noise_cur = [np.zeros((len(s), 3)) for s in self._leader_sets]
-        self._no_vel = np.zeros((0, 3))
         self._team_rows_init()
 
         self._not_self = ~np.eye(self.n, self.n + self.m, dtype=bool)  # follower i never detects itself
@@ -348,7 +342,7 @@ class World:
         self._team_pick = np.array(pick, dtype=np.intp)
         self._team_pick_ahead = np.array(pick_ahead, dtype=np.intp)
         self._team_counts, self._team_counts_ahead = counts, counts_ahead
-        self._team_noise_blk = -1
+        self._team_noise_blocks: dict[int, np.ndarray] = {}
 
     def _leader_sample(self, step: int) -> tuple[np.ndarray, np.ndarray]:
         """Formation centre and its velocity at t = step * dt, (3,) each, from the block cache."""
@@ -395,21 +389,6 @@ class World:
         """Index of the leader-sensor sample held at time t."""
         return math.floor(t * self._sensor_rate + 1e-9)
 
-    def _leader_observation(self, i: int, s: int, lp: np.ndarray, lv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Follower i's observed leaders (positions + held noise sample s, velocities) from the frame lp, lv."""
-        noise = self._noise_cur[i] if self._noise_s[i] == s else self._noise(i, s)
-        # every leader has the same velocity (rigid translation): any |N_i^l| rows of it
-        vel = lv[:len(self._leader_sets[i])].copy() if self._measured_vel else self._no_vel
-        return lp[self._leader_index[i]] + noise, vel
-
-    def _noise(self, i: int, s: int) -> np.ndarray:
-        """Follower i's held leader-noise sample number s, (|N_i^l|, 3) [m]."""
-        if s != self._noise_s[i]:
-            self._draw_noise(i, s // _NOISE_BLOCK)
-            self._noise_cur[i] = self._noise_block[i][s % _NOISE_BLOCK]
-            self._noise_s[i] = s
-        return self._noise_cur[i]
-
     def _draw_noise(self, i: int, blk: int) -> None:
         """Bring follower i's noise stream to block number blk."""
         if blk < self._noise_block_idx[i]:
@@ -424,65 +403,46 @@ class World:
     def _team_noise(self, s: int) -> np.ndarray:
         """Every follower's held noise sample s, stacked in follower order, (sum |N_i^l|, 3) [m].
 
-        The same numbers as _noise(i, s) for each i: the followers' blocks side by side, joined
-        once a block (every _NOISE_BLOCK samples) rather than gathered every step.
+        Follower i's sample s is row s % _NOISE_BLOCK of its stream's block s // _NOISE_BLOCK: the
+        followers' blocks side by side, joined once a block (every _NOISE_BLOCK samples).
         """
         blk = s // _NOISE_BLOCK
-        if blk != self._team_noise_blk:
+        joined = self._team_noise_blocks.get(blk)
+        if joined is None:
+            if blk < max(self._team_noise_blocks, default=-1):
+                raise RuntimeError(f"leader noise: sample {s} is older than the blocks kept")
             for i in range(self.n):
                 self._draw_noise(i, blk)
-            self._team_noise_block = np.concatenate(self._noise_block, axis=1)
-            self._team_noise_blk = blk
-        return self._team_noise_block[s % _NOISE_BLOCK]
+            joined = self._team_noise_blocks[blk] = np.concatenate(self._noise_block, axis=1)
+            # the last two blocks: a step's own sample and its look-ahead's can straddle a boundary,
+            # and the step may be observed again (observe after observe_all) after the look-ahead's
+            for old in [b for b in self._team_noise_blocks if b < blk - 1]:
+                del self._team_noise_blocks[old]
+        return joined[s % _NOISE_BLOCK]
 
     # ---- sensors ----------------------------------------------------------
     def observe(self, i: int) -> FollowerObservation:
         """What follower i (0-based) senses at the current step."""
         if not 0 <= i < self.n:
             raise IndexError(f"observe: follower {i} is not in 0..{self.n - 1}")
-        if self._cache_step != self._step:
-            self._refresh()
-        return self._observe(i)
-
-    def _observe(self, i: int, ahead: tuple | None = None) -> FollowerObservation:
-        """:meth:`observe` for a valid i with the step's cache fresh; ``ahead`` = (t, s, lp, lv) of step + 1."""
-        lp, lv = self._leader_observation(i, self._sensor_s, self._lp, self._lv)
-        nxt = None
-        if ahead is not None:
-            t1, s1, lp1, lv1 = ahead
-            nxt = LeaderLookahead(t1, *self._leader_observation(i, s1, lp1, lv1))
-        return FollowerObservation(
-            follower=i,
-            step=self._step,
-            t=self._t,
-            position=self._pos32[i].copy(),
-            velocity=self._vel32[i].copy(),
-            detections=self._centres[self._within[i]],
-            leader_positions=lp,
-            leader_velocities=lv,
-            ahead=nxt,
-        )
+        return self.observe_team().observation(i)
 
     def observe_all(self, *, ahead: bool = False) -> list[FollowerObservation]:
         """observe(i) for i = 0..N-1; with ``ahead``, each carries its observed leaders of the next step.
 
         The leaders move on their own, so their next sample is the one the next step will observe
         (the same noise sample: the noise stream is indexed by sample number, never by call).
+        Follower i's is :meth:`observe_team`'s row block i: one mechanism for every engine.
         """
-        if self._cache_step != self._step:
-            self._refresh()
-        nxt = None
-        if ahead:
-            step1 = self._step + 1
-            t1 = step1 * self.dt  # = self.t at the next step
-            nxt = (t1, self._sensor_sample(t1), *self._leader_frame(step1))
-        return [self._observe(i, nxt) for i in range(self.n)]
+        team = self.observe_team(ahead=ahead)
+        return [team.observation(i) for i in range(self.n)]
 
     def observe_team(self, *, ahead: bool = False) -> TeamObservation:
-        """observe_all(ahead=ahead), stacked for the whole team: the same numbers, a few numpy calls.
+        """Every follower's observation of the current step, stacked (TeamObservation): a few numpy calls.
 
-        The sim server's path: its encoder (protocol.wire.encode_sensors_team) reads the stacked rows
-        directly. Observed leader j of follower i is (c + offset_j) + noise, as in observe_all.
+        The sim server's encoder (protocol.wire.encode_sensors_team) reads the stacked rows directly;
+        :meth:`observe_all` unstacks them. Observed leader j of follower i is (c + offset_j) + noise
+        (c the formation centre), detections are the centres within d_r in id order.
         """
         if self._cache_step != self._step:
             self._refresh()

@@ -392,33 +392,73 @@ def _gathering_u(world: World) -> np.ndarray:
     return -4.0 * (world.positions - goal) - 3.0 * world.velocities
 
 
+class _SensorModel:
+    """The sensor model as documented, rebuilt here from the world's ground truth: follower i's noise is
+    stream i of SeedSequence(seed).spawn(4)[3].spawn(N), uniform in [-a, a], drawn in blocks of
+    NOISE_BLOCK samples and indexed by sample number floor(t f_s); it observes its leaders' true
+    positions plus that noise, their velocity when measured, and the centres within d_r but itself."""
+
+    NOISE_BLOCK = 1024
+
+    def __init__(self, sc, seed: int):
+        self.sc = sc
+        streams = np.random.SeedSequence(seed).spawn(4)[3].spawn(sc.team.followers)
+        self.rngs = [np.random.default_rng(s) for s in streams]
+        self.blocks: list[list[np.ndarray]] = [[] for _ in streams]
+
+    def noise(self, i: int, s: int) -> np.ndarray:
+        blk, row = divmod(s, self.NOISE_BLOCK)
+        a = self.sc.sensing.leader_noise_m
+        while len(self.blocks[i]) <= blk:
+            self.blocks[i].append(self.rngs[i].uniform(-a, a, size=(self.NOISE_BLOCK, len(self.sc.leader_sets[i]), 3)))
+        return self.blocks[i][blk][row]
+
+    def leaders(self, world: World, i: int) -> tuple[np.ndarray, np.ndarray]:
+        ids = list(self.sc.leader_sets[i])
+        s = math.floor(world.t * self.sc.sensing.leader_sensor_rate_hz + 1e-9)
+        lp = world.leader_positions_true()[ids] + self.noise(i, s)
+        measured = self.sc.sensing.leader_velocity == "measured"
+        return lp, (world.leader_velocities_true()[ids] if measured else np.zeros((0, 3)))
+
+    def detections(self, world: World, i: int) -> np.ndarray:
+        centres = np.concatenate((world.positions, world.leader_positions_true()))
+        d_r = self.sc.sensing.detection_radius_m
+        return np.array([c for j, c in enumerate(centres) if j != i and math.dist(world.positions[i], c) <= d_r]
+                        ).reshape(-1, 3)
+
+
 @pytest.mark.parametrize("sensor_rate_hz,velocity", [(1000.0, "measured"), (300.0, "differentiator")])
-def test_the_team_observation_is_every_followers_observation_bit_for_bit(sensor_rate_hz, velocity):
-    """World.observe_team (the sim server's one pass) unstacks to exactly observe_all's observations,
-    with and without the look-ahead, across held-noise samples and the 1024-step noise and spline blocks."""
+def test_every_observation_is_the_documented_sensor_model_bit_for_bit(sensor_rate_hz, velocity):
+    """World.observe_team (the sim server's one pass; observe and observe_all unstack it) against the
+    sensor model rebuilt from the ground truth, with and without the look-ahead (which carries the
+    next step's leaders), across held-noise samples and the 1024-step noise and spline blocks."""
     over = {"sensing.leader_sensor_rate_hz": sensor_rate_hz, "sensing.leader_velocity": velocity}
     if velocity == "differentiator":
         over["sensing.leader_filter.kind"] = "tracking_differentiator"
     base = load_scenario("paper-tuned").replace(**over)
-    team_world, plain = World(base, 6), World(base, 6)
+    world, model = World(base, 6), _SensorModel(base, 6)
     detected = 0
+    pending = None  # the look-ahead of the step before: this step's leaders, as observed now
     for k in range(1300):
         ahead = k % 5 != 4
-        team = team_world.observe_team(ahead=ahead)
-        for i, ref in enumerate(plain.observe_all(ahead=ahead)):
-            got = team.observation(i)
-            assert (got.follower, got.step, got.t) == (ref.follower, ref.step, ref.t)
-            for f in ("position", "velocity", "detections", "leader_positions", "leader_velocities"):
-                a, b = getattr(got, f), getattr(ref, f)
+        team = world.observe_team(ahead=ahead)
+        obs = world.observe_all(ahead=ahead)
+        assert len(obs) == base.team.followers
+        for i, got in enumerate(obs):
+            lp, lv = model.leaders(world, i)
+            assert (got.follower, got.step, got.t) == (i, k, k * base.dt)
+            want = {"position": world.positions[i].astype(np.float32).astype(np.float64),
+                    "velocity": world.velocities[i].astype(np.float32).astype(np.float64),
+                    "detections": model.detections(world, i), "leader_positions": lp, "leader_velocities": lv}
+            for f, b in want.items():
+                a = getattr(got, f)
                 assert a.shape == b.shape and a.tobytes() == b.tobytes(), (k, i, f)
-            assert (got.ahead is None) == (ref.ahead is None) == (not ahead)
-            if ahead:
-                assert got.ahead.t == ref.ahead.t
-                for f in ("leader_positions", "leader_velocities"):
-                    a, b = getattr(got.ahead, f), getattr(ref.ahead, f)
-                    assert a.shape == b.shape and a.tobytes() == b.tobytes(), (k, i, f)
+            assert team.observation(i).leader_positions.tobytes() == lp.tobytes()
+            if pending is not None:
+                t1, lp1, lv1 = pending[i]
+                assert t1 == got.t and lp1.tobytes() == lp.tobytes() and lv1.tobytes() == lv.tobytes(), (k, i)
+            assert (got.ahead is None) == (not ahead)
+        pending = [(o.ahead.t, o.ahead.leader_positions, o.ahead.leader_velocities) for o in obs] if ahead else None
         detected += len(team.detections)
-        u = _gathering_u(plain)
-        team_world.step_plant(u)
-        plain.step_plant(u)
+        world.step_plant(_gathering_u(world))
     assert detected > 300  # the detections were exercised, not only empty blocks
