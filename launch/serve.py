@@ -84,6 +84,8 @@ def serve(sc, *, seed: int, run_id: str, out: Path, zenoh_cfg, stall_timeout_s: 
     wall = 0.0
     cpu0 = None
     batch = scheduling in ("batch", "pinned") and batch_scheduling()  # Zenoh's threads, started by zenoh.open, inherit it
+    if scheduling in ("batch", "pinned") and not batch:
+        print("scheduling: SCHED_BATCH refused here, the server's threads keep the kernel's default", flush=True)
     with zenoh.open(zenoh_cfg) as session:
         if batch:
             normal_scheduling()  # this thread runs each step's serial section: it is not to wait for a wake-up

@@ -60,16 +60,20 @@ with the caches they share warm, and no process migrates. Measured: RTF +13 % ov
 
 def batch_scheduling() -> bool:
     """SCHED_BATCH for the calling thread and every thread it starts from now on (Zenoh's, once
-    ``zenoh.open`` runs after this). False where the platform has no such policy."""
+    ``zenoh.open`` runs after this). False where the platform has no such policy or refuses it (a
+    sandbox's syscall filter): only timing depends on it, so the run goes on."""
     if not hasattr(os, "SCHED_BATCH"):
         return False
-    os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))
+    try:
+        os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))
+    except OSError:
+        return False
     return True
 
 
 def pin_to_one_cpu(index: int) -> int:
     """Hold this process (its threads, and every thread started from now on) to the (index mod C)-th
-    of the C CPUs it may use (sorted); returns that CPU (-1 where the platform cannot)."""
+    of the C CPUs it may use (sorted); returns that CPU (-1 where the platform cannot or refuses)."""
     if not hasattr(os, "sched_setaffinity"):
         return -1
     cpus = sorted(os.sched_getaffinity(0))
@@ -83,13 +87,18 @@ def pin_to_one_cpu(index: int) -> int:
             os.sched_setaffinity(tid, {cpu})
         except ProcessLookupError:
             pass  # a thread that ended meanwhile
+        except OSError:
+            return -1  # refused (a sandbox): only timing depends on it
     return cpu
 
 
 def normal_scheduling() -> None:
     """SCHED_OTHER for the calling thread only (threads it started keep theirs)."""
     if hasattr(os, "SCHED_OTHER"):
-        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        try:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        except OSError:
+            pass  # it was batch_scheduling that changed it, so it is allowed; nothing to undo otherwise
 
 
 def zenoh_config(*, listen: list[str] | None = None, connect: list[str] | None = None,

@@ -306,6 +306,30 @@ def test_the_one_call_mavlink_readers_agree_with_pymavlink_on_good_trimmed_and_c
     assert fast["lpn"] > 500 and fast["setpoint"] > 500  # the fast paths were exercised, not only the fallbacks
 
 
+def test_the_lockstep_scheduling_helpers_apply_in_a_child_and_a_refusal_is_not_fatal(monkeypatch):
+    import os
+    import subprocess
+    import sys
+
+    from protocol import transport
+
+    code = ("import os; from protocol.transport import batch_scheduling, pin_to_one_cpu, normal_scheduling; "
+            "b = batch_scheduling(); cpu = pin_to_one_cpu(3); p = os.sched_getscheduler(0); normal_scheduling(); "
+            "print(b, cpu, p == os.SCHED_BATCH, os.sched_getscheduler(0) == os.SCHED_OTHER, sorted(os.sched_getaffinity(0)))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
+    cpus = sorted(os.sched_getaffinity(0))
+    assert out.stdout.strip().split(None, 4) == ["True", str(cpus[3 % len(cpus)]), "True", "True",
+                                         str([cpus[3 % len(cpus)]])]
+
+    def refuse(*_):
+        raise PermissionError(1, "Operation not permitted")  # what a sandbox's syscall filter answers
+
+    monkeypatch.setattr(os, "sched_setscheduler", refuse)
+    monkeypatch.setattr(os, "sched_setaffinity", refuse)
+    assert transport.batch_scheduling() is False and transport.pin_to_one_cpu(0) == -1
+    transport.normal_scheduling()  # nothing to undo, and no error
+
+
 def test_a_child_reports_its_own_peak_rss_not_its_parents():
     # getrusage's ru_maxrss would carry this process's 400 MiB over to the child it forks
     import subprocess
