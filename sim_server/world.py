@@ -409,10 +409,8 @@ class World:
         blk = s // _NOISE_BLOCK
         joined = self._team_noise_blocks.get(blk)
         if joined is None:
-            if blk < max(self._team_noise_blocks, default=-1):
-                raise RuntimeError(f"leader noise: sample {s} is older than the blocks kept")
             for i in range(self.n):
-                self._draw_noise(i, blk)
+                self._draw_noise(i, blk)  # raises for a block older than the streams (time went backwards)
             joined = self._team_noise_blocks[blk] = np.concatenate(self._noise_block, axis=1)
             # the last two blocks: a step's own sample and its look-ahead's can straddle a boundary,
             # and the step may be observed again (observe after observe_all) after the look-ahead's
