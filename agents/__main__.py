@@ -89,13 +89,10 @@ def main(argv: list[str] | None = None) -> int:
     import zenoh
 
     from agents.runtime import FollowerProcess, FollowerStopped
-    from protocol.transport import batch_scheduling, peak_rss_mib, pin_to_one_cpu, zenoh_config
+    from protocol.transport import peak_rss_mib, schedule_follower, zenoh_config
 
-    # before zenoh.open: Zenoh's threads inherit both; refused, the run goes on (only timing depends on them)
-    if args.scheduling in ("batch", "pinned") and not batch_scheduling():
-        print(f"scheduling: SCHED_BATCH refused here, {args.follower} keeps the kernel's default", flush=True)
-    if args.scheduling == "pinned" and pin_to_one_cpu(i) < 0:
-        print(f"scheduling: CPU affinity refused here, {args.follower} runs unpinned", flush=True)
+    for what in schedule_follower(args.scheduling, i):  # before zenoh.open: Zenoh's threads inherit it
+        print(f"scheduling: {what} refused here, {args.follower} keeps the kernel's default", flush=True)
     cfg = zenoh_config(listen=[args.listen or "tcp/127.0.0.1:0"],
                        connect=args.connect or (args.server + args.peer),
                        client=bool(args.connect), config_file=args.zenoh_config, gossip=not args.no_gossip)

@@ -34,8 +34,8 @@ from launch.processes import child_env, graph_endpoints
 from protocol import wire
 from protocol.keys import RunKeys, follower_name
 from protocol.scenario import load_scenario
-from protocol.transport import (SCHEDULING, batch_scheduling, die_with_parent, free_loopback_endpoint,
-                                normal_scheduling, pin_to_one_cpu, zenoh_config)
+from protocol.transport import (SCHEDULING, die_with_parent, free_loopback_endpoint, restore_serving_thread,
+                                schedule_follower, schedule_server_threads, zenoh_config)
 from sim_server.world import World
 
 __all__ = ["run_floor", "SERVER_SPLIT", "FOLLOWER_SPLIT"]
@@ -108,10 +108,9 @@ def _server(a) -> dict:
     pre, each, post = (f * a.server_work_us * 1e-6 for f in SERVER_SPLIT)
     each /= n
     sensors = step0.sensors()  # one per follower
-    batch = a.scheduling in ("batch", "pinned") and batch_scheduling()  # as a real run's server (protocol.transport)
+    refused = schedule_server_threads(a.scheduling)  # as a real run's server
     with zenoh.open(zenoh_config(listen=[a.listen], gossip=False)) as s:
-        if batch:
-            normal_scheduling()
+        restore_serving_thread(a.scheduling, refused)
         pubs = [s.declare_publisher(keys.sensors(i), **_OPTS) for i in range(n)]
         sub = s.declare_subscriber(keys.all_setpoints())
         alive: set[str] = set()
@@ -150,10 +149,7 @@ def _follower(a) -> dict:
     step0 = _Step0(load_scenario(a.scenario))  # before the clock starts
     setpoint, status = step0.answer(step0.sensors()[i], [], 0)
     estimate = step0.estimate()
-    if a.scheduling in ("batch", "pinned"):
-        batch_scheduling()  # as a real run's follower
-    if a.scheduling == "pinned":
-        pin_to_one_cpu(i)
+    schedule_follower(a.scheduling, i)  # as a real run's follower
     with zenoh.open(zenoh_config(listen=[a.listen], connect=[a.server, *a.peer], gossip=False)) as s:
         pub_sp = s.declare_publisher(keys.setpoint(i), **_OPTS)
         pub_est = s.declare_publisher(keys.estimate(i), **_OPTS)

@@ -54,7 +54,7 @@ def serve(sc, *, seed: int, run_id: str, out: Path, zenoh_cfg, stall_timeout_s: 
     from launch.progress import StatusProgress
     from protocol import wire
     from protocol.keys import RunKeys
-    from protocol.transport import batch_scheduling, normal_scheduling, peak_rss_mib
+    from protocol.transport import peak_rss_mib, restore_serving_thread, schedule_server_threads
     from sim_server.server import LockstepServer, RunStopped
 
     keys = RunKeys(run_id)
@@ -83,12 +83,11 @@ def serve(sc, *, seed: int, run_id: str, out: Path, zenoh_cfg, stall_timeout_s: 
     error = None
     wall = 0.0
     cpu0 = None
-    batch = scheduling in ("batch", "pinned") and batch_scheduling()  # Zenoh's threads, started by zenoh.open, inherit it
-    if scheduling in ("batch", "pinned") and not batch:
-        print("scheduling: SCHED_BATCH refused here, the server's threads keep the kernel's default", flush=True)
+    refused = schedule_server_threads(scheduling)  # Zenoh's threads, started by zenoh.open, inherit it
+    for what in refused:
+        print(f"scheduling: {what} refused here, the server's threads keep the kernel's default", flush=True)
     with zenoh.open(zenoh_cfg) as session:
-        if batch:
-            normal_scheduling()  # this thread runs each step's serial section: it is not to wait for a wake-up
+        restore_serving_thread(scheduling, refused)
         server = LockstepServer(sc, seed=seed, session=session, keys=keys, stall_timeout_s=stall_timeout_s,
                                 startup_timeout_s=startup_timeout_s)
         server.open()

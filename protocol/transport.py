@@ -32,7 +32,8 @@ import socket
 import zenoh
 
 __all__ = ["zenoh_config", "free_loopback_endpoint", "die_with_parent", "undeclare_all", "LOCKSTEP_ZENOH_RUNTIME",
-           "peak_rss_mib", "SCHEDULING", "batch_scheduling", "normal_scheduling", "pin_to_one_cpu"]
+           "peak_rss_mib", "SCHEDULING", "batch_scheduling", "normal_scheduling", "pin_to_one_cpu",
+           "schedule_follower", "schedule_server_threads", "restore_serving_thread"]
 
 LOCKSTEP_ZENOH_RUNTIME = ("(rx: (handover: app), tx: (handover: app), acc: (handover: app), "
                           "net: (handover: app), app: (worker_threads: 1))")
@@ -99,6 +100,33 @@ def normal_scheduling() -> None:
             os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
         except OSError:
             pass  # it was batch_scheduling that changed it, so it is allowed; nothing to undo otherwise
+
+
+_BATCHED = ("batch", "pinned")
+
+
+def schedule_follower(mode: str, index: int) -> list[str]:
+    """SCHEDULING ``mode`` for follower ``index``'s process, before ``zenoh.open`` (whose threads
+    inherit it); returns what the platform refused (the run goes on: only timing depends on it)."""
+    refused = []
+    if mode in _BATCHED and not batch_scheduling():
+        refused.append("SCHED_BATCH")
+    if mode == "pinned" and pin_to_one_cpu(index) < 0:
+        refused.append("CPU affinity")
+    return refused
+
+
+def schedule_server_threads(mode: str) -> list[str]:
+    """SCHEDULING ``mode`` for the sim server's threads started from now on (call it before
+    ``zenoh.open``, then :func:`restore_serving_thread` after); returns what was refused."""
+    return ["SCHED_BATCH"] if mode in _BATCHED and not batch_scheduling() else []
+
+
+def restore_serving_thread(mode: str, refused: list[str]) -> None:
+    """The sim server's serving thread back to SCHED_OTHER after :func:`schedule_server_threads`: it runs
+    each step's serial section, and is not to wait behind the threads it wakes."""
+    if mode in _BATCHED and not refused:
+        normal_scheduling()
 
 
 def zenoh_config(*, listen: list[str] | None = None, connect: list[str] | None = None,

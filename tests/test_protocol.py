@@ -328,6 +328,12 @@ def test_the_lockstep_scheduling_helpers_apply_in_a_child_and_a_refusal_is_not_f
     monkeypatch.setattr(os, "sched_setaffinity", refuse)
     assert transport.batch_scheduling() is False and transport.pin_to_one_cpu(0) == -1
     transport.normal_scheduling()  # nothing to undo, and no error
+    assert transport.schedule_follower("pinned", 2) == ["SCHED_BATCH", "CPU affinity"]
+    assert transport.schedule_follower("batch", 2) == ["SCHED_BATCH"]
+    assert transport.schedule_follower("normal", 2) == []  # asks for nothing, so nothing is refused
+    refused = transport.schedule_server_threads("pinned")
+    assert refused == ["SCHED_BATCH"]
+    transport.restore_serving_thread("pinned", refused)  # nothing was changed, so nothing to set back
 
 
 def test_a_child_reports_its_own_peak_rss_not_its_parents():
