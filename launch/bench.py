@@ -76,14 +76,18 @@ def _processes_run(scenario_arg: str, *, duration: float, topology: str, seed: i
     return summary
 
 
+def _follower_cpu_us(s: dict) -> float:
+    """A run summary's mean follower CPU per step [us]: the stepping loop only (after the join), all threads."""
+    cpu = s.get("follower_cpu_s") or {}
+    return statistics.mean(cpu.values()) / (s["steps"] + 1) * 1e6 if cpu else float("nan")
+
+
 def _describe(label: str, s: dict) -> str:
     if s.get("status") != "ok":
         return f"{label}: FAILED ({s.get('error')})"
     lat = s.get("step_latency_us") or {}
     steps = s["steps"] + 1
-    cpu = s.get("follower_cpu_s") or {}
-    # CPU of the stepping loop only (after the join), all threads of the process
-    f_cpu = statistics.mean(cpu.values()) / steps * 1e6 if cpu else float("nan")
+    f_cpu = _follower_cpu_us(s)
     srv = (s.get("server_loop_cpu_s") or float("nan")) / steps * 1e6
     rss = s.get("peak_rss_mib") or {}
     f_rss = [v for k, v in rss.items() if k.startswith("f")]
@@ -141,7 +145,7 @@ def _scheduling(duration: float, repeats: int, root: Path, *, seed: int) -> None
                 print(f"processes  scheduling {mode}: run failed ({s.get('error')})")
                 return
             rtf[mode].append(s["rtf"])
-            cpu[mode].append(statistics.mean(s["follower_cpu_s"].values()) / (s["steps"] + 1) * 1e6)
+            cpu[mode].append(_follower_cpu_us(s))
     normal = statistics.median(rtf["normal"])
     parts = [f"{m} {statistics.median(rtf[m]):.2f} (x{statistics.median(rtf[m]) / normal:.2f}, follower CPU "
              f"{statistics.median(cpu[m]):.0f} us/step)" for m in SCHEDULING]
@@ -159,7 +163,7 @@ def _floor(duration: float, root: Path) -> None:
         print(f"floor      the real run failed ({real.get('error')})")
         return
     real_srv = real["server_loop_cpu_s"] / steps * 1e6
-    real_fol = statistics.mean(real["follower_cpu_s"].values()) / steps * 1e6
+    real_fol = _follower_cpu_us(real)
     base = run_floor(sc, scenario_arg="paper-tuned", steps=steps)
     wire_only = run_floor(sc, scenario_arg="paper-tuned", steps=steps, codecs=True)
     above_srv, above_fol = real_srv - base["server_cpu_us"], real_fol - base["follower_cpu_us"]
