@@ -18,7 +18,7 @@ __all__ = ["main"]
 
 
 def _parser() -> argparse.ArgumentParser:
-    from protocol.transport import SCHEDULING
+    from protocol.plumbing.scheduling import SCHEDULING
 
     ap = argparse.ArgumentParser(prog="corral agent", description="One follower of a corral run, over Zenoh.")
     ap.add_argument("--scenario", default="paper-tuned", help="a TOML path or a bundled name")
@@ -38,7 +38,7 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--zenoh-config", default=None, metavar="FILE", help="a full Zenoh configuration (JSON5)")
     ap.add_argument("--scheduling", choices=SCHEDULING, default="normal",
                     help="batch: this process under SCHED_BATCH (its wake-ups never preempt); pinned: that, on one "
-                         "CPU (protocol.transport.SCHEDULING)")
+                         "CPU (protocol.plumbing.scheduling.SCHEDULING)")
     ap.add_argument("--timeout", type=float, default=30.0,
                     help="give up after this long with nothing from the network [s]")
     ap.add_argument("--hello-period", type=float, default=0.02, help="join handshake repeat period [s]")
@@ -70,7 +70,7 @@ def main(argv: list[str] | None = None) -> int:
         return flight.main(argv)
     argv = flight.without_zenoh_link(argv)
     args = _parser().parse_args(argv)
-    from protocol.transport import die_with_parent
+    from protocol.plumbing.lifetime import die_with_parent
 
     if args.parent_pid is not None:
         die_with_parent(args.parent_pid)
@@ -89,7 +89,9 @@ def main(argv: list[str] | None = None) -> int:
     import zenoh
 
     from agents.runtime import FollowerProcess, FollowerStopped
-    from protocol.transport import peak_rss_mib, schedule_follower, zenoh_config
+    from protocol.plumbing.resources import peak_rss_mib
+    from protocol.plumbing.scheduling import schedule_follower
+    from protocol.transport import zenoh_config
 
     for what in schedule_follower(args.scheduling, i):  # before zenoh.open: Zenoh's threads inherit it
         print(f"scheduling: {what} refused here, {args.follower} keeps the kernel's default", flush=True)
@@ -102,7 +104,7 @@ def main(argv: list[str] | None = None) -> int:
         log = rec = None
         try:
             if args.rerun_dir or args.rerun_url:
-                from protocol.recording import FollowerLogger, open_recording
+                from protocol.plumbing.rerun_log import FollowerLogger, open_recording
 
                 rec = open_recording(args.run_id, f"follower{i + 1}", args.rerun_dir, send_properties=False,
                                      url=args.rerun_url)
@@ -125,7 +127,7 @@ def main(argv: list[str] | None = None) -> int:
         finally:
             proc.close()
             if log is not None:
-                from protocol.recording import close_recording
+                from protocol.plumbing.rerun_log import close_recording
 
                 log.close()
                 close_recording(rec)

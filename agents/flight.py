@@ -50,7 +50,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from protocol.transport import peak_rss_mib, undeclare_all
+from protocol.plumbing.resources import peak_rss_mib
+from protocol.transport import undeclare_all
 
 __all__ = ["main", "routes_here", "without_zenoh_link", "FlightFollower", "aged_message", "clamp_accel"]
 
@@ -559,7 +560,7 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(sys.argv[1:] if argv is None else argv)
-    from protocol.transport import die_with_parent
+    from protocol.plumbing.lifetime import die_with_parent
 
     if args.parent_pid is not None:
         die_with_parent(args.parent_pid)

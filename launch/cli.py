@@ -1,29 +1,25 @@
 """The ``corral`` command line: run, reference, bench.
 
     corral run [--scenario PATH|NAME] [--engine processes|inprocess] [--seed N] [--duration S] [--out DIR]
-    corral sim-server ...            (launch/serve.py: the lockstep server process)
+    corral sim-server ...            (launch/engines/serve.py: the lockstep server process)
     corral agent ...                 (agents/__main__.py: one follower process)
-    corral router --listen EP ...    (launch/router.py: a Zenoh router, for runs across machines)
+    corral router --listen EP ...    (launch/engines/router.py: a Zenoh router, for runs across machines)
     corral reference [same flags]
     corral bench [--duration S]
-    corral report OUT                (launch/report.py)
-    corral compare [SCENARIO] ...    (launch/compare.py)
+    corral report OUT                (launch/analysis/report.py)
+    corral compare [SCENARIO] ...    (launch/analysis/compare.py)
 """
 
 from __future__ import annotations
 
 import argparse
-import datetime as _dt
 import sys
 from pathlib import Path
 
-from launch.metrics import write_outputs
-from launch.progress import ProgressBar, StatusProgress
-from protocol.scenario import ScenarioError, load_scenario
+from launch.run import ENGINES, execute
+from protocol.scenario import ScenarioError
 
-__all__ = ["main", "execute"]
-
-ENGINES = ("processes", "inprocess")
+__all__ = ["main"]
 
 
 def _add_run_flags(p: argparse.ArgumentParser) -> None:
@@ -35,7 +31,7 @@ def _add_run_flags(p: argparse.ArgumentParser) -> None:
 
 
 def _parser() -> argparse.ArgumentParser:
-    from protocol.transport import SCHEDULING
+    from protocol.plumbing.scheduling import SCHEDULING
 
     ap = argparse.ArgumentParser(prog="corral", description="Distributed containment control (Bechlioulis 2024).")
     sub = ap.add_subparsers(dest="command", required=True)
@@ -77,135 +73,15 @@ def _parser() -> argparse.ArgumentParser:
     return ap
 
 
-def _fresh_out(scenario: str, engine: str, seed: int) -> Path:
-    stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
-    base = Path("runs") / f"{stamp}-{scenario}-{engine}-s{seed}"
-    out, n = base, 1
-    while out.exists():
-        n += 1
-        out = base.with_name(f"{base.name}-{n}")
-    return out
-
-
-def _viewer_url(mode: str, url: str | None) -> str | None:
-    """The gRPC URL every process streams to: given (connect), or a viewer we start (spawn)."""
-    if mode == "connect":
-        if not url:
-            raise ScenarioError("--rerun connect needs --rerun-url URL")
-        return url
-    if mode == "spawn":
-        import subprocess
-
-        from protocol.recording import rerun_binary
-        from protocol.transport import free_loopback_endpoint
-
-        port = int(free_loopback_endpoint().rsplit(":", 1)[1])
-        # the viewer is the user's: its own session, left running after the run
-        subprocess.Popen([str(rerun_binary()), "--bind", "127.0.0.1", "--port", str(port)],
-                         start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        return f"rerun+http://127.0.0.1:{port}/proxy"
-    return None
-
-
-def _finish_outputs(out: Path, summary: dict, *, rerun: str, figures: bool) -> dict:
-    """Merge the recording's parts and draw the figures; a failure here is reported, never loses the run."""
-    import json
-
-    notes = {}
-    if rerun == "save":
-        from protocol.recording import merge_recordings
-
-        parts = sorted((out / "rerun").glob("*.rrd"))
-        try:
-            merge_recordings(parts, out / "recording.rrd")
-            notes["recording"] = str(out / "recording.rrd")
-            for part in parts:  # merged: one file, as `rerun OUT/recording.rrd` expects
-                part.unlink()
-            (out / "rerun").rmdir()
-        except (OSError, RuntimeError) as err:
-            notes["recording_error"] = str(err)
-    if figures:
-        try:
-            from launch.figures import make_figures
-
-            notes["figures"] = [str(p) for p in make_figures(out)]
-        except Exception as err:  # noqa: BLE001 - figures are a view of the outputs, not the outputs
-            notes["figures_error"] = f"{type(err).__name__}: {err}"
-    if notes:
-        summary.update(notes)
-        path = out / "summary.json"
-        saved = json.loads(path.read_text())
-        saved.update(notes)
-        path.write_text(json.dumps(saved, indent=2) + "\n")
-    return summary
-
-
-def execute(*, command: str, scenario: str, engine: str = "inprocess", seed: int | None = None,
-            duration: float | None = None, out: Path | None = None, quiet: bool = True,
-            launch_options=None, rerun: str = "off", rerun_url: str | None = None,
-            figures: bool = False) -> tuple[int, Path, dict]:
-    """Run one engine on one scenario and write its outputs; returns (exit code, out dir, summary).
-
-    ``rerun``: off | save (OUT/recording.rrd) | spawn | connect (``rerun_url``); ``figures``: OUT/figures/.
-    """
-    sc = load_scenario(scenario, duration_s=duration)
-    seed = sc.seed if seed is None else seed
-    engine_name = "reference" if command == "reference" else engine
-    out = Path(out or _fresh_out(sc.name, engine_name, seed))
-    out.mkdir(parents=True, exist_ok=True)
-    if command == "reference":
-        rerun = "off"  # the reference engine has no per-follower step to log
-    url = _viewer_url(rerun, rerun_url)
-    if engine_name == "processes":
-        from launch.processes import LaunchOptions, new_run_id, run_processes
-
-        opt = launch_options or LaunchOptions()
-        opt.run_id = opt.run_id or new_run_id(sc.name)
-        opt.rerun_dir = str(out) if rerun == "save" else None
-        opt.rerun_url = url
-        code, summary = run_processes(sc, scenario_arg=scenario, seed=seed, duration=duration, out=out, quiet=quiet,
-                                      options=opt)
-        return code, out, _finish_outputs(out, summary, rerun=rerun, figures=figures)
-    bar = ProgressBar(sc.run.duration_s, quiet)
-    progress = None if bar.quiet else StatusProgress(sc, bar.update)  # nothing to draw: no per-step tracking
-    logger = stream = None
-    run_id = out.name
-    if rerun != "off" and command != "reference":
-        from launch.processes import new_run_id
-        from protocol.recording import RunLogger, open_recording
-
-        run_id = new_run_id(sc.name)
-        stream = open_recording(run_id, "inprocess", out if rerun == "save" else None, url=url)
-        logger = RunLogger(stream, sc)
-    if command == "reference":
-        from launch.reference import run_reference
-
-        rec, counters, wall, error = run_reference(sc, seed=seed, progress=progress)
-    else:
-        from launch.inprocess import run_inprocess
-
-        rec, counters, wall, error = run_inprocess(sc, seed=seed, progress=progress, logger=logger)
-    bar.close()
-    if logger is not None:
-        from protocol.recording import close_recording
-
-        logger.close()
-        close_recording(stream)
-    summary = rec.summary(wall_s=wall, counters=counters, status="failed" if error else "ok", error=error,
-                          extra={"scenario_file": scenario, "run_id": run_id})
-    write_outputs(out, summary, rec.timeseries())
-    return (1 if error else 0), out, _finish_outputs(out, summary, rerun=rerun, figures=figures)
-
-
 # subcommands whose module owns its own argument parser: ``corral NAME ...`` -> module.main(rest)
-_DELEGATED = {"report": "launch.report", "compare": "launch.compare", "sim-server": "launch.serve",
-              "agent": "agents.__main__", "router": "launch.router"}
+_DELEGATED = {"report": "launch.analysis.report", "compare": "launch.analysis.compare", "sim-server": "launch.engines.serve",
+              "agent": "agents.__main__", "router": "launch.engines.router"}
 
 
 def _launch_options(args):
     if getattr(args, "engine", None) != "processes":
         return None
-    from launch.processes import LaunchOptions
+    from launch.engines.processes import LaunchOptions
 
     return LaunchOptions(stall_timeout_s=args.stall_timeout, connect=args.connect, zenoh_config=args.zenoh_config,
                          listen=args.listen, run_id=args.run_id, topology=args.topology,
@@ -220,7 +96,7 @@ def main(argv: list[str] | None = None) -> int:
         return importlib.import_module(_DELEGATED[argv[0]]).main(argv[1:])
     args = _parser().parse_args(argv)
     if args.command == "bench":
-        from launch.bench import run_bench
+        from launch.bench.sections import run_bench
 
         return run_bench(duration=args.duration, repeats=args.repeats, only=args.only,
                          scale_duration=args.scale_duration, keep=args.keep)

@@ -89,7 +89,7 @@ class RunKeys:
         return parse_follower_name(key[len(prefix):].split("/", 1)[0])
 
 
-# ---- real-time flight (agents/flight.py, launch/mavlink_serve.py) ------------------------------
+# ---- real-time flight (agents/flight.py, sim_server/mavlink_vehicles.py) -------------------------
 #   corral/<run>/f<i>/state      follower i's vehicle as it reports itself (world frame; wire.encode_state)
 #   corral/<run>/l<j>/state      leader j, the same (the MAVLink sim server publishes the simulated leaders)
 _LEADER = re.compile(r"^l([1-9][0-9]*)$")

@@ -13,8 +13,8 @@ from agents.baselines import (BaselineStatus, PrescribedTimeContainment, check_e
                               containment_matrix, exponent_roots, time_scaling_rate)
 from agents.controllers import make_controller
 from agents.follower import Follower
-from launch.compare import main as compare_main
-from launch.compare import run_variant
+from launch.analysis.compare import main as compare_main
+from launch.analysis.compare import run_variant
 from protocol.messages import ConsensusMessage
 from protocol.scenario import ScenarioError, load_scenario, parse_scenario
 from sim_server.world import World

@@ -11,9 +11,9 @@ import sys
 import numpy as np
 import pytest
 
-from launch.cli import execute
-from launch.inprocess import run_inprocess
-from launch.metrics import SUMMARY_KEYS
+from launch.run import execute
+from launch.engines.inprocess import run_inprocess
+from launch.analysis.metrics import SUMMARY_KEYS
 from protocol.scenario import load_scenario
 from sim_server.world import World
 
@@ -135,7 +135,7 @@ def test_twenty_seeds_without_a_collision(seed, request):
 
 _DIGEST_OF = """
 import json, sys
-from launch.inprocess import run_inprocess
+from launch.engines.inprocess import run_inprocess
 from protocol.scenario import load_scenario
 changes = {k: json.loads(v) for k, v in (a.split("=", 1) for a in sys.argv[1:])}
 sc = load_scenario("paper-tuned").replace(**changes)

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 from matplotlib.image import imread
 
-from launch.cli import execute
+from launch.run import execute
 from launch.cli import main as corral
-from launch.figures import FIGURES, make_figures
+from launch.analysis.figures import FIGURES, make_figures
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from launch.metrics import Recorder
+from launch.analysis.metrics import Recorder
 from protocol.messages import FollowerStatus
 from protocol.scenario import load_scenario
 from sim_server.world import inside_hull, tetrahedron_offsets

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-from launch.inprocess import run_inprocess
+from launch.engines.inprocess import run_inprocess
 from protocol.scenario import load_scenario
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -83,7 +83,7 @@ def test_followers_in_separate_namespaces_join_through_a_router(namespaces, tmp_
         while "ready" not in (tmp_path / "router.log").read_text():
             assert router.poll() is None and time.monotonic() < deadline, (tmp_path / "router.log").read_text()
             time.sleep(0.05)
-        server = spawn([PY, "-m", "launch.serve", *run, "--out", str(tmp_path / "out"), "--connect", local,
+        server = spawn([PY, "-m", "launch.engines.serve", *run, "--out", str(tmp_path / "out"), "--connect", local,
                         "--stall-timeout", "10"], "server")
         for i, ns, ep in ((1, ns_a, f"tcp/10.231.1.1:{port}"), (2, ns_b, f"tcp/10.231.2.1:{port}"),
                           (3, None, local), (4, None, local), (5, None, local)):

@@ -185,7 +185,8 @@ def test_pre_assigned_endpoints_are_distinct_and_outside_the_ephemeral_range():
 
     1000 independent uniform draws from the ~27,000 ports would repeat one with probability 1 - 1e-8.
     """
-    from protocol.transport import _ephemeral_range, free_loopback_endpoint
+    from protocol.plumbing.ports import _ephemeral_range
+    from protocol.plumbing.ports import free_loopback_endpoint
 
     lo, hi = _ephemeral_range()
     ports = [int(free_loopback_endpoint().rsplit(":", 1)[1]) for _ in range(1000)]
@@ -311,9 +312,9 @@ def test_the_lockstep_scheduling_helpers_apply_in_a_child_and_a_refusal_is_not_f
     import subprocess
     import sys
 
-    from protocol import transport
+    from protocol.plumbing import scheduling as transport
 
-    code = ("import os; from protocol.transport import batch_scheduling, pin_to_one_cpu, normal_scheduling; "
+    code = ("import os; from protocol.plumbing.scheduling import batch_scheduling, pin_to_one_cpu, normal_scheduling; "
             "b = batch_scheduling(); cpu = pin_to_one_cpu(3); p = os.sched_getscheduler(0); normal_scheduling(); "
             "print(b, cpu, p == os.SCHED_BATCH, os.sched_getscheduler(0) == os.SCHED_OTHER, sorted(os.sched_getaffinity(0)))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
@@ -342,7 +343,7 @@ def test_a_child_reports_its_own_peak_rss_not_its_parents():
     import sys
 
     ballast = bytearray(400 * 1024 * 1024)  # zero-filled, so every page is resident
-    code = "from protocol.transport import peak_rss_mib; import resource; " \
+    code = "from protocol.plumbing.resources import peak_rss_mib; import resource; " \
            "print(peak_rss_mib(), resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
     own, inherited = (float(x) for x in out.stdout.split())

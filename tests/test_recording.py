@@ -12,12 +12,10 @@ import pyarrow as pa
 import pytest
 from rerun.chunk import RrdReader
 
-from launch.inprocess import run_inprocess
+from launch.engines.inprocess import run_inprocess
 from protocol.messages import FollowerObservation, FollowerStatus
-from protocol.recording import (
-    FOLLOWER_LEAVES, Paths, FollowerLogger, RunLogger, WorldLogger, close_recording, log_timeseries, merge_recordings,
-    open_recording, part_path, rerun_binary,
-)
+from protocol.recording import FOLLOWER_LEAVES, Paths, part_path
+from protocol.plumbing.rerun_log import FollowerLogger, RunLogger, WorldLogger, close_recording, log_timeseries, merge_recordings, open_recording, rerun_binary
 from protocol.scenario import load_scenario
 from sim_server.world import tetrahedron_offsets
 

@@ -1,4 +1,4 @@
-"""launch.reference: the continuous-time closed loop (corral reference), and the sampled engine against it."""
+"""launch.engines.reference: the continuous-time closed loop (corral reference), and the sampled engine against it."""
 
 from __future__ import annotations
 
@@ -15,8 +15,8 @@ from agents.tracking import (
     repulsive_velocity,
     unit,
 )
-from launch.inprocess import run_inprocess
-from launch.reference import ReferenceModel, _fast_leaders, recovery_modes, run_reference
+from launch.engines.inprocess import run_inprocess
+from launch.engines.reference import ReferenceModel, _fast_leaders, recovery_modes, run_reference
 from protocol.scenario import load_scenario
 from sim_server.world import World
 

@@ -14,7 +14,7 @@ import pytest
 from matplotlib.image import imread
 from rerun.chunk import RrdReader
 
-from launch.cli import execute
+from launch.run import execute
 from protocol.recording import FOLLOWER_LEAVES, Paths
 
 DURATION = 1.0

@@ -17,10 +17,10 @@ from pathlib import Path
 
 import pytest
 
-from launch.inprocess import run_inprocess
+from launch.engines.inprocess import run_inprocess
 from protocol.keys import RunKeys
 from protocol.scenario import load_scenario
-from protocol.transport import free_loopback_endpoint
+from protocol.plumbing.ports import free_loopback_endpoint
 
 ROOT = Path(__file__).resolve().parent.parent
 PY = sys.executable
@@ -128,7 +128,7 @@ def test_a_killed_follower_stops_the_run_with_its_name(tmp_path):
     proc = _launch(out, duration=20.0, run_id="kill")
     _wait_for(lambda: _sim_time(out) >= 0.25, 120, "the run to be under way")
     pids = _pids(out)
-    # the default scheduling, "pinned" (protocol.transport.SCHEDULING): every follower thread SCHED_BATCH,
+    # the default scheduling, "pinned" (protocol.plumbing.scheduling.SCHEDULING): every follower thread SCHED_BATCH,
     # and all of follower i's threads on the (i mod C)-th CPU; the server's Zenoh threads SCHED_BATCH, its
     # main thread (each step's serial section) SCHED_OTHER, and the server free to run anywhere
     cpus = sorted(os.sched_getaffinity(0))
@@ -311,7 +311,7 @@ def test_a_follower_that_fails_before_joining_stops_the_run_with_its_name(tmp_pa
 _FAIL_F3 = """
 import socket, sys
 from pathlib import Path
-import launch.processes as lp
+import launch.engines.processes as lp
 from launch.cli import main
 taken = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
 taken.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
@@ -330,11 +330,11 @@ sys.exit(main(["run", "--engine", "processes", "--duration", "0.5", "--out", sys
 
 
 def test_the_transport_floor_probe_steps_every_process_through_the_lockstep():
-    """``corral bench``'s floor (launch/floor.py): 1 + N processes complete every step, the synthetic work is spent.
+    """``corral bench``'s floor (launch/bench/floor.py): 1 + N processes complete every step, the synthetic work is spent.
 
     Nothing about speed: the CPU per step is bounded below by the busy loop it asked for, whatever the machine.
     """
-    from launch.floor import run_floor
+    from launch.bench.floor import run_floor
 
     sc = load_scenario("paper-tuned")
     r = run_floor(sc, scenario_arg="paper-tuned", steps=100, server_work_us=2000.0, follower_work_us=1000.0,

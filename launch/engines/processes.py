@@ -27,7 +27,9 @@ from agents.controllers import make_controller
 from launch.progress import ProgressBar
 from protocol import wire
 from protocol.keys import SERVER_ROLE, follower_name
-from protocol.transport import LOCKSTEP_ZENOH_RUNTIME, SCHEDULING, free_loopback_endpoint
+from protocol.transport import LOCKSTEP_ZENOH_RUNTIME
+from protocol.plumbing.scheduling import SCHEDULING
+from protocol.plumbing.ports import free_loopback_endpoint
 
 __all__ = ["run_processes", "LaunchOptions", "new_run_id", "TOPOLOGIES", "graph_endpoints", "child_env"]
 
@@ -83,7 +85,7 @@ class LaunchOptions:
     rerun_url: str | None = None
     """Every process streams its part to the Rerun viewer at this URL."""
     scheduling: str = "pinned"
-    """One of protocol.transport.SCHEDULING: how the server and the followers ask to be scheduled."""
+    """One of protocol.plumbing.scheduling.SCHEDULING: how the server and the followers ask to be scheduled."""
 
 
 class _Lines:
@@ -195,7 +197,7 @@ def run_processes(sc, *, scenario_arg: str, seed: int, duration: float | None, o
         net_server = net_follower = [a for ep in opt.connect for a in ("--connect", ep)]
     elif opt.topology == "router":
         endpoint = opt.listen or free_loopback_endpoint()
-        router_cmd = [py, "-m", "launch.router", "--listen", endpoint, "--parent-pid", str(os.getpid())]
+        router_cmd = [py, "-m", "launch.engines.router", "--listen", endpoint, "--parent-pid", str(os.getpid())]
         net_server = net_follower = ["--connect", endpoint]
     else:
         endpoint = opt.listen or free_loopback_endpoint()
@@ -225,7 +227,7 @@ def run_processes(sc, *, scenario_arg: str, seed: int, duration: float | None, o
                 while "ready" not in children[-1].first_line.wait_text(0.05):
                     if children[-1].proc.poll() is not None or time.monotonic() > deadline:
                         raise RuntimeError("the Zenoh router did not start")
-            children.append(_Child(SERVER_ROLE, [py, "-m", "launch.serve", *common, "--seed", str(seed),
+            children.append(_Child(SERVER_ROLE, [py, "-m", "launch.engines.serve", *common, "--seed", str(seed),
                                                  "--out", str(out), "--stall-timeout", repr(opt.stall_timeout_s),
                                                  "--startup-timeout", repr(opt.startup_timeout_s), *net_server],
                                    env, log, lock, progress))

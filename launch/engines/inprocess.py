@@ -14,7 +14,7 @@ import time
 import numpy as np
 
 from agents.controllers import make_controller
-from launch.metrics import Recorder, _estimate_target, true_estimate_target
+from launch.analysis.metrics import Recorder, _estimate_target, true_estimate_target
 from protocol.messages import mavlink_float, merge_counters
 from sim_server.world import World
 

@@ -9,7 +9,7 @@ The yardstick for the sampled engines. One ODE for the whole team, integrated wi
 and the piecewise-constant funnel parameters (rho_ij^0, t_ij^0) per G^f edge and
 axis and (rho_i^{v,0}, t_i^{v,0}) per follower, which change only at a breach.
 
-What it is, and how it differs from the sampled engine (launch.inprocess):
+What it is, and how it differs from the sampled engine (launch.engines.inprocess):
 
 * eq. (2) in continuous time, exactly as printed: gain k on every edge, no
   sampled edge solve, no neighbour exchanges (the h -> 0 limit of
@@ -39,7 +39,7 @@ positions by < 2e-6 m over 6 s (paper gains with lambda_d = lambda_v = 0.5), so
 bounded; past either bound the run stops with an error (it never hangs).
 
 The output is sampled on the control grid t_k = k dt, k = 0..steps, from the
-solver's dense output, and fed to the same :class:`launch.metrics.Recorder`.
+solver's dense output, and fed to the same :class:`launch.analysis.metrics.Recorder`.
 The ``worst_*_ratio`` counters are maxima over every solver step end, event
 search point and grid sample, capped at funnel_ratio_max (the trajectory past a
 breach event is discarded); ``peak_accel_solver_mps2`` is max |u| over the same
@@ -60,8 +60,8 @@ from scipy.integrate import solve_ivp
 
 from protocol.messages import FollowerStatus
 from agents.funnels import recovered_funnel
-from launch.inprocess import true_estimate_target
-from launch.metrics import Recorder
+from launch.engines.inprocess import true_estimate_target
+from launch.analysis.metrics import Recorder
 from sim_server.world import World
 
 __all__ = ["run_reference", "ReferenceModel", "recovery_modes", "MAX_RESTARTS", "MAX_RHS_EVALUATIONS"]
@@ -387,7 +387,7 @@ def run_reference(scenario, *, seed: int, progress=None, max_step: float = math.
                   ) -> tuple[Recorder, dict, float, str | None]:
     """Integrate ``scenario``'s continuous closed loop; returns (recorder, counters, wall seconds, error or None).
 
-    Same contract as :func:`launch.inprocess.run_inprocess`: an exception (or the
+    Same contract as :func:`launch.engines.inprocess.run_inprocess`: an exception (or the
     restart / evaluation budget running out, or a solver failure) ends the run;
     what was recorded so far is kept and the error is returned.
     ``max_step`` is passed to solve_ivp; the breach event is checked at the end of every solver

@@ -30,12 +30,14 @@ import time
 import zenoh
 
 from agents.controllers import make_controller
-from launch.processes import child_env, graph_endpoints
+from launch.engines.processes import child_env, graph_endpoints
 from protocol import wire
 from protocol.keys import RunKeys, follower_name
 from protocol.scenario import load_scenario
-from protocol.transport import (SCHEDULING, die_with_parent, free_loopback_endpoint, restore_serving_thread,
-                                schedule_follower, schedule_server_threads, zenoh_config)
+from protocol.plumbing.scheduling import SCHEDULING, restore_serving_thread, schedule_follower, schedule_server_threads
+from protocol.plumbing.lifetime import die_with_parent
+from protocol.plumbing.ports import free_loopback_endpoint
+from protocol.transport import zenoh_config
 from sim_server.world import World
 
 __all__ = ["run_floor", "SERVER_SPLIT", "FOLLOWER_SPLIT"]
@@ -189,13 +191,13 @@ def run_floor(sc, *, scenario_arg: str, steps: int, server_work_us: float = 0.0,
 
     ``codecs``: every process also encodes and decodes its messages as a real run does (wire,
     pymavlink), from fixed numbers: the cost of the wire without the control law or the world.
-    ``scheduling``: as a real run's (protocol.transport.SCHEDULING).
+    ``scheduling``: as a real run's (protocol.plumbing.scheduling.SCHEDULING).
     """
     n = sc.team.followers
     run_id = f"floor-{os.getpid()}-{time.monotonic_ns()}"
     server_ep = free_loopback_endpoint()
     own, peers = graph_endpoints(sc.neighbors)
-    common = [sys.executable, "-m", "launch.floor", "--run-id", run_id, "--steps", str(steps),
+    common = [sys.executable, "-m", "launch.bench.floor", "--run-id", run_id, "--steps", str(steps),
               "--timeout", repr(timeout_s), "--parent-pid", str(os.getpid()), "--scenario", scenario_arg,
               "--scheduling", scheduling, *(["--codecs"] if codecs else [])]
     env = child_env(os.environ, lockstep=True)
@@ -226,7 +228,7 @@ def run_floor(sc, *, scenario_arg: str, steps: int, server_work_us: float = 0.0,
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m launch.floor", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python -m launch.bench.floor", description=__doc__.splitlines()[0])
     ap.add_argument("--role", choices=("server", "follower"), required=True)
     ap.add_argument("--run-id", required=True)
     ap.add_argument("--steps", type=int, required=True)

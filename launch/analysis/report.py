@@ -13,7 +13,7 @@ import math
 import sys
 from pathlib import Path
 
-from launch.figures import RunFilesError, load_run, make_figures, run_constants
+from launch.analysis.figures import RunFilesError, load_run, make_figures, run_constants
 
 __all__ = ["main", "format_summary", "write_recording"]
 
@@ -70,7 +70,7 @@ def format_summary(out: Path, summary: dict, consts: dict, figures: list[Path] |
 
 def write_recording(out: Path, ts: dict, summary: dict) -> Path:
     """OUT/recording.rrd from the run's time series (any engine): ``rerun OUT/recording.rrd``."""
-    from protocol.recording import close_recording, log_timeseries, merge_recordings, open_recording
+    from protocol.plumbing.rerun_log import close_recording, log_timeseries, merge_recordings, open_recording
     from protocol.scenario import ScenarioError, load_scenario
 
     sc = None

@@ -292,7 +292,7 @@ def _velocity(fig, d, consts, _) -> None:
 def _fig7(fig, d, consts, _) -> None:
     ax = fig.add_subplot()
     y = d["min_distance"]
-    if not _has(y) and d["n"]:  # derive it from the positions, as launch.metrics does
+    if not _has(y) and d["n"]:  # derive it from the positions, as launch.analysis.metrics does
         A = np.concatenate([d["positions"], d["leaders"]], axis=1)
         D = np.linalg.norm(d["positions"][:, :, None, :] - A[:, None, :, :], axis=-1)
         pairs = np.triu(np.ones(D.shape[1:], bool), k=1)

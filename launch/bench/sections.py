@@ -7,7 +7,7 @@ Sections (``--only`` picks some):
              check against the in-process engine; the default topology (graph) ``repeats`` times,
              its median run shown with the RTF spread; then each lockstep scheduling (pinned, the
              default; batch; normal, the kernel's), alternated;
-  floor      the transport floor: the processes run's messages with no control math (launch/floor.py), then
+  floor      the transport floor: the processes run's messages with no control math (launch/bench/floor.py), then
              with synthetic work per step at fractions of what the real run spends above that floor:
              how much CPU per step the control step may cost for RTF 1 on this machine;
   scale      N = 20 and N = 50 followers (generated connected G^f, leaders as in the paper) at 100 Hz:
@@ -27,8 +27,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from launch.inprocess import run_inprocess
-from launch.processes import TOPOLOGIES
+from launch.engines.inprocess import run_inprocess
+from launch.engines.processes import TOPOLOGIES
 from protocol.scenario import load_scenario
 
 __all__ = ["run_bench", "SECTIONS"]
@@ -65,7 +65,7 @@ def _inprocess(duration: float, repeats: int) -> None:
 
 def _processes_run(scenario_arg: str, *, duration: float, topology: str, seed: int, out: Path,
                    scheduling: str = "pinned") -> dict:
-    from launch.processes import LaunchOptions, run_processes
+    from launch.engines.processes import LaunchOptions, run_processes
 
     sc = load_scenario(scenario_arg, duration_s=duration)
     code, summary = run_processes(sc, scenario_arg=scenario_arg, seed=seed, duration=duration, out=out, quiet=True,
@@ -131,9 +131,9 @@ def _processes(duration: float, repeats: int, root: Path) -> None:
 
 
 def _scheduling(duration: float, repeats: int, root: Path, *, seed: int) -> None:
-    """Each lockstep scheduling (protocol.transport.SCHEDULING: the default first), runs alternated:
+    """Each lockstep scheduling (protocol.plumbing.scheduling.SCHEDULING: the default first), runs alternated:
     their RTF, and its ratio to the kernel's defaults (normal)."""
-    from protocol.transport import SCHEDULING
+    from protocol.plumbing.scheduling import SCHEDULING
 
     rtf: dict[str, list[float]] = {m: [] for m in SCHEDULING}
     cpu: dict[str, list[float]] = {m: [] for m in SCHEDULING}
@@ -154,7 +154,7 @@ def _scheduling(duration: float, repeats: int, root: Path, *, seed: int) -> None
 
 
 def _floor(duration: float, root: Path) -> None:
-    from launch.floor import run_floor
+    from launch.bench.floor import run_floor
 
     sc = load_scenario("paper-tuned", duration_s=duration)
     steps = sc.steps + 1
@@ -183,7 +183,7 @@ def _floor(duration: float, root: Path) -> None:
 
 
 def _scale(duration: float, repeats: int, root: Path) -> None:
-    from launch.teams import generated_team, write_scenario
+    from launch.bench.teams import generated_team, write_scenario
 
     base = load_scenario("paper-tuned")
     for n in (20, 50):
@@ -197,7 +197,7 @@ def _scale(duration: float, repeats: int, root: Path) -> None:
 
 
 def _rerun(duration: float, repeats: int, root: Path) -> None:
-    from launch.cli import execute
+    from launch.run import execute
 
     for engine in ("inprocess", "processes"):
         rtf = {"off": [], "save": []}

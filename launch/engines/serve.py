@@ -19,7 +19,7 @@ __all__ = ["main", "serve"]
 
 
 def _parser() -> argparse.ArgumentParser:
-    from protocol.transport import SCHEDULING
+    from protocol.plumbing.scheduling import SCHEDULING
 
     ap = argparse.ArgumentParser(prog="corral sim-server", description="The lockstep sim server of a corral run.")
     ap.add_argument("--scenario", default="paper-tuned")
@@ -34,7 +34,7 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--zenoh-config", default=None, metavar="FILE")
     ap.add_argument("--scheduling", choices=SCHEDULING, default="normal",
                     help="batch or pinned: Zenoh's threads under SCHED_BATCH, the serving thread not "
-                         "(protocol.transport.SCHEDULING)")
+                         "(protocol.plumbing.scheduling.SCHEDULING)")
     ap.add_argument("--stall-timeout", type=float, default=2.0,
                     help="a follower with no setpoint for this long has stalled [s]")
     ap.add_argument("--startup-timeout", type=float, default=60.0, help="all followers must join within this [s]")
@@ -50,11 +50,12 @@ def serve(sc, *, seed: int, run_id: str, out: Path, zenoh_cfg, stall_timeout_s: 
     """Run the server to the end (or to a fault); write the outputs; return (exit code, summary)."""
     import zenoh
 
-    from launch.metrics import Recorder, _estimate_target, write_outputs
+    from launch.analysis.metrics import Recorder, _estimate_target, write_outputs
     from launch.progress import StatusProgress
     from protocol import wire
     from protocol.keys import RunKeys
-    from protocol.transport import peak_rss_mib, restore_serving_thread, schedule_server_threads
+    from protocol.plumbing.resources import peak_rss_mib
+    from protocol.plumbing.scheduling import restore_serving_thread, schedule_server_threads
     from sim_server.server import LockstepServer, RunStopped
 
     keys = RunKeys(run_id)
@@ -66,7 +67,7 @@ def serve(sc, *, seed: int, run_id: str, out: Path, zenoh_cfg, stall_timeout_s: 
 
     world_log = stream = None
     if rerun_dir or rerun_url:
-        from protocol.recording import WorldLogger, open_recording
+        from protocol.plumbing.rerun_log import WorldLogger, open_recording
 
         stream = open_recording(run_id, "world", rerun_dir, send_properties=True, url=rerun_url)
         world_log = WorldLogger(stream, sc)
@@ -111,7 +112,7 @@ def serve(sc, *, seed: int, run_id: str, out: Path, zenoh_cfg, stall_timeout_s: 
         finally:
             server.close()
             if world_log is not None:
-                from protocol.recording import close_recording
+                from protocol.plumbing.rerun_log import close_recording
 
                 if error:
                     world_log.event(rec.samples, rec.t_last, f"run stopped: {error}", level="ERROR")
@@ -137,12 +138,12 @@ def serve(sc, *, seed: int, run_id: str, out: Path, zenoh_cfg, stall_timeout_s: 
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
-    if "--mavlink" in argv:  # the real-time MAVLink vehicle face (launch/mavlink_serve.py)
-        from launch.mavlink_serve import main as mavlink_main
+    if "--mavlink" in argv:  # the real-time MAVLink vehicle face (launch/engines/mavlink_serve.py)
+        from launch.engines.mavlink_serve import main as mavlink_main
 
         return mavlink_main(argv)
     args = _parser().parse_args(argv)
-    from protocol.transport import die_with_parent
+    from protocol.plumbing.lifetime import die_with_parent
 
     if args.parent_pid is not None:
         die_with_parent(args.parent_pid)

@@ -25,7 +25,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--parent-pid", type=int, default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.parent_pid is not None:
-        from protocol.transport import die_with_parent
+        from protocol.plumbing.lifetime import die_with_parent
 
         die_with_parent(args.parent_pid)
     import zenoh

@@ -12,7 +12,7 @@ Runs, on the same scenario and seed(s), with the in-process engine (each followe
 Writes DIR/compare.json (every run's metrics, and per variant the median and range over the seeds),
 DIR/compare.md (the table), DIR/runs/<variant>/ (the first seed's summary.json and timeseries.npz)
 and DIR/figures/ (Figs. 5-7 of the proposed scheme and 9, 11 of the baseline through
-launch/figures.py; Figs. 10 and 12 drawn here). A baseline that fails is a result: its time and cause
+launch/analysis/figures.py; Figs. 10 and 12 drawn here). A baseline that fails is a result: its time and cause
 are recorded and the run goes on (or ends early on an exception, which is recorded too).
 """
 
@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from agents.baselines import check_exponent_condition
-from launch.metrics import _clean, write_outputs
+from launch.analysis.metrics import _clean, write_outputs
 from protocol.scenario import ScenarioError, load_scenario
 from sim_server.world import hull_inradius
 
@@ -129,7 +129,7 @@ def _event(ts, when, two_r):
 def run_variant(scenario, variant: str, *, seed: int, singular_accel: float = DEFAULT_SINGULAR_ACCEL,
                 out: Path | None = None) -> tuple[dict, dict]:
     """Run one variant on one seed; returns (metrics, series for the figures). ``out``: keep the run folder."""
-    from launch.inprocess import run_inprocess
+    from launch.engines.inprocess import run_inprocess
 
     v = _BY_NAME[variant]
     sc = scenario.replace(**dict(v.changes))
@@ -380,12 +380,12 @@ def _fig12(path: Path, results: dict, consts: dict, title: str) -> None:
 
 
 def _figures(out: Path, results: dict, consts: dict, title: str) -> list[str]:
-    """Figs. 5-7 (proposed) and 9, 11 (baseline) via launch/figures.py, Figs. 10 and 12 here."""
+    """Figs. 5-7 (proposed) and 9, 11 (baseline) via launch/analysis/figures.py, Figs. 10 and 12 here."""
     figdir = out / "figures"
     figdir.mkdir(parents=True, exist_ok=True)
     made = []
     try:
-        from launch.figures import FIGURES, make_figures
+        from launch.analysis.figures import FIGURES, make_figures
     except ImportError:
         make_figures = None
     if make_figures is not None:

@@ -1,0 +1,1 @@
+"""``corral bench``: the sections, the transport floor probe, generated teams."""

@@ -1,0 +1,92 @@
+"""The layout's rules, read from the source: who imports whom, and no import cycle between modules.
+
+Every import counts, module-level or inside a function (a cycle through a lazy import is still a
+cycle a reader has to untangle).
+"""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+PACKAGES = ("agents", "sim_server", "protocol", "launch")
+
+
+def _module_name(path: Path) -> str:
+    parts = list(path.relative_to(ROOT).with_suffix("").parts)
+    if parts[-1] == "__init__":
+        parts.pop()
+    return ".".join(parts)
+
+
+def _modules() -> dict[str, Path]:
+    return {_module_name(p): p for pkg in PACKAGES for p in (ROOT / pkg).rglob("*.py")}
+
+
+def _imports(path: Path, known: set[str]) -> set[str]:
+    """The project modules ``path`` imports (``from pkg import mod`` resolved to ``pkg.mod`` where it is one)."""
+    out = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            out.update(a.name for a in node.names if a.name.split(".")[0] in PACKAGES)
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0 \
+                and node.module.split(".")[0] in PACKAGES:
+            subs = {f"{node.module}.{a.name}" for a in node.names} & known
+            out.update(subs or {node.module})
+    return {m for m in out if m in known}
+
+
+def _graph() -> dict[str, set[str]]:
+    mods = _modules()
+    known = set(mods)
+    return {m: _imports(p, known) - {m} for m, p in mods.items()}
+
+
+def test_agents_and_sim_server_never_import_each_other_and_protocol_imports_neither():
+    bad = []
+    for m, deps in _graph().items():
+        top = m.split(".")[0]
+        for d in deps:
+            dtop = d.split(".")[0]
+            if (top, dtop) in {("agents", "sim_server"), ("sim_server", "agents")} or \
+                    (top in ("agents", "sim_server", "protocol") and dtop == "launch") or \
+                    (top == "protocol" and dtop in ("agents", "sim_server")):
+                bad.append(f"{m} -> {d}")
+    assert not bad, bad
+
+
+def test_protocol_plumbing_imports_only_protocol_contracts():
+    bad = [f"{m} -> {d}" for m, deps in _graph().items() if m.startswith("protocol.plumbing")
+           for d in deps if not d.startswith("protocol")]
+    assert not bad, bad
+
+
+def test_no_import_cycle_between_modules():
+    graph = _graph()
+    # package __init__ modules re-exporting their children are not edges back up
+    cycles = []
+    state: dict[str, int] = {}
+    stack: list[str] = []
+
+    def visit(m: str) -> None:
+        state[m] = 1
+        stack.append(m)
+        for d in sorted(graph[m]):
+            if state.get(d) == 1:
+                cycles.append(stack[stack.index(d):] + [d])
+            elif d not in state:
+                visit(d)
+        stack.pop()
+        state[m] = 2
+
+    for m in sorted(graph):
+        if m not in state:
+            visit(m)
+    assert not cycles, cycles
+
+
+def test_the_graph_sees_the_modules_it_checks():
+    graph = _graph()
+    assert "launch.engines.inprocess" in graph and "agents.follower" in graph
+    assert "agents.controllers" in graph["launch.engines.inprocess"]
