@@ -12,7 +12,6 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-import time
 
 __all__ = ["main"]
 
@@ -45,6 +44,8 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--rerun-dir", default=None, metavar="DIR",
                     help="log this follower's internals into DIR/rerun/follower<i>.rrd (part of the run's recording)")
     ap.add_argument("--rerun-url", default=None, metavar="URL", help="stream them to a Rerun viewer at URL")
+    ap.add_argument("--report", default=None, metavar="FILE",
+                    help="write the end-of-run report here (JSON, protocol/reports.py), however the run ends")
     ap.add_argument("--parent-pid", type=int, default=None, help=argparse.SUPPRESS)
     return ap
 
@@ -89,7 +90,6 @@ def main(argv: list[str] | None = None) -> int:
     import zenoh
 
     from agents.runtime import FollowerProcess, FollowerStopped
-    from protocol.plumbing.resources import peak_rss_mib
     from protocol.plumbing.scheduling import schedule_follower
     from protocol.transport import zenoh_config
 
@@ -102,6 +102,7 @@ def main(argv: list[str] | None = None) -> int:
         proc = FollowerProcess(sc, follower=i, session=session, keys=keys, timeout_s=args.timeout,
                                hello_period_s=args.hello_period)
         log = rec = None
+        error = None
         try:
             if args.rerun_dir or args.rerun_url:
                 from protocol.plumbing.rerun_log import FollowerLogger, open_recording
@@ -111,19 +112,17 @@ def main(argv: list[str] | None = None) -> int:
                 log = FollowerLogger(rec, i, sc)
             proc.open()
             print(f"up: pid {os.getpid()}, subscribed to {', '.join(proc.subscriptions)}", flush=True)
-            answered = proc.run(on_step=_follower_log_step(log, proc.controller) if log is not None else None)
+            proc.run(on_step=_follower_log_step(log, proc.controller) if log is not None else None)
             proc.wait_server_gone(args.timeout)
-            cpu = time.process_time()
-            loop = cpu - (proc.loop_cpu_start or 0.0)
-            rss = peak_rss_mib()
-            print(f"done: {answered} steps answered, cpu {cpu:.3f} s, loop cpu {loop:.3f} s "
-                  f"({1e6 * loop / max(answered, 1):.0f} us/step), "
-                  f"peak RSS {rss:.1f} MiB, "
-                  f"counters {proc.controller.report()}, rejected {proc.rejected or 'none'}", flush=True)
+            print(f"done: {proc.answered} steps answered", flush=True)
             return 0
         except FollowerStopped as err:
+            error = str(err)
             print(f"stopped: {err}", file=sys.stderr, flush=True)
             return 3
+        except BaseException as err:
+            error = f"{type(err).__name__}: {err}"
+            raise
         finally:
             proc.close()
             if log is not None:
@@ -131,6 +130,8 @@ def main(argv: list[str] | None = None) -> int:
 
                 log.close()
                 close_recording(rec)
+            if args.report:
+                proc.report(error).write(args.report)
 
 
 if __name__ == "__main__":

@@ -38,7 +38,7 @@ carries them unchanged): ``estimate`` = p_j^f [m; world], ``drift`` = v_j^f [m/s
 * ``velocity_error``: |v_i - v_i^r| [m/s]; ``velocity_funnel`` and ``consensus_ratio``: NaN (none);
 * ``command``: u_i as sent; ``repulsive_velocity``: v_i^col (zero without repulsion).
 
-In-process the status is a :class:`BaselineStatus`, which adds the three coordinates (Fig. 10).
+``status()`` is a :class:`BaselineStatus`, which adds the three coordinates (Fig. 10; not on the wire).
 """
 
 from __future__ import annotations
@@ -52,7 +52,7 @@ from agents.follower import _mean_rows
 from agents.funnels import error_map
 from agents.leader_filter import make_leader_filter
 from agents.tracking import repulsive_velocity
-from protocol.messages import ConsensusMessage, FollowerObservation, FollowerStatus
+from protocol.messages import ConsensusMessage, FollowerStatus
 from protocol.scenario import ScenarioError
 
 __all__ = [
@@ -140,8 +140,7 @@ class BaselineStatus(FollowerStatus):
 class PrescribedTimeContainment:
     """Follower ``follower``'s baseline controller; ``repulsive`` adds eq. (8) (gain physical.eta).
 
-    The step interface of :class:`agents.follower.Follower`: ``begin``, ``exchange`` (one round),
-    ``command``, ``report``.
+    The step surface of agents/driver.py.
     """
 
     def __init__(self, *, scenario, follower: int, repulsive: bool):
@@ -163,11 +162,17 @@ class PrescribedTimeContainment:
         self.ratio_max = sc.numerics.funnel_ratio_max
         self.filter = make_leader_filter(sc.sensing.leader_filter, sc.dt)
         self._measured = sc.sensing.leader_velocity == "measured"
-        self.obs: FollowerObservation | None = None
+        self._step = -1
+        self._t = 0.0
+        self._leaders_seen = False
         self.rho0 = [0.0, 0.0, 0.0]
         self._pos = self._vel = self._z = self._zdot = [0.0, 0.0, 0.0]
         self._det = np.zeros((0, 3))
         self._nsum_p = self._nsum_v = [0.0, 0.0, 0.0]
+        self._nb_estimate = np.zeros((len(self.neighbors), 3))
+        self._nb_drift = np.zeros((len(self.neighbors), 3))
+        self.received = (self._nb_estimate, self._nb_drift, np.zeros(len(self.neighbors)))
+        self._status: BaselineStatus | None = None
         self._exchanged = False
         self._ff_prev: list | None = None
         self.dt = sc.dt
@@ -189,56 +194,61 @@ class PrescribedTimeContainment:
         return {**self.counters, "worst_distance_ratio": self.worst_ratio}
 
     # -- tick ------------------------------------------------------------------------
-    def begin(self, obs: FollowerObservation) -> ConsensusMessage:
-        """Take step k's observation; publish (p_i, v_i) to the G^f neighbours."""
-        pos = obs.position.tolist()
-        vel = obs.velocity.tolist()
-        lp = obs.leader_positions.ravel().tolist()
-        lv = obs.leader_velocities.ravel().tolist()
-        if all(map(_isfinite, pos + vel + lp + lv + obs.detections.ravel().tolist())):
-            self._pos, self._vel, self._det = pos, vel, obs.detections
+    def sense(self, step: int, t: float, position: np.ndarray, velocity: np.ndarray,
+              detections: np.ndarray) -> None:
+        """Own state (3,) (3,) and detections (K, 3) of step k; a sample that is not finite is counted, the last kept."""
+        pos, vel = position.tolist(), velocity.tolist()
+        if all(map(_isfinite, pos + vel + detections.ravel().tolist())):
+            self._pos, self._vel, self._det = pos, vel, detections
+        else:
+            self.counters["rejected_observations"] += 1
+            if self._step < 0:
+                raise ValueError(f"follower {self.i}: first observation is not finite")
+        self._step, self._t = step, t
+
+    def prepare(self, step: int, t: float, leader_positions: np.ndarray,
+                leader_velocities: np.ndarray) -> ConsensusMessage:
+        """The observed leaders of step k (after :meth:`sense`); returns (p_i, v_i) for the G^f neighbours."""
+        lp = leader_positions.ravel().tolist()
+        lv = leader_velocities.ravel().tolist()
+        if all(map(_isfinite, lp + lv)):
             filt = self.filter
             y = lp
             if filt is not None:
-                (filt._reset_flat if obs.step == 0 else filt._update_flat)(lp, lv)
+                (filt._reset_flat if step == 0 else filt._update_flat)(lp, lv)
                 y = filt._x1
             self._z = _mean_rows(np.asarray(y, dtype=np.float64))
             self._zdot = _mean_rows(np.asarray(lv if self._measured else filt._x2, dtype=np.float64))
+            self._leaders_seen = True
         else:
             self.counters["rejected_observations"] += 1
-            if self.obs is None:
-                raise ValueError(f"follower {self.i}: first observation is not finite")
-        self.obs = obs
+            if not self._leaders_seen:
+                raise ValueError(f"follower {self.i}: first leader observation is not finite")
         self._exchanged = False
-        return ConsensusMessage(follower=self.i, step=obs.step, estimate=np.array(self._pos, dtype=np.float64),
+        return ConsensusMessage(follower=self.i, step=step, estimate=np.array(self._pos, dtype=np.float64),
                                 drift=np.array(self._vel, dtype=np.float64), degree=len(self.neighbors))
 
-    def exchange(self, received: list[ConsensusMessage]) -> ConsensusMessage | None:
-        """The neighbours' (p_j, v_j), ordered as ``neighbors``; one round, so always None."""
-        step = self.obs.step
+    def exchange(self) -> None:
+        """The neighbours' (p_j, v_j) of step k from :attr:`received` (one round)."""
         sp = [0.0, 0.0, 0.0]
         sv = [0.0, 0.0, 0.0]
-        for msg, j in zip(received, self.neighbors, strict=True):
-            if msg.follower != j or msg.step != step:
-                raise ValueError(f"follower {self.i}: expected step {step} from {j}, got {msg.step} from {msg.follower}")
-            p, v = msg.estimate.tolist(), msg.drift.tolist()
+        for p, v in zip(self._nb_estimate.tolist(), self._nb_drift.tolist()):
             for m in range(3):
                 sp[m] += p[m]
                 sv[m] += v[m]
         self._nsum_p, self._nsum_v = sp, sv
         self._exchanged = True
-        return None
 
-    def command(self):
+    def command(self) -> np.ndarray:
         """u_k of the reconstructed law (module docstring), held over [t_k, t_k + h)."""
         if not self._exchanged:
             raise RuntimeError(f"follower {self.i}: command() before the step's exchange")
-        t = self.obs.t
+        t = self._t
         d, nl = self.d, self.n_leaders
         pos, vel, z, zdot = self._pos, self._vel, self._z, self._zdot
         sp, sv = self._nsum_p, self._nsum_v
         e = [d * pos[m] - sp[m] - nl * z[m] for m in range(3)]
-        if self.obs.step == 0:
+        if self._step == 0:
             self.rho0 = [self.rho0_gain * abs(x) + self.rho0_offset for x in e]
             rho_T = max(self.rho0) * math.exp(-self.lam * self.T) + self.rho_inf
             if self.c1 * self.hexp < 2.0 * rho_T:
@@ -278,7 +288,7 @@ class PrescribedTimeContainment:
             self.counters["nonfinite_commands"] += 1
             u = [0.0, 0.0, 0.0]
         u = np.array(u, dtype=np.float64)
-        status = BaselineStatus(
+        self._status = BaselineStatus(
             estimate=np.array([(sp[m] + nl * z[m]) / d for m in range(3)], dtype=np.float64),
             leader_average=np.array(z, dtype=np.float64),
             distance_error=abs(e[worst]), distance_funnel=rho[worst],
@@ -286,4 +296,10 @@ class PrescribedTimeContainment:
             command=u, repulsive_velocity=np.array(v_col, dtype=np.float64), consensus_ratio=math.nan,
             coordinate_error=np.array(e, dtype=np.float64), coordinate_funnel=np.array(rho, dtype=np.float64),
         )
-        return u, status
+        return u
+
+    def status(self) -> BaselineStatus:
+        return self._status
+
+    def status_values(self) -> list:
+        return self._status.values()

@@ -1,8 +1,8 @@
 """Which controller a follower runs: one factory, so every engine builds the same one.
 
-Every controller has the step interface of :class:`agents.follower.Follower`:
-``begin(obs) -> msg``, ``exchange(msgs) -> msg | None``, ``command() -> (u, status)``
-and ``report() -> dict``. The scenario's ``controller.kind`` chooses:
+Every controller has the step surface agents/driver.py drives (``sense``, ``prepare``,
+``received`` + ``exchange``, ``command``, ``status``, ``status_values``, ``report``,
+``cyber_ahead``). The scenario's ``controller.kind`` chooses:
 
 * ``proposed``: :class:`agents.follower.Follower`, eqs. (2), (7)-(10) (its ablation without the funnel
   adaptation of eq. (9) is the same controller with ``physical.gamma = 0``);
@@ -14,10 +14,9 @@ from __future__ import annotations
 
 from agents.baselines import PrescribedTimeContainment, check_exponent_condition
 from agents.follower import Follower
+from protocol.scenario import CONTROLLER_KINDS as KINDS
 
 __all__ = ["make_controller", "KINDS"]
-
-KINDS = ("proposed", "prescribed_time", "prescribed_time_repulsive")
 
 
 def make_controller(*, scenario, follower: int):
@@ -29,8 +28,7 @@ def make_controller(*, scenario, follower: int):
     kind = scenario.controller.kind
     if kind == "proposed":
         return Follower(scenario=scenario, follower=follower)
-    if kind in ("prescribed_time", "prescribed_time_repulsive"):
-        check_exponent_condition(scenario)
-        return PrescribedTimeContainment(scenario=scenario, follower=follower,
-                                         repulsive=kind == "prescribed_time_repulsive")
-    raise ValueError(f"controller.kind: unknown controller {kind!r}")
+    if kind not in KINDS:
+        raise ValueError(f"controller.kind: unknown controller {kind!r}")
+    check_exponent_condition(scenario)
+    return PrescribedTimeContainment(scenario=scenario, follower=follower, repulsive=kind == "prescribed_time_repulsive")

@@ -13,7 +13,7 @@ Every control period (1 / run.control_rate_hz of wall clock, absolute deadlines)
    ``sim``, the sim server's sensor model (wire.encode_sensors on RunKeys.sensors(i)), or
    ``vehicles``, the states every vehicle reports (followers publish their own, leaders theirs; wire
    .encode_state on keys.vehicle_state_key / leader_state_key), filtered by d_r here;
-3. runs the controller step of agents/follower.py unchanged (begin -> exchange -> command) on those
+3. runs one period of the controller (agents/driver.py, this follower as its link) on those
    inputs, each used with its age: the own state and the leaders are moved on by their velocity
    over their age, a neighbour's estimate by its drift D_j over its age (D_j is its node increment
    over one period), all capped at the staleness limit. A neighbour never heard from, or staler than
@@ -120,12 +120,10 @@ class FlightFollower:
     def __init__(self, scenario, vehicles, *, follower: int, link, session, keys, engage: bool,
                  detections: str, clock=time.monotonic, out=None):
         from agents.controllers import make_controller
+        from agents.driver import Driver
         from protocol import wire
 
         sc = scenario
-        if sc.numerics.consensus_substeps != 1:
-            raise ValueError("numerics.consensus_substeps: the real-time follower makes one exchange per period, "
-                             f"got {sc.numerics.consensus_substeps}")
         self.sc = sc
         self.vehicles = vehicles
         self.i = follower
@@ -144,8 +142,11 @@ class FlightFollower:
         self.leader_set = list(sc.leader_sets[follower])
         self.d_r = sc.sensing.detection_radius_m
         self.measured_leader_velocity = sc.sensing.leader_velocity == "measured"
-        self._make = lambda: make_controller(scenario=sc, follower=follower)
+        self._make = lambda: Driver(make_controller(scenario=sc, follower=follower), self)
         self.ctrl = None
+        self.driver = None
+        self._period: tuple = (0.0, [])  # this period's time and hold reasons, for gather_estimates
+        self._sent = None  # the last estimate published
         self.k = 0
         self.t_ctrl0 = 0.0
         self.ep = wire.MavlinkEndpoint(system=self.system_id, component=wire.ONBOARD_COMPONENT)
@@ -375,8 +376,8 @@ class FlightFollower:
 
     def tick(self, t: float) -> None:
         """One control period at time ``t`` [s since start]."""
+        from agents.driver import sensed
         from protocol import wire
-        from protocol.messages import ConsensusMessage
 
         vs = self.vehicles
         self.service_link(t)
@@ -391,8 +392,7 @@ class FlightFollower:
         if obs is None:
             pass
         elif self.ctrl is None:
-            probe = self._make().begin(obs)  # announce p_i^d(0) so the neighbours can start
-            self._pub_est.put(wire.encode_estimate(probe, 0))
+            self._make().begin(*sensed(obs))  # a fresh controller announces p_i^d(0) so the neighbours can start
             heard = all(j in self.nb for j in self.neighbors)
             if not heard:
                 reasons.append("neighbours " + ", ".join(f"f{j + 1}" for j in self.neighbors if j not in self.nb)
@@ -400,30 +400,14 @@ class FlightFollower:
             if self.engage and not (eng is not None and eng.engaged):
                 reasons.append(f"not engaged ({eng.state if eng is not None else 'no vehicle'})")
             if not reasons:
-                self.ctrl = self._make()
+                self.driver = self._make()
+                self.ctrl = self.driver.controller
                 self.t_ctrl0 = t
                 self.k = 0
                 self._event(t, "controller started")
                 obs, reasons = self._observation(t)
-        if obs is not None and self.ctrl is not None:
-            ctrl = self.ctrl
-            msg = ctrl.begin(obs)
-            self._pub_est.put(wire.encode_estimate(msg, 0))
-            received = []
-            for j in self.neighbors:
-                got = self.nb.get(j)
-                age = math.inf if got is None else t - got.arrived
-                if age > vs.estimate_stale_s:
-                    reasons.append(f"estimate of f{j + 1} " + ("never heard" if got is None else f"{age:.2f} s old"))
-                    received.append(ConsensusMessage(follower=j, step=self.k, estimate=msg.estimate, drift=msg.drift,
-                                                     degree=got.value.degree if got else len(self.sc.neighbors[j])))
-                else:
-                    received.append(aged_message(got.value, step=self.k, age_s=age, period_s=self.dt,
-                                                 max_age_s=vs.estimate_stale_s))
-            ctrl.exchange(received)
-            u_ctrl, status = ctrl.command()
-            self.last_status = status
-            self.k += 1
+        if obs is not None and self.driver is not None:
+            u_ctrl = self._control(t, obs, reasons)
             if self.engage and not (eng is not None and eng.engaged):
                 reasons.append(f"not engaged ({eng.state if eng is not None else 'no vehicle'})")
             if not reasons:
@@ -449,6 +433,45 @@ class FlightFollower:
         if t >= self._next_report:
             self._next_report = t + 1.0
             self.out(self.progress_line(t))
+
+    # -- the controller: one period of agents/driver.py, this follower its link ------------
+    def _control(self, t: float, obs, reasons: list):
+        """u of the controller's period on ``obs``; a neighbour's estimate too stale to use adds to ``reasons``."""
+        from agents.driver import sensed
+
+        self._period = (t, reasons)
+        u = self.driver.advance(*sensed(obs))
+        self.k += 1
+        return u
+
+    def publish_estimate(self, msg) -> None:
+        from protocol import wire
+
+        self._sent = msg
+        self._pub_est.put(wire.encode_estimate(msg, 0))
+
+    def gather_estimates(self, step: int, received: tuple) -> None:
+        """Each neighbour's latest estimate moved on by its age (:func:`aged_message`). One staler than
+        ``vehicles.estimate_stale_s`` (or never heard) holds the command; this follower's own message
+        stands in for it, so it contributes no edge flow."""
+        t, reasons = self._period
+        stale_s = self.vehicles.estimate_stale_s
+        estimate, drift, degree = received
+        for r, j in enumerate(self.neighbors):
+            got = self.nb.get(j)
+            age = math.inf if got is None else t - got.arrived
+            if age > stale_s:
+                reasons.append(f"estimate of f{j + 1} " + ("never heard" if got is None else f"{age:.2f} s old"))
+                msg = self._sent
+                degree[r] = got.value.degree if got else len(self.sc.neighbors[j])
+            else:
+                msg = aged_message(got.value, step=step, age_s=age, period_s=self.dt, max_age_s=stale_s)
+                degree[r] = msg.degree
+            estimate[r] = msg.estimate
+            drift[r] = msg.drift
+
+    def publish_setpoint(self, step: int, t: float, u, controller) -> None:
+        self.last_status = controller.status()  # the vehicle's setpoint is the tick's (engagement, hold, clamp)
 
     def _watch_rate(self, t: float) -> None:
         """Ask again for LOCAL_POSITION_NED at the control rate when it does not arrive at that rate."""
@@ -530,6 +553,8 @@ class FlightFollower:
 
 
 def _parser() -> argparse.ArgumentParser:
+    from protocol.vehicles import DETECTION_SOURCES
+
     ap = argparse.ArgumentParser(prog="corral agent --link mavlink:URL",
                                  description="One follower in real time on a MAVLink vehicle (docs/flight.md).")
     ap.add_argument("--scenario", default="flight", help="a TOML path or a bundled name")
@@ -546,7 +571,7 @@ def _parser() -> argparse.ArgumentParser:
                          "without it the follower only streams and reports")
     ap.add_argument("--signing-key-file", default=None, metavar="FILE",
                     help="MAVLink 2 signing with the 32-byte key in FILE (mode 600; overrides the table)")
-    ap.add_argument("--detections", choices=("sim", "vehicles"), default=None,
+    ap.add_argument("--detections", choices=DETECTION_SOURCES, default=None,
                     help="detections and leader observations: the sim server's sensors, or the vehicles' "
                          "reported states filtered by d_r (default: the table's)")
     ap.add_argument("--server", action="append", default=[], metavar="ENDPOINT", help="Zenoh peer to connect to")
@@ -582,8 +607,6 @@ def main(argv: list[str] | None = None) -> int:
         key_file = args.signing_key_file or vehicles.link_of(i).signing_key_file
         key = read_key_file(key_file) if key_file else None
         keys = RunKeys(args.run_id)
-        if sc.numerics.consensus_substeps != 1:
-            raise ValueError("numerics.consensus_substeps: the real-time follower makes one exchange per period")
     except (ScenarioError, VehiclesError, SigningError, ValueError) as err:
         print(f"refused: {err}", file=sys.stderr)
         return 2

@@ -1,23 +1,10 @@
 """One follower's controller: cyber layer (eq. 2) + physical layer (eqs. 7-10).
 
-The step code every engine runs. It sees only what follower i would see: its
-own observation (state, detections, observed leaders) and its G^f neighbours'
-consensus messages. No I/O here; engines and transports carry the numbers.
-
-One control step k, in this order (the tick order of every engine):
-  1. ``begin(obs)``       -> the ConsensusMessage of exchange 0 to publish
-                             (= ``sense(obs)``, own state and detections, then
-                             ``prepare(k, t, leaders)``, the cyber layer's input; the
-                             lockstep runtime calls ``prepare`` for step k + 1 as soon as
-                             step k's command is out, from the leaders' sample sent ahead);
-  2. ``exchange(msgs)``   -> the next exchange's message, or None when the step's
-                             ``consensus_substeps`` exchanges are done;
-  3. ``command()``        -> (u_k, FollowerStatus): the acceleration to hold over
-                             [t_k, t_k + h).
-
-The arithmetic of each step is in compiled kernels (``_physical_command`` here,
-``_consensus_update`` in agents/consensus.py, the leader filters'), transliterated
-from the float code they replaced so every number is unchanged; ``NUMBA_DISABLE_JIT=1``
+It sees only what follower i would see: its own observation (state, detections, observed
+leaders) and its G^f neighbours' consensus messages. No I/O here: agents/driver.py advances
+it one control period at a time, in the tick order written there, and the engines carry the
+numbers. The arithmetic of each step is in compiled kernels (``_physical_command`` here,
+``_consensus_update`` in agents/consensus.py, the leader filters'); ``NUMBA_DISABLE_JIT=1``
 runs the same source as plain Python (tests/test_engines.py compares the two).
 """
 
@@ -31,7 +18,7 @@ from agents.consensus import ConsensusEstimator, _consensus_update
 from agents.funnels import initial_width, recovered_width, transformed_scalar
 from agents.leader_filter import KIND_COMPLEMENTARY, complementary_step, differentiator_step, make_leader_filter
 from agents.tracking import _hold_eps, _reference_gain, _repulsive, _unit3
-from protocol.messages import ConsensusMessage, FollowerObservation, FollowerStatus
+from protocol.messages import ConsensusMessage, FollowerStatus
 
 __all__ = ["Follower", "FollowerStatus"]
 
@@ -227,18 +214,16 @@ def _load_kernels(f) -> None:
 class Follower:
     """Follower ``follower`` of ``scenario``: the whole per-agent controller.
 
-    The step's arithmetic runs in compiled kernels (agents._jit) over the state arrays
-    ``_phys``, ``_cnt`` and the estimator's; the methods only move numbers in and out.
-    Besides the object interface above, a transport may call the same steps on arrays
-    (``sense_state``, ``exchange_received``, ``command_values``, ``status_values``,
-    ``last_status``): agents/runtime.py does, and gets the same numbers.
+    The step surface of agents/driver.py (``sense``, ``prepare``, ``exchange``, ``command``,
+    ``status``, ``status_values``, ``report``). The step's arithmetic runs in compiled kernels
+    (agents._jit) over the state arrays ``_phys``, ``_cnt`` and the estimator's; the methods
+    only move numbers in and out.
     """
 
     def __init__(self, *, scenario, follower: int):
         self.i = follower
         sc = scenario
         self.h = sc.dt
-        self.substeps = sc.numerics.consensus_substeps
         self.ratio_max = sc.numerics.funnel_ratio_max
         self.ph = sc.physical
         self.radius = sc.team.radius_m
@@ -249,20 +234,21 @@ class Follower:
             follower=follower,
             neighbors=sc.neighbors[follower],
             cyber=sc.cyber,
-            dt=self.h / self.substeps,
+            dt=self.h,
             numerics=sc.numerics,
         )
         self.recovery_d = (sc.numerics.distance_recovery, sc.numerics.recovery_ratio)
         self.recovery_v = (sc.numerics.velocity_recovery, sc.numerics.recovery_ratio)
         self.filter = make_leader_filter(sc.sensing.leader_filter, self.h)
+        self.received = self.estimator.received
         self.step_index = -1
-        self.obs: FollowerObservation | None = None
         self._sensed_step = -1
         self._sensed_t = 0.0
-        self.exchanges_done = 0
         self._t_cyber = 0.0
         self._leaders_seen = False
         self.estimate_k = np.zeros(3)
+        self._status_pd = self.estimate_k  # p_i^d(t_k) and z_i(t_k) of the last command, for its status
+        self._status_z = [0.0, 0.0, 0.0]
         self._pd_k = np.zeros(3)
         self._z = [0.0, 0.0, 0.0]
         self._zdot = [0.0, 0.0, 0.0]
@@ -285,7 +271,6 @@ class Follower:
             self.h * ph.k_v,  # h k_v of the end-of-hold solve of eq. (10)
             1.0 if self.recovery_d[0] == "widen" else 0.0, 1.0 if self.recovery_v[0] == "widen" else 0.0,
             sc.numerics.recovery_ratio], dtype=np.float64)
-        self._hs = self.h / self.substeps
         self._measured = self.velocity_source == "measured"
         _load_kernels(self)
 
@@ -298,16 +283,6 @@ class Follower:
                 "consensus_breaches": self.estimator.breaches,
                 "worst_consensus_ratio": self.estimator.worst_ratio,
                 "worst_distance_ratio": float(ph[_PEAK_D]), "worst_velocity_ratio": float(ph[_PEAK_V])}
-
-    @property
-    def z(self) -> np.ndarray:
-        """z_i(t_k): filtered average of the observed leaders, (3,) [m; world]."""
-        return np.array(self._z, dtype=np.float64)
-
-    @property
-    def zdot(self) -> np.ndarray:
-        """Its velocity, (3,) [m/s; world]."""
-        return np.array(self._zdot, dtype=np.float64)
 
     # -- tick ------------------------------------------------------------------------
     def _leader_average(self, step: int, lp: np.ndarray, lv: np.ndarray):
@@ -322,26 +297,13 @@ class Follower:
                                                       self._measured)
         return (z0, z1, z2), (zd0, zd1, zd2)
 
-    def begin(self, obs: FollowerObservation) -> ConsensusMessage:
-        """Take step k's observation; return exchange 0's message for the G^f neighbours.
-
-        The same as :meth:`sense` then :meth:`prepare` with the observation's leaders.
-        """
-        self.sense(obs)
-        return self.prepare(obs.step, obs.t, obs.leader_positions, obs.leader_velocities)
-
-    def sense(self, obs: FollowerObservation) -> None:
-        """The physical layer's inputs of step k: own state and detections.
+    def sense(self, step: int, t: float, position: np.ndarray, velocity: np.ndarray,
+              detections: np.ndarray) -> None:
+        """The physical layer's inputs of step k: own position, velocity (3,) and detections (K, 3).
 
         A sample that is not finite must not reach the controller: the last good one is kept
         and the rejection counted.
         """
-        self.sense_state(obs.step, obs.t, obs.position, obs.velocity, obs.detections)
-        self.obs = obs
-
-    def sense_state(self, step: int, t: float, position: np.ndarray, velocity: np.ndarray,
-                    detections: np.ndarray) -> None:
-        """:meth:`sense` from the observation's arrays: position, velocity (3,), detections (K, 3)."""
         if _all_finite(position, velocity, detections):
             self._pos, self._vel, self._det = position, velocity, detections
         else:
@@ -358,7 +320,7 @@ class Follower:
 
     def prepare(self, step: int, t: float, leader_positions: np.ndarray,
                 leader_velocities: np.ndarray) -> ConsensusMessage:
-        """The cyber layer's inputs of step k (the observed leaders); exchange 0's message (eq. 2)."""
+        """The cyber layer's inputs of step k (the observed leaders, (L, 3) each); its message (eq. 2)."""
         lp, lv = leader_positions, leader_velocities
         if _all_finite_rows(lp, lv):
             self._z, self._zdot = self._leader_average(step, lp, lv)
@@ -373,72 +335,45 @@ class Follower:
         if step == 0:
             est.reset(self._z)
         self._pd_k = est._p  # the estimator replaces its list on update, never mutates it
-        self.exchanges_done = 0
         msg = est._message(step, self._z, self._zdot)
-        self.estimate_k = msg.estimate  # p_i^d(t_k): the array exchange 0 publishes
+        self.estimate_k = msg.estimate  # p_i^d(t_k): the array the message carries
         return msg
 
-    def exchange(self, received: list[ConsensusMessage]) -> ConsensusMessage | None:
-        """Apply one exchange's neighbour messages (ordered as ``estimator.neighbors``)."""
-        est = self.estimator
-        step = self.step_index
-        for msg, j in zip(received, est.neighbors):
-            if msg.follower != j or msg.step != step:
-                raise ValueError(f"follower {self.i}: expected step {step} from {j}, got {msg.step} from {msg.follower}")
-        est._update(self._t_cyber + self.exchanges_done * self._hs, received)
-        return self._exchanged()
+    def exchange(self) -> None:
+        """Eq. (2) over the step, from the neighbours' messages of step k in :attr:`received`
+        (written by the link, ``estimator.neighbors`` order; the link checked who sent them)."""
+        self.estimator._update_arrays(self._t_cyber)
 
-    def exchange_received(self) -> ConsensusMessage | None:
-        """:meth:`exchange` with the neighbours' messages of this step and exchange already written, in
-        ``estimator.neighbors`` order, into ``estimator.received`` (the caller checked who sent them)."""
-        self.estimator._update_arrays(self._t_cyber + self.exchanges_done * self._hs)
-        return self._exchanged()
-
-    def _exchanged(self) -> ConsensusMessage | None:
-        self.exchanges_done += 1
-        if self.exchanges_done == self.substeps:
-            return None
-        z, zdot = self._z, self._zdot
-        tau = self.exchanges_done * self._hs
-        z_sub = [z[0] + zdot[0] * tau, z[1] + zdot[1] * tau, z[2] + zdot[2] * tau]
-        return self.estimator._message(self.step_index, z_sub, zdot)
-
-    def command(self):
-        """u_k from eqs. (7)-(10), and the funnel update (9) over the coming step.
+    def command(self) -> np.ndarray:
+        """u_k from eqs. (7)-(10), and the funnel update (9) over the coming step; (3,), overwritten
+        by the next command.
 
         Eq. (10) is evaluated at the end of the hold (docs/discretization.md): the velocity error
         predicted at t_k + h, with v_r advancing by its last step and u held, is put through the
         barrier of rho_v(t_k + h), so a sampled step can never carry the predicted error past the
         funnel, however stiff the barrier is there. As h -> 0 this is eq. (10) at t_k.
         """
-        self.command_values()
-        status = self.last_status()
-        return status.command, status
+        if self._sensed_step != self.step_index:
+            raise RuntimeError(f"follower {self.i}: command() needs sense() and prepare() of the same step")
+        out = self._out
+        _physical_command(self._sensed_step, self._sensed_t, self.h, self._pd_k, self.estimator._p, self._pos,
+                          self._vel, self._det, self._phys, self._prm_phys, self._cnt, out)
+        self._status_pd, self._status_z = self.estimate_k, self._z
+        return out[0:3]
 
-    def last_status(self) -> FollowerStatus:
-        """The FollowerStatus of the last :meth:`command_values` (new arrays, not views of its buffer)."""
+    def status(self) -> FollowerStatus:
+        """The FollowerStatus of the last :meth:`command` (new arrays, not views of its buffer)."""
         out = self._out
         return FollowerStatus(
-            estimate=self.estimate_k, leader_average=np.array(self._z, dtype=np.float64),
+            estimate=self._status_pd, leader_average=np.array(self._status_z, dtype=np.float64),
             distance_error=float(out[_O_E_D]), distance_funnel=float(out[_O_RHO_D]),
             velocity_error=float(out[_O_E_V]), velocity_funnel=float(out[_O_RHO_V]), command=out[0:3].copy(),
             repulsive_velocity=out[_O_VCOL:_O_VCOL + 3].copy(),
             consensus_ratio=float(self.estimator.last_ratio_max),
         )
 
-    def command_values(self) -> np.ndarray:
-        """:meth:`command` without the objects: u (3), e_d, rho_d, e_v, rho_v, v_col (3), in a
-        (10,) array that the next call overwrites."""
-        if self._sensed_step != self.step_index:
-            raise RuntimeError(f"follower {self.i}: command() needs sense() and prepare() of the same step")
-        out = self._out
-        _physical_command(self._sensed_step, self._sensed_t, self.h, self._pd_k, self.estimator._p, self._pos,
-                          self._vel, self._det, self._phys, self._prm_phys, self._cnt, out)
-        return out
-
     def status_values(self) -> list:
-        """What :class:`FollowerStatus` holds, as the wire's STATUS lists it (protocol/wire.py), after
-        :meth:`command_values`: estimate, leader average, e_d, rho_d, e_v, rho_v, u, v_col, consensus ratio."""
+        """``status().values()`` without the object (the wire's STATUS order)."""
         o = self._out.tolist()
-        return [*self.estimate_k.tolist(), *self._z, o[_O_E_D], o[_O_RHO_D], o[_O_E_V], o[_O_RHO_V],
+        return [*self._status_pd.tolist(), *self._status_z, o[_O_E_D], o[_O_RHO_D], o[_O_E_V], o[_O_RHO_V],
                 *o[0:3], *o[_O_VCOL:_O_VCOL + 3], float(self.estimator.last_ratio_max)]

@@ -1,9 +1,10 @@
-"""One follower as its own process: the step code of agents/ fed from Zenoh.
+"""One follower as its own process: agents/driver.py's period fed from Zenoh, in lockstep.
 
 The follower hears exactly three things: its own sensors key (from the sim
 server or a vehicle bridge), the estimate keys of its G^f neighbours, and the
 server's liveliness. It publishes its estimate on its own key and its setpoint
-(MAVLink SET_POSITION_TARGET_LOCAL_NED, the status as attachment).
+(MAVLink SET_POSITION_TARGET_LOCAL_NED, the status as attachment); it is the
+driver's link.
 
 Receiving: one FIFO channel per key, read by the main thread with a blocking
 ``recv`` (no Python runs on Zenoh's threads for data; in lockstep the follower
@@ -29,9 +30,12 @@ import time
 import zenoh
 
 from agents.controllers import make_controller
+from agents.driver import Driver
 from protocol import wire
 from protocol.messages import FollowerObservation
 from protocol.keys import SERVER_ROLE, RunKeys, follower_name
+from protocol.plumbing.resources import peak_rss_mib
+from protocol.reports import ProcessReport, Refusals
 from protocol.transport import undeclare_all
 
 __all__ = ["FollowerProcess", "FollowerStopped"]
@@ -56,7 +60,7 @@ class FollowerProcess:
         self.neighbors = list(scenario.neighbors[follower])
         self.controller = make_controller(scenario=scenario, follower=follower)
         self.ep = wire.MavlinkEndpoint(system=wire.vehicle_system_id(follower), component=wire.ONBOARD_COMPONENT)
-        self.rejected: dict[str, int] = {}
+        self.refused = Refusals()
         self._declared: list = []
         self._heard: set[int] = set()
         self._named_me: set[int] = set()
@@ -68,6 +72,7 @@ class FollowerProcess:
         self._closing = threading.Event()
         self.subscriptions: list[str] = []
         self.loop_cpu_start = None
+        self.answered = 0
 
     # -- transport ----------------------------------------------------------------
     def open(self) -> None:
@@ -117,9 +122,6 @@ class FollowerProcess:
                 self._wake(f"{self.name}: nothing from the network for {self.timeout_s:g} s")
                 return
 
-    def _reject(self, reason: str) -> None:
-        self.rejected[reason] = self.rejected.get(reason, 0) + 1
-
     def _recv(self, sub) -> bytes:
         buf = sub.recv().payload.to_bytes()
         if buf == wire.WAKE:
@@ -130,10 +132,10 @@ class FollowerProcess:
         try:
             sender, heard = wire.decode_hello(buf)
         except wire.WireError as err:
-            self._reject(err.reason)
+            self.refused.count("hello", err.reason)
             return
         if sender != j:
-            self._reject("wrong_follower")
+            self.refused.count("hello", "wrong_follower")
             return
         self._heard.add(j)
         if self.i in heard:
@@ -179,37 +181,48 @@ class FollowerProcess:
                 if buf == wire.WAKE:
                     continue
                 if token is None:
-                    self._reject("sensors_before_ready")
+                    self.refused.count("sensors", "before_ready")
                     continue
                 return buf
             if not got:
                 time.sleep(poll)
 
-    def _neighbour_fields(self, j: int, step: int, exchange: int) -> tuple[int, tuple]:
-        """Neighbour j's estimate message of this step and exchange: (its degree, its six numbers).
+    # -- the driver's link ------------------------------------------------------------
+    def publish_estimate(self, msg) -> None:
+        self._pub_est.put(wire.encode_estimate(msg, 0))
 
-        HELLOs still arriving are taken as such; anything else is rejected and counted."""
-        sub = self._sub_nb[j]
-        early = self._early[j]
-        while True:
-            buf = early.pop(0) if early else self._recv(sub)
-            if wire.peek_kind(buf) == wire.Kind.HELLO:
-                self._on_hello(j, buf)
-                continue
-            try:
-                sender, k, ex, deg, f = wire.read_estimate(buf)
-            except wire.WireError as err:
-                self._reject(err.reason)
-                continue
-            if sender != j:
-                self._reject("wrong_follower")
-            elif k == step and ex == exchange:
-                return deg, f
-            else:
-                self._reject("out_of_turn")
+    def gather_estimates(self, step: int, received: tuple) -> None:
+        """Each G^f neighbour's estimate of ``step``, from its own FIFO channel, into ``received``.
 
-    def _neighbour_message(self, j: int, step: int, exchange: int):
-        return wire.estimate_message(j, step, *self._neighbour_fields(j, step, exchange))
+        HELLOs still arriving are taken as such; anything else is refused and counted."""
+        estimate, drift, degree = received
+        for r, j in enumerate(self.neighbors):
+            sub, early = self._sub_nb[j], self._early[j]
+            while True:
+                buf = early.pop(0) if early else self._recv(sub)
+                if wire.peek_kind(buf) == wire.Kind.HELLO:
+                    self._on_hello(j, buf)
+                    continue
+                try:
+                    sender, k, ex, deg, f = wire.read_estimate(buf)
+                except wire.WireError as err:
+                    self.refused.count("estimate", err.reason)
+                    continue
+                if sender != j:
+                    self.refused.count("estimate", "wrong_follower")
+                elif k != step or ex != 0:
+                    self.refused.count("estimate", "out_of_turn")
+                else:
+                    break
+            estimate[r] = f[0:3]
+            drift[r] = f[3:6]
+            degree[r] = deg
+
+    def publish_setpoint(self, step: int, t: float, u, controller) -> None:
+        self._pub_sp.put(wire.encode_setpoint(self.ep, follower=self.i, t=t, accel=u.tolist()),
+                         attachment=wire.encode_status_values(follower=self.i, step=step,
+                                                              values=controller.status_values(),
+                                                              counters=controller.report()))
 
     def run(self, on_step=None) -> int:
         """Join, then serve every step of the scenario; returns the number of steps answered.
@@ -218,108 +231,39 @@ class FollowerProcess:
         sent: for logging, which must not and cannot change what was sent.
         """
         ctrl = self.controller
-        if hasattr(ctrl, "exchange_received") and ctrl.substeps == 1:
-            return self._run_arrays(on_step)
+        driver = Driver(ctrl, self)
         buf = self.join()
         self.loop_cpu_start = time.process_time()
         steps = self.sc.steps
-        answered = 0
-        neighbors = self.neighbors
         timeout = self.timeout_s
-        # A controller whose message of step k needs only the observed leaders (cyber_ahead)
-        # publishes it right after its setpoint of step k - 1, from the leaders' sample the
-        # sensors carry ahead: the neighbours' messages then travel while the server integrates,
-        # and the step's critical path is one hop shorter. Same numbers, earlier.
-        ahead = getattr(ctrl, "cyber_ahead", False)
-        prepared = -1  # the step whose exchange-0 message is out already
-        while True:
-            self._deadline = time.monotonic() + timeout
-            try:
-                obs = wire.decode_sensors(buf, self.ep)
-            except wire.WireError as err:
-                self._reject(err.reason)
-                buf = self._recv(self._sub_sensors)
-                continue
-            k = obs.step
-            if prepared == k:
-                ctrl.sense(obs)
-                msg = ctrl.exchange([self._neighbour_message(j, k, 0) for j in neighbors])
-                exchange = 1
-            else:
-                msg = ctrl.begin(obs)
-                exchange = 0
-            while msg is not None:
-                self._pub_est.put(wire.encode_estimate(msg, exchange))
-                msg = ctrl.exchange([self._neighbour_message(j, k, exchange) for j in neighbors])
-                exchange += 1
-            u, status = ctrl.command()
-            counters = ctrl.report()
-            self._pub_sp.put(wire.encode_setpoint(self.ep, follower=self.i, t=obs.t, accel=u),
-                             attachment=wire.encode_status(follower=self.i, step=k, status=status,
-                                                           counters=counters))
-            answered += 1
-            nxt = obs.ahead
-            if ahead and nxt is not None and k < steps:
-                self._pub_est.put(wire.encode_estimate(
-                    ctrl.prepare(k + 1, nxt.t, nxt.leader_positions, nxt.leader_velocities), 0))
-                prepared = k + 1
-            if on_step is not None:
-                on_step(k, obs.t, obs, status, counters)
-            if k >= steps:
-                return answered
-            buf = self._recv(self._sub_sensors)
-
-    def _run_arrays(self, on_step) -> int:
-        """:meth:`run` for the proposed controller with one exchange per step: the same calls of the
-        same step code, fed from the wire's arrays instead of message objects (built for ``on_step`` only)."""
-        ctrl = self.controller
-        est = ctrl.estimator
-        nb_estimate, nb_drift, nb_degree = est.received
-        buf = self.join()
-        self.loop_cpu_start = time.process_time()
-        steps = self.sc.steps
-        answered = 0
-        nbs = list(enumerate(self.neighbors))
-        timeout = self.timeout_s
-        ep, me = self.ep, self.i
-        pub_sp, pub_est, sub_sensors = self._pub_sp, self._pub_est, self._sub_sensors
-        read_sensors, encode_estimate = wire.read_sensors, wire.encode_estimate
-        prepared = -1
+        ep, sub_sensors, read_sensors = self.ep, self._sub_sensors, wire.read_sensors
         while True:
             self._deadline = time.monotonic() + timeout
             try:
                 _, k, t, pos, vel, det, lp, lv, ahead = read_sensors(buf, ep)
             except wire.WireError as err:
-                self._reject(err.reason)
+                self.refused.count("sensors", err.reason)
                 buf = self._recv(sub_sensors)
                 continue
-            ctrl.sense_state(k, t, pos, vel, det)
-            if prepared != k:  # step 0, or after a step whose sensors had no look-ahead
-                pub_est.put(encode_estimate(ctrl.prepare(k, t, lp, lv), 0))
-            for r, j in nbs:
-                deg, f = self._neighbour_fields(j, k, 0)
-                nb_estimate[r] = f[0:3]
-                nb_drift[r] = f[3:6]
-                nb_degree[r] = deg
-            ctrl.exchange_received()
-            u = ctrl.command_values()[0:3].tolist()
-            counters = ctrl.report()
-            pub_sp.put(wire.encode_setpoint(ep, follower=me, t=t, accel=u),
-                       attachment=wire.encode_status_values(follower=me, step=k, values=ctrl.status_values(),
-                                                            counters=counters))
-            answered += 1
-            status = ctrl.last_status() if on_step is not None else None  # before prepare() moves on to k + 1
-            if ahead is not None and k < steps:
-                t1, lp1, lv1 = ahead
-                pub_est.put(encode_estimate(ctrl.prepare(k + 1, t1, lp1, lv1), 0))
-                prepared = k + 1
+            driver.advance(k, t, pos, vel, det, lp, lv, ahead if k < steps else None)
+            self.answered += 1
             if on_step is not None:
-                on_step(k, t, FollowerObservation(follower=me, step=k, t=t, position=pos, velocity=vel,
+                on_step(k, t, FollowerObservation(follower=self.i, step=k, t=t, position=pos, velocity=vel,
                                                   detections=det, leader_positions=lp, leader_velocities=lv),
-                        status, counters)
+                        ctrl.status(), ctrl.report())
             if k >= steps:
-                return answered
+                return self.answered
             buf = self._recv(sub_sensors)
+
+    def report(self, error: str | None) -> ProcessReport:
+        """The end-of-run report (protocol/reports.py); the controller's refused observations as kind observation."""
+        counters = self.controller.report()
+        refused = self.refused.as_dict()
+        if counters.get("rejected_observations"):
+            refused["observation"] = {"nonfinite": counters["rejected_observations"]}
+        loop = None if self.loop_cpu_start is None else time.process_time() - self.loop_cpu_start
+        return ProcessReport(role=self.name, steps=self.answered, peak_rss_mib=peak_rss_mib(), loop_cpu_s=loop,
+                             counters=counters, refused=refused, error=error)
 
     def wait_server_gone(self, timeout_s: float) -> bool:
         """After the last step: stay until the server leaves, so the last setpoint is surely delivered."""

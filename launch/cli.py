@@ -31,7 +31,9 @@ def _add_run_flags(p: argparse.ArgumentParser) -> None:
 
 
 def _parser() -> argparse.ArgumentParser:
+    from launch.engines.processes import TOPOLOGIES
     from protocol.plumbing.scheduling import SCHEDULING
+    from protocol.recording import RERUN_MODES
 
     ap = argparse.ArgumentParser(prog="corral", description="Distributed containment control (Bechlioulis 2024).")
     sub = ap.add_subparsers(dest="command", required=True)
@@ -47,13 +49,13 @@ def _parser() -> argparse.ArgumentParser:
                      help="processes: a Zenoh configuration (JSON5) for every process")
     run.add_argument("--listen", default=None, metavar="ENDPOINT",
                      help="processes: the sim server's endpoint (default: a free port on 127.0.0.1)")
-    run.add_argument("--rerun", choices=("off", "save", "spawn", "connect"), default="save",
+    run.add_argument("--rerun", choices=RERUN_MODES, default="save",
                      help="save: OUT/recording.rrd from every process (default); spawn: a viewer; "
                           "connect: stream to --rerun-url; off")
     run.add_argument("--rerun-url", default=None, metavar="URL",
                      help="with --rerun connect: e.g. rerun+http://127.0.0.1:9876/proxy")
     run.add_argument("--no-figures", action="store_true", help="skip OUT/figures/")
-    run.add_argument("--topology", choices=("graph", "mesh", "router"), default="graph",
+    run.add_argument("--topology", choices=TOPOLOGIES, default="graph",
                      help="processes on one machine: graph (peers linked along G^f and to the server), "
                           "mesh (every pair of peers linked) or router (every process a client of a local router)")
     run.add_argument("--run-id", default=None, help="processes: the run's key namespace (default: fresh)")

@@ -154,6 +154,14 @@ class FollowerStatus:
     consensus_ratio: float
     """max |p_i^d - p_j^d| / rho_ij over edges and axes at this sample."""
 
+    def values(self) -> list:
+        """Its 17 numbers in the wire's STATUS order (protocol/wire.py): estimate, leader average, e_d,
+        rho_d, e_v, rho_v, command, v_col, consensus ratio."""
+        v = [np.asarray(x, dtype=np.float64).tolist() for x in (self.estimate, self.leader_average, self.command,
+                                                                 self.repulsive_velocity)]
+        return [*v[0], *v[1], float(self.distance_error), float(self.distance_funnel), float(self.velocity_error),
+                float(self.velocity_funnel), *v[2], *v[3], float(self.consensus_ratio)]
+
 
 @dataclass(slots=True)
 class TeamStatus:

@@ -25,6 +25,7 @@ __all__ = [
     "bundled_scenarios",
     "graph_diameter",
     "SCHEMA",
+    "CONTROLLER_KINDS",
 ]
 
 SCHEMA = "corral.scenario/1"
@@ -33,6 +34,10 @@ _SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
 PosFloat = Annotated[float, Field(gt=0, allow_inf_nan=False)]
 NonNegFloat = Annotated[float, Field(ge=0, allow_inf_nan=False)]
 Finite = Annotated[float, Field(allow_inf_nan=False)]
+
+
+CONTROLLER_KINDS = ("proposed", "prescribed_time", "prescribed_time_repulsive")
+"""``controller.kind``: the proposed scheme, the baseline [15], the baseline with eq. (8) (Controller below)."""
 
 
 class ScenarioError(ValueError):
@@ -151,8 +156,6 @@ class Numerics(_Section):
     recovery_ratio: Annotated[float, Field(gt=0.0, lt=1.0, allow_inf_nan=False)]
     repulsion_gap_floor_m: PosFloat
     """Smallest surface gap ||p_i - p_j|| - 2R that eq. (8) divides by; closer is a contact, counted."""
-    consensus_substeps: Annotated[int, Field(ge=1, le=1000)]
-    """Estimator sub-steps per control step (each one a neighbour exchange)."""
     reference_rtol: PosFloat
     reference_atol: PosFloat
     reference_method: Literal["LSODA", "Radau", "BDF", "RK45", "DOP853"]
@@ -164,6 +167,10 @@ class Run(_Section):
     """Follower control and communication rate; the plant holds u between samples."""
     record_rate_hz: PosFloat
     """Rate of the stored time series (timeseries.npz); never changes the trajectory."""
+
+    def decimation(self, rate_hz: float | None = None) -> int:
+        """Control steps per kept sample at ``rate_hz`` (default: record_rate_hz), at least 1."""
+        return max(1, int(round(self.control_rate_hz / (self.record_rate_hz if rate_hz is None else rate_hz))))
 
 
 class Validation(_Section):
@@ -182,7 +189,7 @@ class Controller(_Section):
     The fields below are read by the baselines only.
     """
 
-    kind: Literal["proposed", "prescribed_time", "prescribed_time_repulsive"] = "proposed"
+    kind: Literal[CONTROLLER_KINDS] = "proposed"
     T_s: PosFloat = 3.0
     """[15]'s prescribed time T [s]: mu = (T/(T - t))^h on [0, T), mu = 1 from T on."""
     h: Annotated[float, Field(gt=2, allow_inf_nan=False)] = 3.0
@@ -363,13 +370,17 @@ def graph_diameter(neighbors: list[list[int]]) -> int | None:
     return best
 
 
+_REMOVED = {"numerics.consensus_substeps": "no longer a setting: one consensus exchange per control step "
+                                            "(raise run.control_rate_hz for more)"}
+
+
 def _format(err: ValidationError) -> str:
     lines = []
     for e in err.errors():
         loc = ".".join(str(x) for x in e["loc"] if x != "__root__")
         msg = e["msg"].removeprefix("Value error, ")
         if e["type"] == "extra_forbidden":
-            msg = "unknown key"
+            msg = _REMOVED.get(loc, "unknown key")
         lines.append(f"{loc}: {msg}" if loc and not msg.startswith(loc) else msg)
     return "; ".join(lines)
 

@@ -25,7 +25,7 @@ from typing import Annotated, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 __all__ = ["VehicleLink", "Vehicles", "VehiclesError", "parse_vehicles", "load_vehicles", "parse_link",
-           "vehicles_file_for", "URL_SCHEMES"]
+           "vehicles_file_for", "URL_SCHEMES", "DETECTION_SOURCES"]
 
 _VEHICLES_DIR = Path(__file__).resolve().parent.parent / "scenarios" / "vehicles"
 
@@ -33,6 +33,8 @@ PosFloat = Annotated[float, Field(gt=0, allow_inf_nan=False)]
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 
 URL_SCHEMES = ("udpin", "udpout", "tcp", "tcpin")
+DETECTION_SOURCES = ("sim", "vehicles")
+"""``vehicles.detections`` (and ``corral agent --detections``): see Vehicles.detections."""
 _HOSTPORT = re.compile(r"^(udpin|udpout|tcp|tcpin):([A-Za-z0-9_.\-\[\]:]+):([0-9]{1,5})$")
 _SERIAL = re.compile(r"^(/dev/[A-Za-z0-9_./\-]+|COM[0-9]+)$")
 
@@ -114,7 +116,7 @@ class Vehicles(_Section):
     """No vehicle HEARTBEAT for this long: the link is lost (reported; engagement starts over) [s]."""
     takeoff_altitude_m: PosFloat = 2.0
     """ArduCopter: MAV_CMD_NAV_TAKEOFF to this altitude before any acceleration setpoint counts [m]."""
-    detections: Literal["sim", "vehicles"] = "sim"
+    detections: Literal[DETECTION_SOURCES] = "sim"
     """Where detections and leader observations come from: ``sim``, the sim server's sensor model on
     each follower's sensors key; ``vehicles``, the positions every vehicle (leaders included) reports
     on its state key, filtered by d_r by each follower itself."""

@@ -481,10 +481,7 @@ def decode_team_status(bufs: list[bytes]) -> TeamStatus:
 
 def encode_status(*, follower: int, step: int, status: FollowerStatus, counters: dict) -> bytes:
     """Follower internals and running counters, carried as the setpoint's Zenoh attachment (f64, exact)."""
-    return encode_status_values(follower=follower, step=step, values=[
-        *_vec3(status.estimate), *_vec3(status.leader_average),
-        status.distance_error, status.distance_funnel, status.velocity_error, status.velocity_funnel,
-        *_vec3(status.command), *_vec3(status.repulsive_velocity), status.consensus_ratio], counters=counters)
+    return encode_status_values(follower=follower, step=step, values=status.values(), counters=counters)
 
 
 def encode_status_values(*, follower: int, step: int, values: list, counters: dict) -> bytes:
@@ -493,11 +490,6 @@ def encode_status_values(*, follower: int, step: int, values: list, counters: di
     return _header(Kind.STATUS, follower, step) + _STATUS.pack(
         *values, *[int(counters.get(k, 0)) for k in COUNTER_FIELDS],
         *[float(counters.get(k, 0.0)) for k in RATIO_FIELDS])
-
-
-def _vec3(v) -> list:
-    """A 3-vector's Python floats (an array's ``tolist``, the cheap way)."""
-    return v.tolist() if type(v) is np.ndarray else [float(x) for x in v]
 
 
 def decode_status(buf: bytes) -> tuple[Header, FollowerStatus, dict]:

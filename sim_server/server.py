@@ -11,15 +11,14 @@ order in which setpoints arrive or on the wall clock.
 
 Faults end the run with :class:`RunStopped` naming the follower: its liveliness
 token vanished (the process died), or no setpoint came within ``stall_timeout_s``
-(it stalled). Malformed setpoints are rejected and counted by reason, and the
-server goes on waiting for the real one.
+(it stalled). Malformed setpoints and statuses are refused and counted by kind and
+reason, and the server goes on waiting for the real one.
 """
 
 from __future__ import annotations
 
 import threading
 import time
-from collections import Counter
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -28,6 +27,7 @@ import zenoh
 from protocol import wire
 from protocol.keys import SERVER_ROLE, RunKeys, follower_name, parse_follower_name
 from protocol.messages import TeamStatus, merge_counters
+from protocol.reports import Refusals
 from protocol.transport import undeclare_all
 from sim_server.world import World
 
@@ -44,9 +44,9 @@ class RunStopped(RuntimeError):
 
 @dataclass
 class ServerStats:
-    """What the server counted: rejected setpoints by reason, and per-step wait times."""
+    """What the server counted: refused setpoints and statuses (kinds ``setpoint``, ``status``), per-step wait times."""
 
-    rejected: Counter = field(default_factory=Counter)
+    refused: Refusals = field(default_factory=Refusals)
     step_wall_s: list = field(default_factory=list)
 
 
@@ -125,7 +125,7 @@ class LockstepServer:
         while True:
             while (smp := self._sub.try_recv()) is not None:
                 if smp.payload.to_bytes() != wire.WAKE:
-                    self.stats.rejected["before_start"] += 1
+                    self.stats.refused.count("setpoint", "before_start")
             matched = all(p.matching_status.matching for p in self._pubs)
             if names <= self._alive and matched:
                 self._lost.clear()
@@ -149,7 +149,7 @@ class LockstepServer:
         pending = n
         self._deadline = time.monotonic() + self.stall_timeout_s
         recv = self._sub.recv
-        rejected = self.stats.rejected
+        refuse = self.stats.refused.count
         keys = self.keys
         index = self._setpoint_keys
         read_setpoint, check_status = wire.read_setpoint, wire.check_status
@@ -177,15 +177,19 @@ class LockstepServer:
                     if i >= n:
                         raise wire.WireError("unknown_follower", f"{key}: no such follower")
                 u = read_setpoint(payload, self._ep, follower=i)
-                status = check_status(att.to_bytes() if att is not None else b"", follower=i, step=k)
             except wire.WireError as err:
-                rejected[err.reason] += 1
+                refuse("setpoint", err.reason)
                 continue
             except ValueError:
-                rejected["bad_key"] += 1
+                refuse("setpoint", "bad_key")
+                continue
+            try:
+                status = check_status(att.to_bytes() if att is not None else b"", follower=i, step=k)
+            except wire.WireError as err:
+                refuse("status", err.reason)
                 continue
             if us[i] is not None:
-                rejected["duplicate"] += 1
+                refuse("setpoint", "duplicate")
                 continue
             us[i] = u
             statuses[i] = status

@@ -12,6 +12,7 @@ from scipy.integrate import solve_ivp
 from agents.baselines import (BaselineStatus, PrescribedTimeContainment, check_exponent_condition,
                               containment_matrix, exponent_roots, time_scaling_rate)
 from agents.controllers import make_controller
+from agents.driver import fill_received
 from agents.follower import Follower
 from launch.analysis.compare import main as compare_main
 from launch.analysis.compare import run_variant
@@ -104,9 +105,14 @@ def test_exponent_condition_refuses_a_graph_it_cannot_bound(tuned):
 # ---- the step interface ----------------------------------------------------------------------------
 def _one_step(sc, world, ctrls):
     obs = world.observe_all()
-    msgs = [c.begin(o) for c, o in zip(ctrls, obs)]
-    assert all(c.exchange([msgs[j] for j in nb]) is None for c, nb in zip(ctrls, sc.neighbors))
-    return obs, msgs, [c.command() for c in ctrls]
+    msgs = []
+    for c, o in zip(ctrls, obs):
+        c.sense(o.step, o.t, o.position, o.velocity, o.detections)
+        msgs.append(c.prepare(o.step, o.t, o.leader_positions, o.leader_velocities))
+    for c, nb in zip(ctrls, sc.neighbors):
+        fill_received(c.received, [msgs[j] for j in nb])
+    assert all(c.exchange() is None for c in ctrls)  # one round
+    return obs, msgs, [(c.command().copy(), c.status()) for c in ctrls]
 
 
 def test_baseline_sends_its_state_in_the_consensus_message(tuned):

@@ -113,7 +113,10 @@ def test_processes_engine_matches_inprocess_bit_for_bit(tmp_path):
     assert err is None
     assert s["trajectory_digest"] == rec.digest
     assert s["steps"] == sc.steps and s["distance_breaches"] == counters["distance_breaches"]
-    assert s["rejected_setpoints"] == {}
+    # nothing refused anywhere; every process's end-of-run report read (protocol/reports.py)
+    assert s["refused"] == {r: {} for r in ["server"] + [f"f{i}" for i in range(1, N + 1)]}
+    assert s["report_errors"] == {} and s["process_errors"] == {}
+    assert sorted(s["follower_cpu_s"]) == [f"f{i}" for i in range(1, N + 1)] and len(s["peak_rss_mib"]) == N + 1
     # 1 + N distinct OS processes, none of them this one, and none left behind
     pids = s["processes"]
     assert sorted(pids) == sorted(["server"] + [f"f{i}" for i in range(1, N + 1)])
@@ -208,10 +211,11 @@ def test_malformed_setpoints_are_rejected_and_counted(tmp_path):
     code, _, stderr = _finish(proc, 240)
     assert code == 0, stderr[-3000:]
     s = json.loads((out / "summary.json").read_text())
-    rejected = s["rejected_setpoints"]
+    rejected = {**s["refused"]["server"]["setpoint"], **s["refused"]["server"]["status"]}
     for reason in ("wrong_message", "wrong_type_mask", "wrong_frame", "nonfinite", "wrong_target", "undecodable",
                    "bad_magic"):
         assert rejected.get(reason, 0) >= 1, (reason, rejected)
+    assert all(s["refused"][f"f{i}"] == {} for i in range(1, N + 1))  # the followers heard none of it
     # the run went on undisturbed: same trajectory as without the intruder
     sc = load_scenario("paper-tuned").replace(**{"run.duration_s": 3.0})
     assert s["trajectory_digest"] == run_inprocess(sc, seed=1)[0].digest

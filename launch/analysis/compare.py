@@ -74,7 +74,7 @@ class _Watch:
         self.baseline = sc.controller.kind != "proposed"
         self.distance_only_shrinks = sc.physical.gamma == 0.0
         self.singular_accel = singular_accel
-        self.every = max(1, int(round(sc.run.control_rate_hz / sc.run.record_rate_hz)))
+        self.every = sc.run.decimation()
         self.first_breach = None
         self.first_singular = None
         self._prev = None

@@ -147,8 +147,7 @@ class Recorder:
         self.dt = dt
         self.n = n = scenario.team.followers
         self.two_r = 2.0 * scenario.team.radius_m
-        every = scenario.run.control_rate_hz / scenario.run.record_rate_hz
-        self.record_every = max(1, int(round(every)))
+        self.record_every = scenario.run.decimation()
         self._digest = hashlib.sha256()
         self.samples = 0
         self.min_ff = math.inf

@@ -70,7 +70,9 @@ class _Step0:
         self.team = world.observe_team(ahead=True)
         self.obs = world.observe_all(ahead=True)[0]
         ctrl = make_controller(scenario=sc, follower=0)
-        self.msg = ctrl.begin(self.obs)
+        o = self.obs
+        ctrl.sense(o.step, o.t, o.position, o.velocity, o.detections)
+        self.msg = ctrl.prepare(o.step, o.t, o.leader_positions, o.leader_velocities)
         self.counters = ctrl.report()
         # a STATUS's 17 numbers in wire order (estimate, leader average, e_d, rho_d, e_v, rho_v, u, v_col,
         # consensus ratio), fixed: the probe measures their packing, not their values

@@ -1,10 +1,7 @@
-"""The in-process engine: every follower's own step code, the sim server's plant, one process.
+"""The in-process engine: every follower's own step code (agents/driver.py), the sim server's plant, one process.
 
-Each follower sees only what it would see in the distributed runtime: its
-observation from the world and its G^f neighbours' messages of the same step.
-Rounding to float32 happens exactly where the MAVLink messages of the
-distributed runtime would round (state in, setpoint out), so both engines give
-the same trajectory bit for bit.
+Rounding to float32 happens exactly where the MAVLink messages of the distributed runtime
+would round (state in, setpoint out), so both engines give the same trajectory bit for bit.
 """
 
 from __future__ import annotations
@@ -14,11 +11,29 @@ import time
 import numpy as np
 
 from agents.controllers import make_controller
+from agents.driver import Driver, fill_received, sensed
 from launch.analysis.metrics import Recorder, _estimate_target, true_estimate_target
 from protocol.messages import mavlink_float, merge_counters
 from sim_server.world import World
 
 __all__ = ["run_inprocess", "true_estimate_target"]
+
+
+class _Board:
+    """The in-process link of follower ``i``: every follower's message of the step on one board,
+    each follower reading only its G^f neighbours' rows; its setpoint into row i of ``u``."""
+
+    def __init__(self, i: int, neighbors: list[int], board: list, u: np.ndarray):
+        self.i, self.neighbors, self.board, self.u = i, neighbors, board, u
+
+    def publish_estimate(self, msg) -> None:
+        self.board[self.i] = msg
+
+    def gather_estimates(self, step: int, received: tuple) -> None:
+        fill_received(received, [self.board[j] for j in self.neighbors])
+
+    def publish_setpoint(self, step: int, t: float, u: np.ndarray, controller) -> None:
+        self.u[self.i] = u
 
 
 def run_inprocess(scenario, *, seed: int, progress=None, logger=None) -> tuple[Recorder, dict, float, str | None]:
@@ -34,24 +49,23 @@ def run_inprocess(scenario, *, seed: int, progress=None, logger=None) -> tuple[R
     world = World(sc, seed)
     n = sc.team.followers
     followers = [make_controller(scenario=sc, follower=i) for i in range(n)]
-    neighbors = sc.neighbors
+    board: list = [None] * n
+    u_sent = np.zeros((n, 3))
+    drivers = [Driver(f, _Board(i, sc.neighbors[i], board, u_sent)) for i, f in enumerate(followers)]
     leader_sets = sc.leader_sets
     steps = sc.steps
     rec = Recorder(sc, engine="inprocess", seed=seed, steps=steps, dt=sc.dt)
     error = None
     t0 = time.perf_counter()
-    u = np.zeros((n, 3))
-    # (follower, its neighbours' ids) in id order: each follower gets only its neighbours' messages
-    wiring = [(f, neighbors[i]) for i, f in enumerate(followers)]
     try:
         for k in range(steps + 1):
             obs = world.observe_all()
-            msgs = [f.begin(o) for f, o in zip(followers, obs)]
-            while msgs[0] is not None:
-                msgs = [f.exchange([msgs[j] for j in nb]) for f, nb in wiring]
-            results = [f.command() for f in followers]
-            statuses = [r[1] for r in results]
-            u = mavlink_float(np.array([r[0] for r in results]))
+            for d, o in zip(drivers, obs):  # every message of the step is out before any is read
+                d.begin(*sensed(o))
+            for d, o in zip(drivers, obs):
+                d.finish(o.step, o.t)
+            statuses = [f.status() for f in followers]
+            u = mavlink_float(u_sent)
             leaders = world.leader_positions_true()
             rec.record(
                 k, world.t, world.positions, leaders,

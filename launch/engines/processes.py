@@ -2,18 +2,18 @@
 
 Spawns the sim server and one OS process per follower under one run id,
 forwards their output with the process's name on every line (and keeps it in
-OUT/run.log), draws the server's progress, and supervises: the run's exit code
-is non-zero if any child fails, and no child outlives the launcher (Ctrl-C, a
-killed child and a killed launcher included: children are in their own session,
-are terminated on every exit path, and ask the kernel for SIGTERM when their
-parent dies).
+OUT/run.log; a child's stderr is shown even with ``--quiet``), draws the server's
+progress, reads each child's end-of-run report (protocol/reports.py, in OUT/reports/)
+into summary.json, and supervises: the run's exit code is non-zero if any child fails,
+and no child outlives the launcher (Ctrl-C, a killed child and a killed launcher
+included: children are in their own session, are terminated on every exit path, and
+ask the kernel for SIGTERM when their parent dies).
 """
 
 from __future__ import annotations
 
 import json
 import os
-import re
 import secrets
 import signal
 import subprocess
@@ -23,10 +23,10 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from agents.controllers import make_controller
 from launch.progress import ProgressBar
 from protocol import wire
 from protocol.keys import SERVER_ROLE, follower_name
+from protocol.reports import read_reports
 from protocol.transport import LOCKSTEP_ZENOH_RUNTIME
 from protocol.plumbing.scheduling import SCHEDULING
 from protocol.plumbing.ports import free_loopback_endpoint
@@ -88,45 +88,29 @@ class LaunchOptions:
     """One of protocol.plumbing.scheduling.SCHEDULING: how the server and the followers ask to be scheduled."""
 
 
-class _Lines:
-    """The first few lines a child printed, to wait on (``ready`` of the router)."""
-
-    def __init__(self):
-        self._text = ""
-        self._cv = threading.Condition()
-
-    def add(self, line: str) -> None:
-        with self._cv:
-            if len(self._text) < 4096:
-                self._text += line + "\n"
-            self._cv.notify_all()
-
-    def wait_text(self, timeout: float) -> str:
-        with self._cv:
-            self._cv.wait(timeout)
-            return self._text
-
-
-_RSS = re.compile(r"peak RSS ([0-9.]+) MiB")
-_CPU = re.compile(r"loop cpu ([0-9.]+) s")
-
-
 class _Child:
-    def __init__(self, role: str, cmd: list[str], env: dict, log, lock: threading.Lock, progress: ProgressBar):
-        self.role = role
-        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                     env=env, start_new_session=True, text=True, bufsize=1)
-        self.pid = self.proc.pid
-        self.first_line = _Lines()
-        self.peak_rss_mib: float | None = None
-        self.cpu_s: float | None = None
-        self._thread = threading.Thread(target=self._pump, args=(log, lock, progress), daemon=True)
-        self._thread.start()
+    """One child process; its stdout and stderr each pumped by a thread into the log (and the terminal)."""
 
-    def _pump(self, log, lock, progress: ProgressBar) -> None:
-        for line in self.proc.stdout:
+    def __init__(self, role: str, cmd: list[str], env: dict, log, lock: threading.Lock, progress: ProgressBar,
+                 report: Path | None = None):
+        self.role = role
+        self.report = report
+        """Where it writes its end-of-run report (None: it writes none)."""
+        self.proc = subprocess.Popen(cmd + (["--report", str(report)] if report else []), stdout=subprocess.PIPE,
+                                     stderr=subprocess.PIPE, stdin=subprocess.DEVNULL, env=env,
+                                     start_new_session=True, text=True, bufsize=1)
+        self.pid = self.proc.pid
+        self.ready = threading.Event()
+        """Set once it printed ``ready`` (the router, when it listens)."""
+        self._threads = [threading.Thread(target=self._pump, args=(stream, urgent, log, lock, progress), daemon=True)
+                         for stream, urgent in ((self.proc.stdout, False), (self.proc.stderr, True))]
+        for t in self._threads:
+            t.start()
+
+    def _pump(self, stream, urgent: bool, log, lock, progress: ProgressBar) -> None:
+        for line in stream:
             line = line.rstrip("\n")
-            if self.role == SERVER_ROLE:
+            if not urgent and self.role == SERVER_ROLE:
                 p = wire.parse_progress(line)
                 if p is not None:
                     progress.update(*p)
@@ -134,22 +118,20 @@ class _Child:
                         log.write(f"[{self.role}] {line}\n")
                         log.flush()
                     continue
-            self.first_line.add(line)
-            if line.startswith("done:"):
-                m, c = _RSS.search(line), _CPU.search(line)
-                self.peak_rss_mib = float(m.group(1)) if m else None
-                self.cpu_s = float(c.group(1)) if c else None
+            if not urgent and line.startswith("ready"):
+                self.ready.set()
             text = f"[{self.role}] {line}"
             with lock:
                 log.write(text + "\n")
                 log.flush()
-                if not progress.quiet or "stopped" in line or "Traceback" in line or "Error" in line:
+                if urgent or not progress.quiet:
                     if progress.drawn:
                         sys.stderr.write("\r\033[K")
                     print(text, file=sys.stderr, flush=True)
 
     def join_output(self, timeout: float) -> None:
-        self._thread.join(timeout)
+        for t in self._threads:
+            t.join(timeout)
 
     def signal(self, sig: int) -> None:
         if self.proc.poll() is None:
@@ -209,11 +191,17 @@ def run_processes(sc, *, scenario_arg: str, seed: int, duration: float | None, o
             per_follower = [["--listen", own[i]] + [a for ep in peers[i] for a in ("--peer", ep)] for i in range(n)]
     # compile the followers' step kernels here, once, into numba's on-disk cache: N followers starting
     # together on a fresh checkout would otherwise each compile them (seconds each), all at once
+    from agents.controllers import make_controller
+
     make_controller(scenario=sc, follower=0)
     base = dict(os.environ if opt.env is None else opt.env, PYTHONUNBUFFERED="1")
     router_env = child_env(base, lockstep=False)
     env = child_env(base, lockstep=True)
     progress = ProgressBar(sc.run.duration_s if duration is None else duration, quiet)
+    reports = out / "reports"
+    reports.mkdir(exist_ok=True)
+    for old in reports.glob("*.json"):  # a report of an earlier run in the same folder is not this run's
+        old.unlink()
     lock = threading.Lock()
     children: list[_Child] = []
     interrupted = False
@@ -224,18 +212,18 @@ def run_processes(sc, *, scenario_arg: str, seed: int, duration: float | None, o
             if router_cmd is not None:
                 children.append(_Child("router", router_cmd, router_env, log, lock, progress))
                 deadline = time.monotonic() + opt.startup_timeout_s
-                while "ready" not in children[-1].first_line.wait_text(0.05):
+                while not children[-1].ready.wait(0.05):
                     if children[-1].proc.poll() is not None or time.monotonic() > deadline:
                         raise RuntimeError("the Zenoh router did not start")
             children.append(_Child(SERVER_ROLE, [py, "-m", "launch.engines.serve", *common, "--seed", str(seed),
                                                  "--out", str(out), "--stall-timeout", repr(opt.stall_timeout_s),
                                                  "--startup-timeout", repr(opt.startup_timeout_s), *net_server],
-                                   env, log, lock, progress))
+                                   env, log, lock, progress, reports / f"{SERVER_ROLE}.json"))
             for i in range(n):
                 children.append(_Child(follower_name(i), [py, "-m", "agents", *common, "--follower", follower_name(i),
                                                           "--timeout", repr(opt.follower_timeout_s), *net_follower,
                                                           *per_follower[i]],
-                                       env, log, lock, progress))
+                                       env, log, lock, progress, reports / f"{follower_name(i)}.json"))
             server = next(c for c in children if c.role == SERVER_ROLE)
             followers = [c for c in children if c.role not in (SERVER_ROLE, "router")]
             # a follower that dies or stalls is the server's to detect (liveliness, stall timeout): it
@@ -286,11 +274,12 @@ def run_processes(sc, *, scenario_arg: str, seed: int, duration: float | None, o
         summary["error"] = early_error
     summary["processes"] = {c.role: c.pid for c in children}
     summary["exit_codes"] = codes
-    rss = {c.role: c.peak_rss_mib for c in children if c.peak_rss_mib is not None}
-    if "server_peak_rss_mib" in summary:
-        rss[SERVER_ROLE] = summary["server_peak_rss_mib"]
-    summary["peak_rss_mib"] = rss
-    summary["follower_cpu_s"] = {c.role: c.cpu_s for c in children if c.cpu_s is not None}
+    got, summary["report_errors"] = read_reports({c.role: c.report for c in children if c.report is not None})
+    summary["peak_rss_mib"] = {role: r.peak_rss_mib for role, r in got.items()}
+    summary["follower_cpu_s"] = {role: r.loop_cpu_s for role, r in got.items()
+                                 if role != SERVER_ROLE and r.loop_cpu_s is not None}
+    summary["refused"] = {role: r.refused for role, r in got.items()}
+    summary["process_errors"] = {role: r.error for role, r in got.items() if r.error}
     summary["topology"] = "config" if opt.zenoh_config else "router (external)" if opt.connect else opt.topology
     summary["launcher_wall_s"] = wall
     summary["run_id"] = run_id

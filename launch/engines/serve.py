@@ -40,22 +40,26 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--startup-timeout", type=float, default=60.0, help="all followers must join within this [s]")
     ap.add_argument("--rerun-dir", default=None, metavar="DIR", help="log ground truth into DIR/rerun/world.rrd")
     ap.add_argument("--rerun-url", default=None, metavar="URL", help="stream it to a Rerun viewer at URL")
+    ap.add_argument("--report", default=None, metavar="FILE",
+                    help="write the end-of-run report here (JSON, protocol/reports.py), however the run ends")
     ap.add_argument("--parent-pid", type=int, default=None, help=argparse.SUPPRESS)
     return ap
 
 
 def serve(sc, *, seed: int, run_id: str, out: Path, zenoh_cfg, stall_timeout_s: float,
           startup_timeout_s: float, scenario_file: str, progress_out=None, rerun_dir=None,
-          rerun_url=None, scheduling: str = "normal") -> tuple[int, dict]:
-    """Run the server to the end (or to a fault); write the outputs; return (exit code, summary)."""
+          rerun_url=None, scheduling: str = "normal", report=None) -> tuple[int, dict]:
+    """Run the server to the end (or to a fault); write the outputs (and the end-of-run report to
+    ``report``, a path); return (exit code, summary)."""
     import zenoh
 
     from launch.analysis.metrics import Recorder, _estimate_target, write_outputs
     from launch.progress import StatusProgress
     from protocol import wire
-    from protocol.keys import RunKeys
+    from protocol.keys import SERVER_ROLE, RunKeys
     from protocol.plumbing.resources import peak_rss_mib
     from protocol.plumbing.scheduling import restore_serving_thread, schedule_server_threads
+    from protocol.reports import ProcessReport
     from sim_server.server import LockstepServer, RunStopped
 
     keys = RunKeys(run_id)
@@ -122,7 +126,7 @@ def serve(sc, *, seed: int, run_id: str, out: Path, zenoh_cfg, stall_timeout_s: 
     extra = {
         "scenario_file": scenario_file,
         "run_id": run_id,
-        "rejected_setpoints": dict(server.stats.rejected),
+        "refused": {SERVER_ROLE: server.stats.refused.as_dict()},
         "step_latency_us": ({"p50": float(np.percentile(lat, 50)), "p90": float(np.percentile(lat, 90)),
                              "p99": float(np.percentile(lat, 99)), "max": float(lat.max())} if lat.size else None),
         "server_pid": os.getpid(),
@@ -130,9 +134,14 @@ def serve(sc, *, seed: int, run_id: str, out: Path, zenoh_cfg, stall_timeout_s: 
         "server_loop_cpu_s": time.process_time() - cpu0 if cpu0 is not None else None,
         "server_peak_rss_mib": peak_rss_mib(),
     }
-    summary = rec.summary(wall_s=wall, counters=server.merged_counters(), status="failed" if error else "ok",
+    counters = server.merged_counters()
+    summary = rec.summary(wall_s=wall, counters=counters, status="failed" if error else "ok",
                           error=error, extra=extra)
     write_outputs(out, summary, rec.timeseries())
+    if report is not None:
+        ProcessReport(role=SERVER_ROLE, steps=rec.samples, peak_rss_mib=extra["server_peak_rss_mib"],
+                      loop_cpu_s=extra["server_loop_cpu_s"], counters=counters,
+                      refused=extra["refused"][SERVER_ROLE], error=error).write(report)
     return (3 if error else 0), summary
 
 
@@ -164,7 +173,7 @@ def main(argv: list[str] | None = None) -> int:
     code, summary = serve(sc, seed=seed, run_id=args.run_id, out=args.out, zenoh_cfg=cfg,
                           stall_timeout_s=args.stall_timeout, startup_timeout_s=args.startup_timeout,
                           scenario_file=args.scenario, progress_out=sys.stdout, rerun_dir=args.rerun_dir,
-                          rerun_url=args.rerun_url, scheduling=args.scheduling)
+                          rerun_url=args.rerun_url, scheduling=args.scheduling, report=args.report)
     if code:
         print(f"stopped: {summary['error']}", file=sys.stderr, flush=True)
     else:

@@ -184,11 +184,6 @@ def _send_events(rec, path: str, events: list) -> None:
     rec.send_columns(path, indexes=_indexes(ks, ts), columns=rr.TextLog.columns(text=list(texts), level=list(levels)))
 
 
-def _every(scenario, log_rate_hz: float | None) -> int:
-    rate = scenario.run.record_rate_hz if log_rate_hz is None else log_rate_hz
-    return max(1, int(round(scenario.run.control_rate_hz / rate)))
-
-
 def _series_style(rec, path: str, names: list[str], colours: list) -> None:
     rec.log(path, rr.SeriesLines(names=names, colors=colours), static=True)
 
@@ -215,7 +210,7 @@ class WorldLogger:
         self.two_r = 2.0 * self.radius
         self.near = self.two_r + (self.radius if near_miss_gap_m is None else near_miss_gap_m)
         self.inradius = scenario.leaders.edge_m / (2.0 * math.sqrt(6.0))  # regular tetrahedron
-        self.every = _every(scenario, log_rate_hz)
+        self.every = scenario.run.decimation(log_rate_hz)
         log_rate = scenario.run.control_rate_hz / self.every
         self.trail_stride = max(1, int(round(log_rate / trail_rate_hz)))
         self.trail_len = max(1, int(round(trail_s * log_rate)))
@@ -381,7 +376,7 @@ class FollowerLogger:
                  batch: int = DEFAULT_BATCH, calm_ratio: float = 0.9):
         self.rec = rec
         self.i = i
-        self.every = _every(scenario, log_rate_hz)
+        self.every = scenario.run.decimation(log_rate_hz)
         self.batch = batch
         self.calm = calm_ratio
         self.paths = {leaf: Paths.follower(i, leaf) for leaf in FOLLOWER_LEAVES}
@@ -528,7 +523,7 @@ def log_timeseries(rec: rr.RecordingStream, scenario, ts: dict, *, every: int | 
     The samples are the recorder's: step k = index * ``every`` (default: the scenario's
     control / record rate ratio, as launch.analysis.metrics.Recorder keeps them).
     """
-    every = _every(scenario, None) if every is None else every
+    every = scenario.run.decimation() if every is None else every
     t = np.asarray(ts["t"], dtype=np.float64)
     steps = np.arange(len(t), dtype=np.int64) * every
     est = ts.get("estimates")

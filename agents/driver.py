@@ -1,0 +1,90 @@
+"""The follower driver: one control period of any controller, the same for every engine.
+
+The tick of step k (sample time t_k), in this order:
+
+1. **sense**: the controller takes its own state and detections (``sense``); a sample that is
+   not finite is refused there and counted, and the last good one kept.
+2. **prepare**: the cyber layer's input, the observed leaders, and its message for the G^f
+   neighbours (``prepare``), published. In lockstep a controller whose message needs only the
+   leaders (``cyber_ahead``) has published it already, right after step k - 1's setpoint, from
+   the leaders' sample of step k that the sensors carried ahead: the neighbours' messages then
+   travel while the world integrates (docs/performance.md).
+3. **exchange**: the link writes the neighbours' messages of step k into ``received``
+   (estimates (deg, 3) [m], drifts (deg, 3) [m], degrees (deg,); row r is ``neighbors[r]``'s)
+   and the controller applies them (``exchange``, eq. 2).
+4. **command**: u_k (``command``: (3,) [m/s^2; world], overwritten by the next), held over
+   [t_k, t_k + h).
+5. **publish**: the setpoint, with the status and counters (``status_values``: ``status()
+   .values()`` without the object; ``report``); then, with the look-ahead, step k + 1's
+   message (2. of the next step, early).
+6. **log**: the caller's, after the period: ``status()`` and ``report()`` hold step k's
+   numbers until the next command, whatever was prepared ahead since.
+
+Every controller (agents/controllers.py) has that surface. Engines differ only in their link,
+who carries the numbers (``publish_estimate(msg)``, ``gather_estimates(step, received)``,
+``publish_setpoint(step, t, u, controller)``): Zenoh and MAVLink in a follower process
+(agents/runtime.py), a MAVLink vehicle on the wall clock (agents/flight.py), a list in one
+process (launch/engines/inprocess.py, which runs 1-2 for every follower before 3-5 of any:
+its followers share one thread).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["Driver", "sensed", "fill_received"]
+
+
+def sensed(obs) -> tuple:
+    """An observation's fields in :meth:`Driver.begin`'s order."""
+    return (obs.step, obs.t, obs.position, obs.velocity, obs.detections, obs.leader_positions,
+            obs.leader_velocities)
+
+
+def fill_received(received: tuple, msgs) -> None:
+    """Write ConsensusMessages, in ``neighbors`` order, into a controller's ``received``."""
+    estimate, drift, degree = received
+    for r, msg in enumerate(msgs):
+        estimate[r] = msg.estimate
+        drift[r] = msg.drift
+        degree[r] = msg.degree
+
+
+class Driver:
+    """Advances ``controller`` one control period at a time over ``link``, in the tick order above."""
+
+    __slots__ = ("controller", "link", "prepared")
+
+    def __init__(self, controller, link):
+        self.controller = controller
+        self.link = link
+        self.prepared = -1
+        """The step whose message is out already (-1: none)."""
+
+    def advance(self, step: int, t: float, position, velocity, detections, leader_positions, leader_velocities,
+                ahead: tuple | None = None) -> np.ndarray:
+        """One control period (:meth:`begin` then :meth:`finish`); returns u_k."""
+        self.begin(step, t, position, velocity, detections, leader_positions, leader_velocities)
+        return self.finish(step, t, ahead)
+
+    def begin(self, step: int, t: float, position, velocity, detections, leader_positions,
+              leader_velocities) -> None:
+        """Steps 1-2: sense; prepare and publish step k's message unless it went out ahead."""
+        ctrl = self.controller
+        ctrl.sense(step, t, position, velocity, detections)
+        if self.prepared != step:
+            self.link.publish_estimate(ctrl.prepare(step, t, leader_positions, leader_velocities))
+            self.prepared = step
+
+    def finish(self, step: int, t: float, ahead: tuple | None = None) -> np.ndarray:
+        """Steps 3-5; ``ahead``: step k + 1's (t, leader positions, leader velocities), or None."""
+        ctrl, link = self.controller, self.link
+        link.gather_estimates(step, ctrl.received)
+        ctrl.exchange()
+        u = ctrl.command()
+        link.publish_setpoint(step, t, u, ctrl)
+        if ahead is not None and ctrl.cyber_ahead:
+            t1, lp1, lv1 = ahead
+            link.publish_estimate(ctrl.prepare(step + 1, t1, lp1, lv1))
+            self.prepared = step + 1
+        return u
