@@ -1,31 +1,26 @@
-"""The follower driver: one control period of any controller, the same for every engine.
+"""The follower driver: one control period of any controller (agents/controllers.py), for every engine.
 
 The tick of step k (sample time t_k), in this order:
 
-1. **sense**: the controller takes its own state and detections (``sense``); a sample that is
-   not finite is refused there and counted, and the last good one kept.
-2. **prepare**: the cyber layer's input, the observed leaders, and its message for the G^f
-   neighbours (``prepare``), published. In lockstep a controller whose message needs only the
-   leaders (``cyber_ahead``) has published it already, right after step k - 1's setpoint, from
-   the leaders' sample of step k that the sensors carried ahead: the neighbours' messages then
+1. **sense**: own state and detections (``controller.sense``); a sample that is not finite is
+   counted and the last good one kept.
+2. **prepare**: the observed leaders, and the cyber layer's message for the G^f neighbours
+   (``prepare``), published. In lockstep a controller whose message needs only the leaders
+   (``cyber_ahead``) published it already, right after step k - 1's setpoint, from the
+   leaders' sample of step k that the sensors carried ahead: the neighbours' messages then
    travel while the world integrates (docs/performance.md).
 3. **exchange**: the link writes the neighbours' messages of step k into ``received``
-   (estimates (deg, 3) [m], drifts (deg, 3) [m], degrees (deg,); row r is ``neighbors[r]``'s)
-   and the controller applies them (``exchange``, eq. 2).
-4. **command**: u_k (``command``: (3,) [m/s^2; world], overwritten by the next), held over
-   [t_k, t_k + h).
-5. **publish**: the setpoint, with the status and counters (``status_values``: ``status()
-   .values()`` without the object; ``report``); then, with the look-ahead, step k + 1's
-   message (2. of the next step, early).
-6. **log**: the caller's, after the period: ``status()`` and ``report()`` hold step k's
-   numbers until the next command, whatever was prepared ahead since.
+   (estimates, drifts (deg, 3) [m], degrees (deg,); row r is ``neighbors[r]``'s), then ``exchange``
+   applies them (eq. 2).
+4. **command**: u_k (``command``, (3,) [m/s^2; world], overwritten by the next), held over [t_k, t_k + h).
+5. **publish**: the setpoint with the status and counters (``status_values``, the numbers of
+   ``status().values()``; ``report``); then, with the look-ahead, step k + 1's message.
+6. **log**: the caller's, after the period: ``status()`` and ``report()`` hold step k's numbers.
 
-Every controller (agents/controllers.py) has that surface. Engines differ only in their link,
-who carries the numbers (``publish_estimate(msg)``, ``gather_estimates(step, received)``,
-``publish_setpoint(step, t, u, controller)``): Zenoh and MAVLink in a follower process
-(agents/runtime.py), a MAVLink vehicle on the wall clock (agents/flight.py), a list in one
-process (launch/engines/inprocess.py, which runs 1-2 for every follower before 3-5 of any:
-its followers share one thread).
+Engines differ only in the link (``publish_estimate(msg)``, ``gather_estimates(step, received)``,
+``publish_setpoint(step, t, u, controller)``): Zenoh in a follower process (agents/runtime.py), a
+MAVLink vehicle on the wall clock (agents/flight.py), a list in one process
+(launch/engines/inprocess.py: its followers share a thread, so it runs 1-2 of all before 3-5 of any).
 """
 
 from __future__ import annotations
@@ -51,7 +46,7 @@ def fill_received(received: tuple, msgs) -> None:
 
 
 class Driver:
-    """Advances ``controller`` one control period at a time over ``link``, in the tick order above."""
+    """Advances ``controller`` one control period at a time over ``link``."""
 
     __slots__ = ("controller", "link", "prepared")
 

@@ -258,7 +258,7 @@ class FollowerProcess:
     def report(self, error: str | None) -> ProcessReport:
         """The end-of-run report (protocol/reports.py); the controller's refused observations as kind observation."""
         counters = self.controller.report()
-        refused = self.refused.as_dict()
+        refused = dict(self.refused)
         if counters.get("rejected_observations"):
             refused["observation"] = {"nonfinite": counters["rejected_observations"]}
         loop = None if self.loop_cpu_start is None else time.process_time() - self.loop_cpu_start

@@ -32,9 +32,6 @@ class Refusals(dict):
         by_reason = self.setdefault(kind, {})
         by_reason[reason] = by_reason.get(reason, 0) + 1
 
-    def as_dict(self) -> dict[str, dict[str, int]]:
-        return {kind: dict(reasons) for kind, reasons in self.items()}
-
 
 class ProcessReport(BaseModel):
     """What one process of a run says about itself at its end."""

@@ -20,7 +20,7 @@ def test_a_report_survives_its_file_exactly(tmp_path):
     refused = Refusals()
     for kind, reason in (("estimate", "truncated"), ("estimate", "truncated"), ("hello", "wrong_follower")):
         refused.count(kind, reason)
-    r = _report(refused=refused.as_dict(), counters={"worst_distance_ratio": math.nan, "contacts": 3},
+    r = _report(refused=refused, counters={"worst_distance_ratio": math.nan, "contacts": 3},
                 loop_cpu_s=None, error="FollowerStopped: the sim server's liveliness token vanished")
     r.write(tmp_path / "f2.json")
     back = ProcessReport.read(tmp_path / "f2.json")

@@ -147,6 +147,7 @@ class Recorder:
         self.dt = dt
         self.n = n = scenario.team.followers
         self.two_r = 2.0 * scenario.team.radius_m
+        self._leader_sets = scenario.leader_sets
         self.record_every = scenario.run.decimation()
         self._digest = hashlib.sha256()
         self.samples = 0
@@ -182,16 +183,18 @@ class Recorder:
         return self._finite
 
     def uses_target(self, k: int) -> bool:
-        """Whether :meth:`record` reads ``target`` at step k (the error tail's half and the record rate):
-        a caller may skip computing it for the other steps and pass None."""
+        """Whether :meth:`record` reads ``target`` at step k (the error tail's half and the record rate)."""
         return k >= self.steps // 2 or k % self.record_every == 0
 
     def record(self, k, t, positions, leaders, *, estimates=None, target=None, statuses=None, accel=None):
         """One control sample: ground truth (positions (N,3), leaders (M,3)) and the followers' internals.
 
         ``statuses``: the followers' FollowerStatus in id order, or one TeamStatus (the sim server's).
-        Everything is copied: the caller may reuse its arrays.
+        ``target`` (default: :func:`true_estimate_target` of ``leaders``, where it is used). Everything is
+        copied: the caller may reuse its arrays.
         """
+        if target is None and estimates is not None and self.uses_target(k):
+            target = _estimate_target(self._leader_sets, leaders.tolist())
         self.samples += 1
         self.t_last = t
         b = len(self._t)

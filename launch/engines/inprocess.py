@@ -12,7 +12,7 @@ import numpy as np
 
 from agents.controllers import make_controller
 from agents.driver import Driver, fill_received, sensed
-from launch.analysis.metrics import Recorder, _estimate_target, true_estimate_target
+from launch.analysis.metrics import Recorder, true_estimate_target
 from protocol.messages import mavlink_float, merge_counters
 from sim_server.world import World
 
@@ -52,7 +52,6 @@ def run_inprocess(scenario, *, seed: int, progress=None, logger=None) -> tuple[R
     board: list = [None] * n
     u_sent = np.zeros((n, 3))
     drivers = [Driver(f, _Board(i, sc.neighbors[i], board, u_sent)) for i, f in enumerate(followers)]
-    leader_sets = sc.leader_sets
     steps = sc.steps
     rec = Recorder(sc, engine="inprocess", seed=seed, steps=steps, dt=sc.dt)
     error = None
@@ -67,11 +66,8 @@ def run_inprocess(scenario, *, seed: int, progress=None, logger=None) -> tuple[R
             statuses = [f.status() for f in followers]
             u = mavlink_float(u_sent)
             leaders = world.leader_positions_true()
-            rec.record(
-                k, world.t, world.positions, leaders,
-                estimates=np.array([s.estimate for s in statuses]),
-                target=_estimate_target(leader_sets, leaders.tolist()), statuses=statuses, accel=u,
-            )
+            rec.record(k, world.t, world.positions, leaders, estimates=np.array([s.estimate for s in statuses]),
+                       statuses=statuses, accel=u)
             if progress is not None:
                 progress(k, world.t, statuses)
             if logger is not None:

@@ -53,7 +53,7 @@ def serve(sc, *, seed: int, run_id: str, out: Path, zenoh_cfg, stall_timeout_s: 
     ``report``, a path); return (exit code, summary)."""
     import zenoh
 
-    from launch.analysis.metrics import Recorder, _estimate_target, write_outputs
+    from launch.analysis.metrics import Recorder, write_outputs
     from launch.progress import StatusProgress
     from protocol import wire
     from protocol.keys import SERVER_ROLE, RunKeys
@@ -64,7 +64,6 @@ def serve(sc, *, seed: int, run_id: str, out: Path, zenoh_cfg, stall_timeout_s: 
 
     keys = RunKeys(run_id)
     rec = Recorder(sc, engine="processes", seed=seed, steps=sc.steps, dt=sc.dt)
-    leader_sets = sc.leader_sets
     progress = None
     if progress_out is not None:
         progress = StatusProgress(sc, lambda *a: print(wire.format_progress(*a), file=progress_out, flush=True))
@@ -77,11 +76,9 @@ def serve(sc, *, seed: int, run_id: str, out: Path, zenoh_cfg, stall_timeout_s: 
         world_log = WorldLogger(stream, sc)
 
     def on_sample(k, t, positions, leaders, statuses, u):  # statuses: the step's TeamStatus
-        estimates = statuses.estimate
-        target = _estimate_target(leader_sets, leaders.tolist()) if rec.uses_target(k) else None
-        rec.record(k, t, positions, leaders, estimates=estimates, target=target, statuses=statuses, accel=u)
+        rec.record(k, t, positions, leaders, estimates=statuses.estimate, statuses=statuses, accel=u)
         if world_log is not None:
-            world_log.step(k, t, positions, leaders, estimates=estimates)
+            world_log.step(k, t, positions, leaders, estimates=statuses.estimate)
         if progress is not None:
             progress(k, t, statuses)
 
@@ -126,20 +123,17 @@ def serve(sc, *, seed: int, run_id: str, out: Path, zenoh_cfg, stall_timeout_s: 
     extra = {
         "scenario_file": scenario_file,
         "run_id": run_id,
-        "refused": {SERVER_ROLE: server.stats.refused.as_dict()},
+        "refused": {SERVER_ROLE: server.stats.refused},
         "step_latency_us": ({"p50": float(np.percentile(lat, 50)), "p90": float(np.percentile(lat, 90)),
                              "p99": float(np.percentile(lat, 99)), "max": float(lat.max())} if lat.size else None),
-        "server_pid": os.getpid(),
-        "server_cpu_s": time.process_time(),
         "server_loop_cpu_s": time.process_time() - cpu0 if cpu0 is not None else None,
-        "server_peak_rss_mib": peak_rss_mib(),
     }
     counters = server.merged_counters()
     summary = rec.summary(wall_s=wall, counters=counters, status="failed" if error else "ok",
                           error=error, extra=extra)
     write_outputs(out, summary, rec.timeseries())
     if report is not None:
-        ProcessReport(role=SERVER_ROLE, steps=rec.samples, peak_rss_mib=extra["server_peak_rss_mib"],
+        ProcessReport(role=SERVER_ROLE, steps=rec.samples, peak_rss_mib=peak_rss_mib(),
                       loop_cpu_s=extra["server_loop_cpu_s"], counters=counters,
                       refused=extra["refused"][SERVER_ROLE], error=error).write(report)
     return (3 if error else 0), summary
