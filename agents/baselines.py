@@ -164,6 +164,7 @@ class PrescribedTimeContainment:
         self._measured = sc.sensing.leader_velocity == "measured"
         self._step = -1
         self._t = 0.0
+        self.prepared = -1
         self._leaders_seen = False
         self.rho0 = [0.0, 0.0, 0.0]
         self._pos = self._vel = self._z = self._zdot = [0.0, 0.0, 0.0]
@@ -225,6 +226,7 @@ class PrescribedTimeContainment:
             if not self._leaders_seen:
                 raise ValueError(f"follower {self.i}: first leader observation is not finite")
         self._exchanged = False
+        self.prepared = step
         return ConsensusMessage(follower=self.i, step=step, estimate=np.array(self._pos, dtype=np.float64),
                                 drift=np.array(self._vel, dtype=np.float64), degree=len(self.neighbors))
 

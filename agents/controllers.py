@@ -1,8 +1,6 @@
 """Which controller a follower runs: one factory, so every engine builds the same one.
 
-Every controller has the step surface agents/driver.py drives (``sense``, ``prepare``,
-``received`` + ``exchange``, ``command``, ``status``, ``status_values``, ``report``,
-``cyber_ahead``). The scenario's ``controller.kind`` chooses:
+Every controller has the step surface agents/driver.py drives. The scenario's ``controller.kind`` chooses:
 
 * ``proposed``: :class:`agents.follower.Follower`, eqs. (2), (7)-(10) (its ablation without the funnel
   adaptation of eq. (9) is the same controller with ``physical.gamma = 0``);

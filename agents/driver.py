@@ -17,8 +17,9 @@ The tick of step k (sample time t_k), in this order:
    ``status().values()``; ``report``); then, with the look-ahead, step k + 1's message.
 6. **log**: the caller's, after the period: ``status()`` and ``report()`` hold step k's numbers.
 
-Engines differ only in the link (``publish_estimate(msg)``, ``gather_estimates(step, received)``,
-``publish_setpoint(step, t, u, controller)``): Zenoh in a follower process (agents/runtime.py), a
+Every controller also says which step it ``prepared`` last (-1: none). Engines differ only in the
+link (``publish_estimate(msg)``, ``gather_estimates(step, controller)``, ``publish_setpoint(step, t, u,
+controller)``): Zenoh in a follower process (agents/runtime.py), a
 MAVLink vehicle on the wall clock (agents/flight.py), a list in one process
 (launch/engines/inprocess.py: its followers share a thread, so it runs 1-2 of all before 3-5 of any).
 """
@@ -27,11 +28,11 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["Driver", "sensed", "fill_received"]
+__all__ = ["advance", "begin", "finish", "sensed", "fill_received"]
 
 
 def sensed(obs) -> tuple:
-    """An observation's fields in :meth:`Driver.begin`'s order."""
+    """An observation's fields in :func:`begin`'s order."""
     return (obs.step, obs.t, obs.position, obs.velocity, obs.detections, obs.leader_positions,
             obs.leader_velocities)
 
@@ -45,41 +46,28 @@ def fill_received(received: tuple, msgs) -> None:
         degree[r] = msg.degree
 
 
-class Driver:
-    """Advances ``controller`` one control period at a time over ``link``."""
+def advance(controller, link, step: int, t: float, position, velocity, detections, leader_positions,
+            leader_velocities, ahead: tuple | None = None) -> np.ndarray:
+    """One control period of ``controller`` over ``link`` (:func:`begin` then :func:`finish`); returns u_k."""
+    begin(controller, link, step, t, position, velocity, detections, leader_positions, leader_velocities)
+    return finish(controller, link, step, t, ahead)
 
-    __slots__ = ("controller", "link", "prepared")
 
-    def __init__(self, controller, link):
-        self.controller = controller
-        self.link = link
-        self.prepared = -1
-        """The step whose message is out already (-1: none)."""
+def begin(controller, link, step: int, t: float, position, velocity, detections, leader_positions,
+          leader_velocities) -> None:
+    """Steps 1-2: sense; prepare and publish step k's message unless it went out ahead."""
+    controller.sense(step, t, position, velocity, detections)
+    if controller.prepared != step:
+        link.publish_estimate(controller.prepare(step, t, leader_positions, leader_velocities))
 
-    def advance(self, step: int, t: float, position, velocity, detections, leader_positions, leader_velocities,
-                ahead: tuple | None = None) -> np.ndarray:
-        """One control period (:meth:`begin` then :meth:`finish`); returns u_k."""
-        self.begin(step, t, position, velocity, detections, leader_positions, leader_velocities)
-        return self.finish(step, t, ahead)
 
-    def begin(self, step: int, t: float, position, velocity, detections, leader_positions,
-              leader_velocities) -> None:
-        """Steps 1-2: sense; prepare and publish step k's message unless it went out ahead."""
-        ctrl = self.controller
-        ctrl.sense(step, t, position, velocity, detections)
-        if self.prepared != step:
-            self.link.publish_estimate(ctrl.prepare(step, t, leader_positions, leader_velocities))
-            self.prepared = step
-
-    def finish(self, step: int, t: float, ahead: tuple | None = None) -> np.ndarray:
-        """Steps 3-5; ``ahead``: step k + 1's (t, leader positions, leader velocities), or None."""
-        ctrl, link = self.controller, self.link
-        link.gather_estimates(step, ctrl.received)
-        ctrl.exchange()
-        u = ctrl.command()
-        link.publish_setpoint(step, t, u, ctrl)
-        if ahead is not None and ctrl.cyber_ahead:
-            t1, lp1, lv1 = ahead
-            link.publish_estimate(ctrl.prepare(step + 1, t1, lp1, lv1))
-            self.prepared = step + 1
-        return u
+def finish(controller, link, step: int, t: float, ahead: tuple | None = None) -> np.ndarray:
+    """Steps 3-5; ``ahead``: step k + 1's (t, leader positions, leader velocities), or None."""
+    link.gather_estimates(step, controller)
+    controller.exchange()
+    u = controller.command()
+    link.publish_setpoint(step, t, u, controller)
+    if ahead is not None and controller.cyber_ahead:
+        t1, lp1, lv1 = ahead
+        link.publish_estimate(controller.prepare(step + 1, t1, lp1, lv1))
+    return u

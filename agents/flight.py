@@ -120,7 +120,6 @@ class FlightFollower:
     def __init__(self, scenario, vehicles, *, follower: int, link, session, keys, engage: bool,
                  detections: str, clock=time.monotonic, out=None):
         from agents.controllers import make_controller
-        from agents.driver import Driver
         from protocol import wire
 
         sc = scenario
@@ -142,9 +141,8 @@ class FlightFollower:
         self.leader_set = list(sc.leader_sets[follower])
         self.d_r = sc.sensing.detection_radius_m
         self.measured_leader_velocity = sc.sensing.leader_velocity == "measured"
-        self._make = lambda: Driver(make_controller(scenario=sc, follower=follower), self)
+        self._make = lambda: make_controller(scenario=sc, follower=follower)
         self.ctrl = None
-        self.driver = None
         self._period: tuple = (0.0, [])  # this period's time and hold reasons, for gather_estimates
         self._sent = None  # the last estimate published
         self.k = 0
@@ -376,7 +374,7 @@ class FlightFollower:
 
     def tick(self, t: float) -> None:
         """One control period at time ``t`` [s since start]."""
-        from agents.driver import sensed
+        from agents.driver import begin, sensed
         from protocol import wire
 
         vs = self.vehicles
@@ -392,7 +390,7 @@ class FlightFollower:
         if obs is None:
             pass
         elif self.ctrl is None:
-            self._make().begin(*sensed(obs))  # a fresh controller announces p_i^d(0) so the neighbours can start
+            begin(self._make(), self, *sensed(obs))  # a fresh controller announces p_i^d(0) so the neighbours can start
             heard = all(j in self.nb for j in self.neighbors)
             if not heard:
                 reasons.append("neighbours " + ", ".join(f"f{j + 1}" for j in self.neighbors if j not in self.nb)
@@ -400,13 +398,12 @@ class FlightFollower:
             if self.engage and not (eng is not None and eng.engaged):
                 reasons.append(f"not engaged ({eng.state if eng is not None else 'no vehicle'})")
             if not reasons:
-                self.driver = self._make()
-                self.ctrl = self.driver.controller
+                self.ctrl = self._make()
                 self.t_ctrl0 = t
                 self.k = 0
                 self._event(t, "controller started")
                 obs, reasons = self._observation(t)
-        if obs is not None and self.driver is not None:
+        if obs is not None and self.ctrl is not None:
             u_ctrl = self._control(t, obs, reasons)
             if self.engage and not (eng is not None and eng.engaged):
                 reasons.append(f"not engaged ({eng.state if eng is not None else 'no vehicle'})")
@@ -437,10 +434,10 @@ class FlightFollower:
     # -- the controller: one period of agents/driver.py, this follower its link ------------
     def _control(self, t: float, obs, reasons: list):
         """u of the controller's period on ``obs``; a neighbour's estimate too stale to use adds to ``reasons``."""
-        from agents.driver import sensed
+        from agents.driver import advance, sensed
 
         self._period = (t, reasons)
-        u = self.driver.advance(*sensed(obs))
+        u = advance(self.ctrl, self, *sensed(obs))
         self.k += 1
         return u
 
@@ -450,13 +447,13 @@ class FlightFollower:
         self._sent = msg
         self._pub_est.put(wire.encode_estimate(msg, 0))
 
-    def gather_estimates(self, step: int, received: tuple) -> None:
+    def gather_estimates(self, step: int, controller) -> None:
         """Each neighbour's latest estimate moved on by its age (:func:`aged_message`). One staler than
         ``vehicles.estimate_stale_s`` (or never heard) holds the command; this follower's own message
         stands in for it, so it contributes no edge flow."""
         t, reasons = self._period
         stale_s = self.vehicles.estimate_stale_s
-        estimate, drift, degree = received
+        estimate, drift, degree = controller.received
         for r, j in enumerate(self.neighbors):
             got = self.nb.get(j)
             age = math.inf if got is None else t - got.arrived

@@ -241,7 +241,8 @@ class Follower:
         self.recovery_v = (sc.numerics.velocity_recovery, sc.numerics.recovery_ratio)
         self.filter = make_leader_filter(sc.sensing.leader_filter, self.h)
         self.received = self.estimator.received
-        self.step_index = -1
+        self.prepared = -1
+        """The step of the last :meth:`prepare` (-1: none)."""
         self._sensed_step = -1
         self._sensed_t = 0.0
         self._t_cyber = 0.0
@@ -329,7 +330,7 @@ class Follower:
             self.counters["rejected_observations"] += 1
             if not self._leaders_seen:
                 raise ValueError(f"follower {self.i}: first leader observation is not finite")
-        self.step_index = step
+        self.prepared = step
         self._t_cyber = t
         est = self.estimator
         if step == 0:
@@ -353,7 +354,7 @@ class Follower:
         barrier of rho_v(t_k + h), so a sampled step can never carry the predicted error past the
         funnel, however stiff the barrier is there. As h -> 0 this is eq. (10) at t_k.
         """
-        if self._sensed_step != self.step_index:
+        if self._sensed_step != self.prepared:
             raise RuntimeError(f"follower {self.i}: command() needs sense() and prepare() of the same step")
         out = self._out
         _physical_command(self._sensed_step, self._sensed_t, self.h, self._pd_k, self.estimator._p, self._pos,

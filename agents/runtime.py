@@ -30,7 +30,7 @@ import time
 import zenoh
 
 from agents.controllers import make_controller
-from agents.driver import Driver
+from agents.driver import advance
 from protocol import wire
 from protocol.messages import FollowerObservation
 from protocol.keys import SERVER_ROLE, RunKeys, follower_name
@@ -191,11 +191,11 @@ class FollowerProcess:
     def publish_estimate(self, msg) -> None:
         self._pub_est.put(wire.encode_estimate(msg, 0))
 
-    def gather_estimates(self, step: int, received: tuple) -> None:
-        """Each G^f neighbour's estimate of ``step``, from its own FIFO channel, into ``received``.
+    def gather_estimates(self, step: int, controller) -> None:
+        """Each G^f neighbour's estimate of ``step``, from its own FIFO channel, into ``controller.received``.
 
         HELLOs still arriving are taken as such; anything else is refused and counted."""
-        estimate, drift, degree = received
+        estimate, drift, degree = controller.received
         for r, j in enumerate(self.neighbors):
             sub, early = self._sub_nb[j], self._early[j]
             while True:
@@ -231,7 +231,6 @@ class FollowerProcess:
         sent: for logging, which must not and cannot change what was sent.
         """
         ctrl = self.controller
-        driver = Driver(ctrl, self)
         buf = self.join()
         self.loop_cpu_start = time.process_time()
         steps = self.sc.steps
@@ -245,7 +244,7 @@ class FollowerProcess:
                 self.refused.count("sensors", err.reason)
                 buf = self._recv(sub_sensors)
                 continue
-            driver.advance(k, t, pos, vel, det, lp, lv, ahead if k < steps else None)
+            advance(ctrl, self, k, t, pos, vel, det, lp, lv, ahead if k < steps else None)
             self.answered += 1
             if on_step is not None:
                 on_step(k, t, FollowerObservation(follower=self.i, step=k, t=t, position=pos, velocity=vel,

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from agents.controllers import KINDS, make_controller
-from agents.driver import Driver, fill_received
+from agents.driver import begin, fill_received, finish
 from launch.analysis.metrics import Recorder
 from launch.engines.inprocess import run_inprocess
 from protocol.messages import mavlink_float
@@ -79,32 +79,33 @@ class _LockstepLink:
         self.posted[msg.step, self.i] = msg
         self.published.append((self.sensed, msg.step))
 
-    def gather_estimates(self, step, received):
-        fill_received(received, [self.posted[step, j] for j in self.neighbors])
+    def gather_estimates(self, step, controller):
+        fill_received(controller.received, [self.posted[step, j] for j in self.neighbors])
 
     def publish_setpoint(self, step, t, u, controller):
         self.u[self.i] = u
 
 
 def _lockstep(sc, *, ahead: bool):
-    """The driver over :class:`_LockstepLink`, with or without the look-ahead: (statuses, digest, publish order)."""
+    """The driver (agents/driver.py) over :class:`_LockstepLink`, with or without the look-ahead:
+    (statuses, digest, follower 0's publish order)."""
     world = World(sc, SEED)
     n = sc.team.followers
     posted, u = {}, np.zeros((n, 3))
     links = [_LockstepLink(i, sc.neighbors[i], posted, u) for i in range(n)]
-    drivers = [Driver(make_controller(scenario=sc, follower=i), links[i]) for i in range(n)]
+    ctrls = [make_controller(scenario=sc, follower=i) for i in range(n)]
     rec = Recorder(sc, engine="processes", seed=SEED, steps=sc.steps, dt=sc.dt)
     statuses = []
     for k in range(sc.steps + 1):
         team = world.observe_team(ahead=ahead and k < sc.steps)
         obs = [team.observation(i) for i in range(n)]
-        for d, o, link in zip(drivers, obs, links):
+        for c, o, link in zip(ctrls, obs, links):
             link.sensed = k
-            d.begin(k, o.t, o.position, o.velocity, o.detections, o.leader_positions, o.leader_velocities)
-        for d, o in zip(drivers, obs):
+            begin(c, link, k, o.t, o.position, o.velocity, o.detections, o.leader_positions, o.leader_velocities)
+        for c, o, link in zip(ctrls, obs, links):
             a = o.ahead
-            d.finish(k, o.t, None if a is None else (a.t, a.leader_positions, a.leader_velocities))
-        statuses.append([d.controller.status().values() for d in drivers])
+            finish(c, link, k, o.t, None if a is None else (a.t, a.leader_positions, a.leader_velocities))
+        statuses.append([c.status().values() for c in ctrls])
         rec.record(k, world.t, world.positions, world.leader_positions_true())
         if k < sc.steps:
             world.step_plant(mavlink_float(u))

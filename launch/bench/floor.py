@@ -29,10 +29,10 @@ import time
 
 import zenoh
 
-from agents.controllers import make_controller
 from launch.engines.processes import child_env, graph_endpoints
 from protocol import wire
 from protocol.keys import RunKeys, follower_name
+from protocol.messages import ConsensusMessage
 from protocol.scenario import load_scenario
 from protocol.plumbing.scheduling import SCHEDULING, restore_serving_thread, schedule_follower, schedule_server_threads
 from protocol.plumbing.lifetime import die_with_parent
@@ -69,13 +69,11 @@ class _Step0:
         world = World(sc, sc.seed)
         self.team = world.observe_team(ahead=True)
         self.obs = world.observe_all(ahead=True)[0]
-        ctrl = make_controller(scenario=sc, follower=0)
-        o = self.obs
-        ctrl.sense(o.step, o.t, o.position, o.velocity, o.detections)
-        self.msg = ctrl.prepare(o.step, o.t, o.leader_positions, o.leader_velocities)
-        self.counters = ctrl.report()
-        # a STATUS's 17 numbers in wire order (estimate, leader average, e_d, rho_d, e_v, rho_v, u, v_col,
-        # consensus ratio), fixed: the probe measures their packing, not their values
+        # an ESTIMATE and a STATUS's 17 numbers in wire order (estimate, leader average, e_d, rho_d, e_v, rho_v,
+        # u, v_col, consensus ratio), counters zero: the probe measures their packing, not their values
+        self.msg = ConsensusMessage(follower=0, step=0, estimate=self.obs.position, drift=self.obs.velocity,
+                                    degree=len(sc.neighbors[0]))
+        self.counters: dict = {}
         self.values = [*self.obs.position.tolist(), *self.obs.position.tolist(), 0.1, 1.0, 0.1, 1.0,
                        *self.obs.velocity.tolist(), *self.obs.velocity.tolist(), 0.5]
         self.server_ep = wire.MavlinkEndpoint(system=wire.vehicle_system_id(0), component=wire.AUTOPILOT_COMPONENT)

@@ -11,7 +11,7 @@ import time
 import numpy as np
 
 from agents.controllers import make_controller
-from agents.driver import Driver, fill_received, sensed
+from agents.driver import begin, fill_received, finish, sensed
 from launch.analysis.metrics import Recorder, true_estimate_target
 from protocol.messages import mavlink_float, merge_counters
 from sim_server.world import World
@@ -20,20 +20,22 @@ __all__ = ["run_inprocess", "true_estimate_target"]
 
 
 class _Board:
-    """The in-process link of follower ``i``: every follower's message of the step on one board,
-    each follower reading only its G^f neighbours' rows; its setpoint into row i of ``u``."""
+    """The in-process link: every follower's message of the step on one board (each follower reads
+    only its G^f neighbours'), every setpoint into one (N, 3) array."""
 
-    def __init__(self, i: int, neighbors: list[int], board: list, u: np.ndarray):
-        self.i, self.neighbors, self.board, self.u = i, neighbors, board, u
+    def __init__(self, neighbors: list[list[int]]):
+        self.neighbors = neighbors
+        self.msgs: list = [None] * len(neighbors)
+        self.u = np.zeros((len(neighbors), 3))
 
     def publish_estimate(self, msg) -> None:
-        self.board[self.i] = msg
+        self.msgs[msg.follower] = msg
 
-    def gather_estimates(self, step: int, received: tuple) -> None:
-        fill_received(received, [self.board[j] for j in self.neighbors])
+    def gather_estimates(self, step: int, controller) -> None:
+        fill_received(controller.received, [self.msgs[j] for j in self.neighbors[controller.i]])
 
     def publish_setpoint(self, step: int, t: float, u: np.ndarray, controller) -> None:
-        self.u[self.i] = u
+        self.u[controller.i] = u
 
 
 def run_inprocess(scenario, *, seed: int, progress=None, logger=None) -> tuple[Recorder, dict, float, str | None]:
@@ -49,9 +51,7 @@ def run_inprocess(scenario, *, seed: int, progress=None, logger=None) -> tuple[R
     world = World(sc, seed)
     n = sc.team.followers
     followers = [make_controller(scenario=sc, follower=i) for i in range(n)]
-    board: list = [None] * n
-    u_sent = np.zeros((n, 3))
-    drivers = [Driver(f, _Board(i, sc.neighbors[i], board, u_sent)) for i, f in enumerate(followers)]
+    board = _Board(sc.neighbors)
     steps = sc.steps
     rec = Recorder(sc, engine="inprocess", seed=seed, steps=steps, dt=sc.dt)
     error = None
@@ -59,12 +59,12 @@ def run_inprocess(scenario, *, seed: int, progress=None, logger=None) -> tuple[R
     try:
         for k in range(steps + 1):
             obs = world.observe_all()
-            for d, o in zip(drivers, obs):  # every message of the step is out before any is read
-                d.begin(*sensed(o))
-            for d, o in zip(drivers, obs):
-                d.finish(o.step, o.t)
+            for f, o in zip(followers, obs):  # every message of the step is out before any is read
+                begin(f, board, *sensed(o))
+            for f, o in zip(followers, obs):
+                finish(f, board, o.step, o.t)
             statuses = [f.status() for f in followers]
-            u = mavlink_float(u_sent)
+            u = mavlink_float(board.u)
             leaders = world.leader_positions_true()
             rec.record(k, world.t, world.positions, leaders, estimates=np.array([s.estimate for s in statuses]),
                        statuses=statuses, accel=u)
