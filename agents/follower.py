@@ -364,17 +364,10 @@ class Follower:
 
     def status(self) -> FollowerStatus:
         """The FollowerStatus of the last :meth:`command` (new arrays, not views of its buffer)."""
-        out = self._out
-        return FollowerStatus(
-            estimate=self._status_pd, leader_average=np.array(self._status_z, dtype=np.float64),
-            distance_error=float(out[_O_E_D]), distance_funnel=float(out[_O_RHO_D]),
-            velocity_error=float(out[_O_E_V]), velocity_funnel=float(out[_O_RHO_V]), command=out[0:3].copy(),
-            repulsive_velocity=out[_O_VCOL:_O_VCOL + 3].copy(),
-            consensus_ratio=float(self.estimator.last_ratio_max),
-        )
+        return FollowerStatus.from_values(self.status_values())
 
     def status_values(self) -> list:
-        """``status().values()`` without the object (the wire's STATUS order)."""
+        """The numbers of ``status().values()`` without the object (the wire's STATUS order)."""
         o = self._out.tolist()
         return [*self._status_pd.tolist(), *self._status_z, o[_O_E_D], o[_O_RHO_D], o[_O_E_V], o[_O_RHO_V],
                 *o[0:3], *o[_O_VCOL:_O_VCOL + 3], float(self.estimator.last_ratio_max)]

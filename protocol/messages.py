@@ -154,6 +154,14 @@ class FollowerStatus:
     consensus_ratio: float
     """max |p_i^d - p_j^d| / rho_ij over edges and axes at this sample."""
 
+    @classmethod
+    def from_values(cls, f) -> "FollowerStatus":
+        """The status of :meth:`values`' 17 numbers (the vectors: views of one new array)."""
+        v = np.array(f[:16], dtype=np.float64)
+        return cls(estimate=v[0:3], leader_average=v[3:6], distance_error=f[6], distance_funnel=f[7],
+                   velocity_error=f[8], velocity_funnel=f[9], command=v[10:13], repulsive_velocity=v[13:16],
+                   consensus_ratio=f[16])
+
     def values(self) -> list:
         """Its 17 numbers in the wire's STATUS order (protocol/wire.py): estimate, leader average, e_d,
         rho_d, e_v, rho_v, command, v_col, consensus ratio."""

@@ -498,12 +498,7 @@ def decode_status(buf: bytes) -> tuple[Header, FollowerStatus, dict]:
     if len(buf) != _HEADER.size + _STATUS.size:
         raise WireError("truncated", f"status: {len(buf)} bytes, expected {_HEADER.size + _STATUS.size}")
     f = _STATUS.unpack_from(buf, _HEADER.size)
-    v = np.array(f[:16])  # the 3-vectors are views of one array
-    status = FollowerStatus(
-        estimate=v[0:3], leader_average=v[3:6], distance_error=f[6], distance_funnel=f[7],
-        velocity_error=f[8], velocity_funnel=f[9], command=v[10:13], repulsive_velocity=v[13:16],
-        consensus_ratio=f[16],
-    )
+    status = FollowerStatus.from_values(f)
     nc = len(COUNTER_FIELDS)
     counters = dict(zip(COUNTER_FIELDS, f[_STATUS_FLOATS:_STATUS_FLOATS + nc]))
     counters.update(zip(RATIO_FIELDS, f[_STATUS_FLOATS + nc:]))
