@@ -347,3 +347,49 @@ def test_the_transport_floor_probe_steps_every_process_through_the_lockstep():
     assert r["follower_cpu_us"] >= 1000.0
     assert r["us_per_step"] >= 2000.0  # the server's own busy loop is on every step's path
     assert r["rtf"] == pytest.approx(100 * sc.dt / (r["us_per_step"] * 1e-6 * 100))
+
+
+def test_a_follower_refuses_what_is_not_its_neighbours_estimate_and_counts_it_by_kind():
+    """The follower's link (agents/runtime.py gather_estimates), on a live Zenoh session on loopback: on each
+    neighbour's key, garbage, an estimate signed by another follower, one of another step and a HELLO come
+    before the real estimate; the real one is what reaches the controller, the rest is counted by kind
+    and reason (what summary.json's refused.fI shows) and ends in the end-of-run report."""
+    import numpy as np
+    import zenoh
+
+    from agents.runtime import FollowerProcess
+    from protocol import wire
+    from protocol.messages import ConsensusMessage
+    from protocol.transport import zenoh_config
+
+    sc = load_scenario("paper-tuned")
+    keys, ep = RunKeys("refusals"), free_loopback_endpoint()
+    with zenoh.open(zenoh_config(listen=[ep])) as mine, zenoh.open(zenoh_config(connect=[ep])) as theirs:
+        proc = FollowerProcess(sc, follower=0, session=mine, keys=keys, timeout_s=20.0, hello_period_s=0.02)
+        proc.open()
+        try:
+            pubs = {j: theirs.declare_publisher(keys.estimate(j), congestion_control=zenoh.CongestionControl.BLOCK)
+                    for j in proc.neighbors}
+            _wait_for(lambda: all(p.matching_status.matching for p in pubs.values()), 20, "the subscriptions")
+
+            def msg(sender, step, x):
+                return ConsensusMessage(follower=sender, step=step, estimate=np.full(3, x), drift=np.full(3, x / 10),
+                                        degree=len(sc.neighbors[sender]))
+
+            real = {}
+            for j, pub in pubs.items():
+                real[j] = msg(j, 0, j + 0.5)
+                for buf in (b"garbage", wire.encode_estimate(msg(3, 0, 9.0)), wire.encode_estimate(msg(j, 7, 9.0)),
+                            wire.encode_hello(j, [0]), wire.encode_estimate(real[j])):
+                    pub.put(buf)
+            proc.gather_estimates(0, proc.controller)
+            estimate, drift, degree = proc.controller.received
+            for r, j in enumerate(proc.neighbors):
+                assert estimate[r].tolist() == real[j].estimate.tolist() and drift[r].tolist() == real[j].drift.tolist()
+                assert degree[r] == real[j].degree
+            n = len(proc.neighbors)
+            assert proc.refused == {"estimate": {"truncated": n, "wrong_follower": n, "out_of_turn": n}}
+            assert proc._named_me == set(proc.neighbors)  # the HELLOs were taken as such, not refused
+            assert proc.report(None).refused == {"estimate": {"truncated": n, "wrong_follower": n, "out_of_turn": n}}
+        finally:
+            proc.close()
