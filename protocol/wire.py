@@ -481,10 +481,7 @@ def decode_team_status(bufs: list[bytes]) -> TeamStatus:
 
 def encode_status(*, follower: int, step: int, status: FollowerStatus, counters: dict) -> bytes:
     """Follower internals and running counters, carried as the setpoint's Zenoh attachment (f64, exact)."""
-    return encode_status_values(follower=follower, step=step, values=[
-        *_vec3(status.estimate), *_vec3(status.leader_average),
-        status.distance_error, status.distance_funnel, status.velocity_error, status.velocity_funnel,
-        *_vec3(status.command), *_vec3(status.repulsive_velocity), status.consensus_ratio], counters=counters)
+    return encode_status_values(follower=follower, step=step, values=status.values(), counters=counters)
 
 
 def encode_status_values(*, follower: int, step: int, values: list, counters: dict) -> bytes:
@@ -495,23 +492,13 @@ def encode_status_values(*, follower: int, step: int, values: list, counters: di
         *[float(counters.get(k, 0.0)) for k in RATIO_FIELDS])
 
 
-def _vec3(v) -> list:
-    """A 3-vector's Python floats (an array's ``tolist``, the cheap way)."""
-    return v.tolist() if type(v) is np.ndarray else [float(x) for x in v]
-
-
 def decode_status(buf: bytes) -> tuple[Header, FollowerStatus, dict]:
     buf = bytes(buf)
     h = _read_header(buf, Kind.STATUS, "status")
     if len(buf) != _HEADER.size + _STATUS.size:
         raise WireError("truncated", f"status: {len(buf)} bytes, expected {_HEADER.size + _STATUS.size}")
     f = _STATUS.unpack_from(buf, _HEADER.size)
-    v = np.array(f[:16])  # the 3-vectors are views of one array
-    status = FollowerStatus(
-        estimate=v[0:3], leader_average=v[3:6], distance_error=f[6], distance_funnel=f[7],
-        velocity_error=f[8], velocity_funnel=f[9], command=v[10:13], repulsive_velocity=v[13:16],
-        consensus_ratio=f[16],
-    )
+    status = FollowerStatus.from_values(f)
     nc = len(COUNTER_FIELDS)
     counters = dict(zip(COUNTER_FIELDS, f[_STATUS_FLOATS:_STATUS_FLOATS + nc]))
     counters.update(zip(RATIO_FIELDS, f[_STATUS_FLOATS + nc:]))

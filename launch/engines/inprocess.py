@@ -1,10 +1,7 @@
-"""The in-process engine: every follower's own step code, the sim server's plant, one process.
+"""The in-process engine: every follower's own step code (agents/driver.py), the sim server's plant, one process.
 
-Each follower sees only what it would see in the distributed runtime: its
-observation from the world and its G^f neighbours' messages of the same step.
-Rounding to float32 happens exactly where the MAVLink messages of the
-distributed runtime would round (state in, setpoint out), so both engines give
-the same trajectory bit for bit.
+Rounding to float32 happens exactly where the MAVLink messages of the distributed runtime
+would round (state in, setpoint out), so both engines give the same trajectory bit for bit.
 """
 
 from __future__ import annotations
@@ -14,11 +11,31 @@ import time
 import numpy as np
 
 from agents.controllers import make_controller
-from launch.analysis.metrics import Recorder, _estimate_target, true_estimate_target
+from agents.driver import begin, fill_received, finish, sensed
+from launch.analysis.metrics import Recorder, true_estimate_target
 from protocol.messages import mavlink_float, merge_counters
 from sim_server.world import World
 
 __all__ = ["run_inprocess", "true_estimate_target"]
+
+
+class _Board:
+    """The in-process link: every follower's message of the step on one board (each follower reads
+    only its G^f neighbours'), every setpoint into one (N, 3) array."""
+
+    def __init__(self, neighbors: list[list[int]]):
+        self.neighbors = neighbors
+        self.msgs: list = [None] * len(neighbors)
+        self.u = np.zeros((len(neighbors), 3))
+
+    def publish_estimate(self, msg) -> None:
+        self.msgs[msg.follower] = msg
+
+    def gather_estimates(self, step: int, controller) -> None:
+        fill_received(controller.received, [self.msgs[j] for j in self.neighbors[controller.i]])
+
+    def publish_setpoint(self, step: int, t: float, u: np.ndarray, controller) -> None:
+        self.u[controller.i] = u
 
 
 def run_inprocess(scenario, *, seed: int, progress=None, logger=None) -> tuple[Recorder, dict, float, str | None]:
@@ -34,30 +51,23 @@ def run_inprocess(scenario, *, seed: int, progress=None, logger=None) -> tuple[R
     world = World(sc, seed)
     n = sc.team.followers
     followers = [make_controller(scenario=sc, follower=i) for i in range(n)]
-    neighbors = sc.neighbors
-    leader_sets = sc.leader_sets
+    board = _Board(sc.neighbors)
     steps = sc.steps
     rec = Recorder(sc, engine="inprocess", seed=seed, steps=steps, dt=sc.dt)
     error = None
     t0 = time.perf_counter()
-    u = np.zeros((n, 3))
-    # (follower, its neighbours' ids) in id order: each follower gets only its neighbours' messages
-    wiring = [(f, neighbors[i]) for i, f in enumerate(followers)]
     try:
         for k in range(steps + 1):
             obs = world.observe_all()
-            msgs = [f.begin(o) for f, o in zip(followers, obs)]
-            while msgs[0] is not None:
-                msgs = [f.exchange([msgs[j] for j in nb]) for f, nb in wiring]
-            results = [f.command() for f in followers]
-            statuses = [r[1] for r in results]
-            u = mavlink_float(np.array([r[0] for r in results]))
+            for f, o in zip(followers, obs):  # every message of the step is out before any is read
+                begin(f, board, *sensed(o))
+            for f, o in zip(followers, obs):
+                finish(f, board, o.step, o.t)
+            statuses = [f.status() for f in followers]
+            u = mavlink_float(board.u)
             leaders = world.leader_positions_true()
-            rec.record(
-                k, world.t, world.positions, leaders,
-                estimates=np.array([s.estimate for s in statuses]),
-                target=_estimate_target(leader_sets, leaders.tolist()), statuses=statuses, accel=u,
-            )
+            rec.record(k, world.t, world.positions, leaders, estimates=np.array([s.estimate for s in statuses]),
+                       statuses=statuses, accel=u)
             if progress is not None:
                 progress(k, world.t, statuses)
             if logger is not None:
