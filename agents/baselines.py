@@ -48,10 +48,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from agents.follower import _mean_rows
 from agents.funnels import error_map
-from agents.leader_filter import make_leader_filter
-from agents.tracking import repulsive_velocity
+from agents.leader_filter import make_leader_filter, mean_rows
+from agents.tracking import repulsion, repulsive_velocity
 from protocol.messages import ConsensusMessage, FollowerObservation, FollowerStatus
 from protocol.scenario import ScenarioError
 
@@ -157,12 +156,9 @@ class PrescribedTimeContainment:
         self.lam, self.rho_inf = ct.lambda_, ct.rho_inf
         self.rho0_gain, self.rho0_offset = ct.rho0_gain, ct.rho0_offset
         self.eta = sc.physical.eta
-        self.radius = sc.team.radius_m
-        self.detection_radius = sc.sensing.detection_radius_m
-        self.gap_floor = sc.numerics.repulsion_gap_floor_m
+        self.repulsion = repulsion(sc)[0]
         self.ratio_max = sc.numerics.funnel_ratio_max
-        self.filter = make_leader_filter(sc.sensing.leader_filter, sc.dt)
-        self._measured = sc.sensing.leader_velocity == "measured"
+        self.filter = make_leader_filter(sc.sensing, sc.dt)
         self.obs: FollowerObservation | None = None
         self.rho0 = [0.0, 0.0, 0.0]
         self._pos = self._vel = self._z = self._zdot = [0.0, 0.0, 0.0]
@@ -193,17 +189,13 @@ class PrescribedTimeContainment:
         """Take step k's observation; publish (p_i, v_i) to the G^f neighbours."""
         pos = obs.position.tolist()
         vel = obs.velocity.tolist()
-        lp = obs.leader_positions.ravel().tolist()
-        lv = obs.leader_velocities.ravel().tolist()
-        if all(map(_isfinite, pos + vel + lp + lv + obs.detections.ravel().tolist())):
+        lp, lv, filt = obs.leader_positions, obs.leader_velocities, self.filter
+        if all(map(_isfinite, pos + vel + lp.ravel().tolist() + lv.ravel().tolist() + obs.detections.ravel().tolist())):
             self._pos, self._vel, self._det = pos, vel, obs.detections
-            filt = self.filter
-            y = lp
-            if filt is not None:
-                (filt._reset_flat if obs.step == 0 else filt._update_flat)(lp, lv)
-                y = filt._x1
-            self._z = _mean_rows(np.asarray(y, dtype=np.float64))
-            self._zdot = _mean_rows(np.asarray(lv if self._measured else filt._x2, dtype=np.float64))
+            if filt is None:
+                self._z, self._zdot = mean_rows(lp.ravel()), mean_rows(lv.ravel())
+            else:
+                self._z, self._zdot = filt.reset(lp, lv) if obs.step == 0 else filt.average(lp, lv)
         else:
             self.counters["rejected_observations"] += 1
             if self.obs is None:
@@ -259,10 +251,9 @@ class PrescribedTimeContainment:
         g1, g2 = self.c1 * kappa, self.c2 * kappa
         v_col = [0.0, 0.0, 0.0]
         if self.repulsive:
-            vc, _, contacts = repulsive_velocity(pos, self._det, radius=self.radius,
-                                                 detection_radius=self.detection_radius, gap_floor=self.gap_floor)
+            vc, _, contacts = repulsive_velocity(tuple(pos), self._det, self.repulsion)
             self.counters["contacts"] += contacts
-            v_col = (self.eta * vc).tolist()
+            v_col = [self.eta * c for c in vc]
         u = [0.0, 0.0, 0.0]
         v_r = [0.0, 0.0, 0.0]
         # the neighbours' and leaders' mean velocity, and its rate over the last step (their acceleration)

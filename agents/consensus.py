@@ -29,30 +29,74 @@ import math
 
 import numpy as np
 
-from agents._jit import kernel
-from agents.funnels import initial_width, recovered_width
+from agents.funnels import (FUNNEL, barrier_flow, consensus_funnel, exponential_funnel, funnel_decay, initial_funnel,
+                            recovered_funnel)
+from agents.jit import kernel, record, records
 from protocol.messages import ConsensusMessage
 
-__all__ = ["ConsensusEstimator", "solve_edge_barrier", "node_drift"]
+__all__ = ["ConsensusEstimator", "CONSENSUS", "EDGE", "consensus_gains", "node_drift", "solve_edge_barrier",
+           "consensus_step", "edge_flow", "estimate_rate"]
 
 _NEWTON_ITERATIONS = 40  # worst case; from last step's root Newton takes 3 (sometimes 4) iterations
 _START_LIMIT = 0.999  # the warm start is clipped to [-0.999, 0.999]: atanh and 1/(1 - xi^2) stay finite there
 _EDGE_TOL = 1e-14  # Newton stops at a step below this: tens of ulp of a root in (-1, 1), quadratic convergence
 
-_exp = math.exp
+CONSENSUS = np.dtype([
+    ("funnel", FUNNEL),  # rho_ij: every edge and axis alike (Table 1)
+    ("k", "f8"),  # eq. (2)'s edge gain [m/s]
+    ("k_r", "f8"),  # eq. (2)'s node gain [1/s]
+    ("h", "f8"),  # one exchange period [s]
+    ("edge_barrier", "f8"),  # 2 h k [m^2]: the edge solve's a, per unit max(deg a, deg b) / rho+
+    ("flow_gain", "f8"),  # h k [m^2]: the edge flow F, per unit J_T(xi) T(xi) / rho+
+    ("tol", "f8"),  # the edge solve's Newton tolerance
+], align=True)
+"""The constants of eq. (2) and its sampled exchange."""
+
+EDGE = np.dtype([
+    ("rho0", "f8"),  # rho_ij^0 [m]
+    ("t0", "f8"),  # t_ij^0 [s]: rho_ij(t) = (rho0 - rho_inf) exp(-lambda (t - t0)) + rho_inf
+    ("xi", "f8"),  # the last root xi_ij (the next solve's warm start)
+    ("ratio", "f8"),  # |p_i^d - p_j^d| / rho_ij at the last sample
+], align=True)
+"""One element (edge, axis) of a follower's consensus funnels."""
 
 
-def node_drift(estimate, z, zdot, h, k_r):
-    """D_i: exact increment of p' = -k_r (p - z(t)) + zdot over h with z linear in t (eq. 2's node term)."""
-    return zdot * h + (estimate - z) * math.expm1(-k_r * h)
+def consensus_gains(cyber, numerics, h: float) -> np.ndarray:
+    """The :data:`CONSENSUS` record of the scenario's ``cyber`` and ``numerics`` sections, exchanging every ``h`` [s]."""
+    return record(CONSENSUS, funnel=consensus_funnel(cyber, numerics), k=cyber.k, k_r=cyber.k_r, h=h, edge_barrier=2.0 * h * cyber.k, flow_gain=h * cyber.k,
+                  tol=_EDGE_TOL)
+
+
+def node_drift(p, z, zdot, h: float, decay: float) -> tuple[float, float, float]:
+    """D_i [m]: the exact increment of p' = -k_r (p - z(t)) + zdot over h with z linear in t (eq. 2's node term).
+
+    D_i = zdot h + (p - z)(exp(-k_r h) - 1); ``p``, ``z`` (3) [m], ``zdot`` (3) [m/s], ``decay`` = expm1(-k_r h).
+    """
+    return (zdot[0] * h + (p[0] - z[0]) * decay, zdot[1] * h + (p[1] - z[1]) * decay,
+            zdot[2] * h + (p[2] - z[2]) * decay)
+
+
+@kernel
+def edge_flow(xi: float, rho: float, k: float) -> float:
+    """One edge's term of eq. (2), one axis: k/rho J_T(xi) T(xi) [m/s], xi = (p_i^d - p_j^d)/rho_ij."""
+    return k / rho * barrier_flow(xi)
+
+
+@kernel
+def estimate_rate(p, z, zdot, coupling, k_r: float):
+    """p_dot_i^d of eq. (2) as printed [m/s]: -k_r (p - z) + zdot - coupling, ``coupling`` (3) the sum of the
+    follower's :func:`edge_flow` terms signed as its end of each edge."""
+    return (-k_r * (p[0] - z[0]) + zdot[0] - coupling[0], -k_r * (p[1] - z[1]) + zdot[1] - coupling[1],
+            -k_r * (p[2] - z[2]) + zdot[2] - coupling[2])
 
 
 @kernel
 def _edge_root(c: float, rho: float, a: float, x: float, tol: float) -> tuple[float, float]:
     """One element of :func:`solve_edge_barrier`: (xi, J_T(xi) T(xi)).
 
-    The second value is barrier_flow(xi) as ``atanh(xi) / (1 - xi^2)``; when the last Newton
-    step leaves xi unchanged it is the value the iteration already computed (the same numbers).
+    The second value is :func:`agents.funnels.barrier_flow` as ``atanh(xi) / (1 - xi^2)``, and the
+    Newton slope its derivative, from one atanh; when the last Newton step leaves xi unchanged it is
+    the value the iteration already computed (the same numbers).
     """
     lo = -1.0
     hi = 1.0
@@ -105,32 +149,23 @@ def solve_edge_barrier(c, rho, a, xi0, *, tol=_EDGE_TOL):
 
 
 @kernel
-def _consensus_update(t, p, dr, nb_estimate, nb_drift, nb_degree, orient, edges, initialised, prm):
+def consensus_step(t, p, drift, nb_estimate, nb_drift, nb_degree, orient, edges, initialised, gains):
     """Eq. (2) over one exchange for follower i: returns (p0, p1, p2, new breaches, max ratio).
 
-    ``edges`` (4, 3 deg) holds rho0, t0, xi and the last ratio per element e = 3 row + axis, and
-    is updated in place; ``nb_*`` are the neighbours' estimates and drifts (deg, 3) and degrees
-    (deg,); ``orient`` (deg,) is +1 where this follower is the edge's lower id. ``prm`` is
-    :attr:`ConsensusEstimator._prm`. The max ratio is NaN if a ratio was NaN (numpy's max), -inf
-    before the funnels are sized.
+    ``p``, ``drift`` its p_i^d and D_i (3,); ``nb_*`` the neighbours' estimates and drifts (deg, 3) and
+    degrees (deg,); ``orient`` (deg,) +1 where this follower is the edge's lower id; ``edges`` (3 deg,)
+    :data:`EDGE` records, element e = 3 row + axis, updated in place; ``gains`` a :data:`CONSENSUS`
+    record. The max ratio is NaN if a ratio was NaN (numpy's max), -inf before the funnels are sized.
     """
-    rho_inf = prm[0]
-    nl = -prm[1]
-    t_next = t + prm[2]
-    a_num = prm[3]
-    flow_num = prm[4]
-    tol = prm[5]
-    ratio_max = prm[6]
-    gain = prm[7]
-    offset = prm[8]
-    widen = prm[9] != 0.0
-    widen_ratio = prm[10]
+    g = gains[0]
+    f = g.funnel
+    t_next = t + g.h
     fd = float(orient.shape[0])
     rmax = -math.inf
     nan_ratio = False
     breaches = 0
-    # exp(-lam (t - t0)) per distinct t0 (all elements share t0 until a breach)
-    t0_now = t0_next = e_now = e_next = math.nan
+    # exp(-lambda (t - t0)) per distinct t0 (all elements share t0 until a breach)
+    t0_now = t0_next = decay_now = decay_next = math.nan
     # sum over edges of the signed flows, from 0 as numpy's sum(axis=0)
     s0 = s1 = s2 = 0.0
     for r in range(orient.shape[0]):
@@ -138,38 +173,36 @@ def _consensus_update(t, p, dr, nb_estimate, nb_drift, nb_degree, orient, edges,
         deg_nb = nb_degree[r]
         m_ab = deg_nb if deg_nb > fd else fd  # max(deg a, deg b)
         for m in range(3):
-            e = 3 * r + m
+            edge = edges[3 * r + m]
             # canonical orientation: delta = p_low - p_high, computed alike at both ends
             delta = o * (p[m] - nb_estimate[r, m])
             if initialised:
-                r0 = edges[0, e]
-                t0 = edges[1, e]
-                if t0 != t0_now:
-                    t0_now = t0
-                    e_now = math.exp(nl * (t - t0))
-                ratio = abs(delta) / ((r0 - rho_inf) * e_now + rho_inf)
-                edges[3, e] = ratio
+                if edge.t0 != t0_now:
+                    t0_now = edge.t0
+                    decay_now = funnel_decay(t - t0_now, f)
+                ratio = abs(delta) / exponential_funnel(edge.rho0, decay_now, f)
+                edge.ratio = ratio
                 if ratio > rmax:
                     rmax = ratio
                 elif ratio != ratio:
                     nan_ratio = True
-                if ratio >= ratio_max:
+                if ratio >= f.ratio_max:
                     # re-initialise the breached element's funnel from the current error, as Table 1 does at t = 0
                     breaches += 1
-                    r0 = recovered_width(delta, gain, offset, widen, widen_ratio)
-                    edges[0, e] = r0
-                    edges[1, e] = t0 = t
+                    edge.rho0 = recovered_funnel(delta, f)
+                    edge.t0 = t
             else:
-                edges[0, e] = r0 = initial_width(delta, gain, offset)  # Table 1's rho(0)
-                edges[1, e] = t0 = t
-            if t0 != t0_next:
-                t0_next = t0
-                e_next = math.exp(nl * (t_next - t0))
-            rho_next = (r0 - rho_inf) * e_next + rho_inf
-            xi, bf = _edge_root(delta + o * (dr[m] - nb_drift[r, m]), rho_next, m_ab * a_num / rho_next,
-                                edges[2, e], tol)
-            edges[2, e] = xi
-            flow = o * (flow_num / rho_next * bf)
+                edge.rho0 = initial_funnel(delta, f)  # Table 1's rho(0)
+                edge.t0 = t
+            if edge.t0 != t0_next:
+                t0_next = edge.t0
+                decay_next = funnel_decay(t_next - t0_next, f)
+            rho_next = exponential_funnel(edge.rho0, decay_next, f)
+            xi, bf = _edge_root(delta + o * (drift[m] - nb_drift[r, m]), rho_next, m_ab * g.edge_barrier / rho_next,
+                                edge.xi, g.tol)
+            edge.xi = xi
+            # F = h k / rho+ J_T(xi) T(xi): h edge_flow(xi, rho+, k) taken at the implicit root
+            flow = o * (g.flow_gain / rho_next * bf)
             if m == 0:
                 s0 += flow
             elif m == 1:
@@ -178,7 +211,7 @@ def _consensus_update(t, p, dr, nb_estimate, nb_drift, nb_degree, orient, edges,
                 s2 += flow
     if nan_ratio:
         rmax = math.nan
-    return p[0] + dr[0] - s0, p[1] + dr[1] - s1, p[2] + dr[2] - s2, breaches, rmax
+    return p[0] + drift[0] - s0, p[1] + drift[1] - s1, p[2] + drift[2] - s2, breaches, rmax
 
 
 class ConsensusEstimator:
@@ -188,41 +221,28 @@ class ConsensusEstimator:
     0-based ids), ``cyber`` and ``numerics`` (scenario sections), ``dt`` (one
     exchange period [s]).
 
-    State is kept in float64 arrays, edge-major (element e = 3 * row + axis) and updated by
-    the compiled :func:`_consensus_update`; ``estimate``, ``drift``, ``rho0``, ``t0``, ``xi``,
-    ``last_ratio`` and ``orientation`` read it out as copies ((3,) or (deg, 3)).
+    The constants are one :data:`CONSENSUS` record (``gains``); the funnels are (3 deg,) :data:`EDGE`
+    records, edge-major (element e = 3 * row + axis), updated by the compiled :func:`consensus_step`;
+    ``estimate`` and ``last_ratio`` read the state out as copies ((3,) and (deg, 3)).
     """
 
     def __init__(self, *, follower: int, neighbors: list[int], cyber, dt: float, numerics):
         self.follower = follower
         self.neighbors = list(neighbors)
-        self.k = cyber.k
-        self.k_r = cyber.k_r
-        self.lam = cyber.lambda_
-        self.rho_inf = cyber.rho_inf
-        self.rho0_gain = cyber.rho0_gain
-        self.rho0_offset = cyber.rho0_offset
-        self.dt = dt
-        self.ratio_max = numerics.funnel_ratio_max
-        self.recovery = (numerics.consensus_recovery, numerics.recovery_ratio)
+        self.gains = consensus_gains(cyber, numerics, dt)
+        self._h, self._drift_decay = dt, math.expm1(-cyber.k_r * dt)  # node_drift's, as Python floats
         d = len(self.neighbors)
         # +1 where this follower is the lower id of the edge (it gives the flow), -1 otherwise
         self._orient = np.array([1.0 if follower < j else -1.0 for j in self.neighbors], dtype=np.float64)
         self._p = np.zeros(3)  # replaced on update, never written in place (the follower keeps p(t_k))
         self._drift = np.zeros(3)
-        self._edges = np.zeros((4, 3 * d))  # rho0, t0, xi, last ratio
+        self._edges = records(EDGE, 3 * d)
         self.last_ratio_max = 0.0
         """max of ``last_ratio`` (0 before the first sample, or with no edges)."""
         self.initialised = False
         self.breaches = 0
         self.worst_ratio = 0.0
         """max |xi_ij| seen at a sample so far (after the first)."""
-        self._drift_decay = math.expm1(-self.k_r * dt)
-        # the constants of eq. (2)'s exchange, in the order _consensus_update reads them:
-        # a = m (2 h k) / rho+ and F = (h k) / rho+ J_T T
-        self._prm = np.array([self.rho_inf, self.lam, dt, 2.0 * dt * self.k, dt * self.k, _EDGE_TOL,
-                              self.ratio_max, self.rho0_gain, self.rho0_offset,
-                              1.0 if self.recovery[0] == "widen" else 0.0, self.recovery[1]], dtype=np.float64)
         self._nb_estimate = np.zeros((d, 3))
         self._nb_drift = np.zeros((d, 3))
         self._nb_degree = np.zeros(d)
@@ -230,46 +250,15 @@ class ConsensusEstimator:
         """Where an exchange's neighbour messages go, row r for ``neighbors[r]``: estimates (deg, 3),
         drifts (deg, 3), degrees (deg,); :meth:`update` fills them from ConsensusMessage objects."""
 
-    # -- copies of the state ------------------------------------------------------------
-    def _rows(self, flat):
-        return np.array(flat, dtype=np.float64).reshape(len(self.neighbors), 3)
-
     @property
     def estimate(self) -> np.ndarray:
         """p_i^d, (3,) [m; world]."""
         return self._p.copy()
 
-    @estimate.setter
-    def estimate(self, value) -> None:
-        self._p = np.array(value, dtype=np.float64).reshape(3)
-
-    @property
-    def drift(self) -> np.ndarray:
-        """D_i of the current exchange, (3,) [m]."""
-        return self._drift.copy()
-
-    @property
-    def orientation(self) -> np.ndarray:
-        """(deg, 1): +1 where this follower is the edge's lower id, -1 otherwise."""
-        return self._orient.reshape(-1, 1).copy()
-
-    @property
-    def rho0(self) -> np.ndarray:
-        return self._rows(self._edges[0])
-
-    @property
-    def t0(self) -> np.ndarray:
-        return self._rows(self._edges[1])
-
-    @property
-    def xi(self) -> np.ndarray:
-        """Last roots xi_ij, (deg, 3)."""
-        return self._rows(self._edges[2])
-
     @property
     def last_ratio(self) -> np.ndarray:
         """|p_i^d - p_j^d| / rho_ij at the last sample, (deg, 3)."""
-        return self._rows(self._edges[3])
+        return self._edges["ratio"].reshape(-1, 3).copy()
 
     # -- estimator -------------------------------------------------------------------
     def reset(self, estimate) -> None:
@@ -279,27 +268,20 @@ class ConsensusEstimator:
 
     def funnel(self, t):
         """rho_ij(t), shape (deg, 3)."""
-        rho_inf, nl = self.rho_inf, -self.lam
-        return self._rows([(r0 - rho_inf) * _exp(nl * (t - t0)) + rho_inf
-                           for r0, t0 in zip(self._edges[0].tolist(), self._edges[1].tolist())])
+        f = self.gains[0]["funnel"]
+        return np.array([exponential_funnel(e["rho0"], funnel_decay(t - e["t0"], f), f) for e in self._edges],
+                        dtype=np.float64).reshape(-1, 3)
 
-    def message(self, step: int, z, zdot, h: float | None = None) -> ConsensusMessage:
+    def message(self, step: int, z, zdot) -> ConsensusMessage:
         """Compute this step's drift D_i and the message for the G^f neighbours."""
         z = np.asarray(z, dtype=np.float64).reshape(3).tolist()
         zdot = np.asarray(zdot, dtype=np.float64).reshape(3).tolist()
-        return self._message(step, z, zdot, h)
+        return self._message(step, z, zdot)
 
-    def _message(self, step: int, z: list, zdot: list, h: float | None = None) -> ConsensusMessage:
-        """:meth:`message` with z, zdot as 3-lists of floats."""
-        if h is None:
-            h, em1 = self.dt, self._drift_decay
-        else:
-            em1 = math.expm1(-self.k_r * h)
-        p0, p1, p2 = self._p.tolist()
-        # node_drift per axis, with its exp factor taken once
-        self._drift = drift = np.array([zdot[0] * h + (p0 - z[0]) * em1,
-                                        zdot[1] * h + (p1 - z[1]) * em1,
-                                        zdot[2] * h + (p2 - z[2]) * em1], dtype=np.float64)
+    def _message(self, step: int, z, zdot) -> ConsensusMessage:
+        """:meth:`message` with z, zdot as 3-sequences of floats."""
+        self._drift = drift = np.array(node_drift(self._p.tolist(), z, zdot, self._h, self._drift_decay),
+                                       dtype=np.float64)
         return ConsensusMessage(follower=self.follower, step=step, estimate=self._p, drift=drift,
                                 degree=len(self.neighbors))
 
@@ -319,9 +301,9 @@ class ConsensusEstimator:
 
     def _update_arrays(self, t: float) -> None:
         """:meth:`update` from the neighbours' messages already in ``_nb_estimate``, ``_nb_drift``, ``_nb_degree``."""
-        p0, p1, p2, breaches, rmax = _consensus_update(t, self._p, self._drift, self._nb_estimate, self._nb_drift,
-                                                       self._nb_degree, self._orient, self._edges,
-                                                       self.initialised, self._prm)
+        p0, p1, p2, breaches, rmax = consensus_step(t, self._p, self._drift, self._nb_estimate, self._nb_drift,
+                                                    self._nb_degree, self._orient, self._edges, self.initialised,
+                                                    self.gains)
         if self._orient.shape[0]:  # with no edge there are no funnels to size: never initialised
             if self.initialised:
                 self.breaches += breaches

@@ -15,35 +15,46 @@ One control step k, in this order (the tick order of every engine):
   3. ``command()``        -> (u_k, FollowerStatus): the acceleration to hold over
                              [t_k, t_k + h).
 
-The arithmetic of each step is in compiled kernels (``_physical_command`` here,
-``_consensus_update`` in agents/consensus.py, the leader filters'), transliterated
-from the float code they replaced so every number is unchanged; ``NUMBA_DISABLE_JIT=1``
-runs the same source as plain Python (tests/test_engines.py compares the two).
+The arithmetic of each step is in compiled kernels: :func:`physical_step` here, a short
+composition of the named equations of agents/tracking.py and agents/funnels.py;
+:func:`agents.consensus.consensus_step`; the leader filters'. ``NUMBA_DISABLE_JIT=1`` runs the
+same source as plain Python (tests/test_engines.py compares the two).
 """
 
 from __future__ import annotations
 
+import copy
 import math
+
 import numpy as np
 
-from agents._jit import kernel
-from agents.consensus import ConsensusEstimator, _consensus_update
-from agents.funnels import initial_width, recovered_width, transformed_scalar
-from agents.leader_filter import KIND_COMPLEMENTARY, complementary_step, differentiator_step, make_leader_filter
-from agents.tracking import _hold_eps, _reference_gain, _repulsive, _unit3
+from agents.consensus import ConsensusEstimator, consensus_step
+from agents.funnels import exponential_funnel, funnel_decay, initial_funnel, recovered_funnel, transformed_distance
+from agents.jit import kernel, records
+from agents.leader_filter import make_leader_filter, mean_rows
+from agents.tracking import (distance_funnel_step, end_of_hold_command, reference_velocity, repulsive_velocity,
+                             tracking_gains, unit)
 from protocol.messages import ConsensusMessage, FollowerObservation, FollowerStatus
 
-__all__ = ["Follower", "FollowerStatus"]
+__all__ = ["Follower", "FollowerStatus", "PHYSICAL_STATE", "physical_step"]
 
+PHYSICAL_STATE = np.dtype([
+    ("rho_d", "f8"),  # rho_i^d over the coming step [m] (eq. 9)
+    ("rho_v0", "f8"),  # rho_i^v's rho0 [m/s] ...
+    ("t_v0", "f8"),  # ... and t0 [s]
+    ("eps_v", "f8"),  # the last end-of-hold eps (the next solve's warm start)
+    ("v_r", "f8", (3,)),  # v_r at the last sample [m/s] (its step predicts the coming one)
+    ("peak_d", "f8"),  # the largest e_d/rho_d so far
+    ("peak_v", "f8"),  # the largest e_v/rho_v so far
+    ("distance_breaches", "i8"),
+    ("velocity_breaches", "i8"),
+    ("contacts", "i8"),
+    ("nonfinite_commands", "i8"),
+], align=True)
+"""The physical layer's state between samples, and its counters."""
 
-
-
-# The physical layer's state between samples (Follower._phys), its constants (Follower._prm_phys), its
-# counters (Follower._cnt) and what a sample reports (_physical_command's ``out``): index names.
-_RHO_D, _RHO_V0, _T_V0, _EPS_V, _VR, _PEAK_D, _PEAK_V = 0, 1, 2, 3, 4, 7, 8  # _VR: v_r at the last sample (3)
-_N_PHYS = 9
-_C_DIST, _C_VEL, _C_CONTACT, _C_NONFINITE = 0, 1, 2, 3
-_O_U, _O_E_D, _O_RHO_D, _O_E_V, _O_RHO_V, _O_VCOL = 0, 3, 4, 5, 6, 7  # _O_U and _O_VCOL: 3 each
+# what a sample reports (physical_step's ``out``, (10,)): u (3), e_d, rho_d, e_v, rho_v, v_col (3)
+_O_U, _O_E_D, _O_RHO_D, _O_E_V, _O_RHO_V, _O_VCOL = 0, 3, 4, 5, 6, 7
 _N_OUT = 10
 
 
@@ -73,127 +84,79 @@ def _all_finite_rows(a, b) -> bool:
 
 
 @kernel
-def _mean_rows(x) -> tuple[float, float, float]:
-    """Mean over the rows of a flat (K, 3) array exactly as numpy's mean(axis=0): 0 + rows in order, / K."""
-    k = x.shape[0] // 3
-    if k == 0:
-        return math.nan, math.nan, math.nan
-    s0 = s1 = s2 = 0.0
-    for r in range(0, 3 * k, 3):
-        s0 += x[r]
-        s1 += x[r + 1]
-        s2 += x[r + 2]
-    return s0 / k, s1 / k, s2 / k
-
-
-@kernel
-def _filtered_average(kind, lp, lv, x1, x2, c, measured):
-    """One step of the leader filter (in place on x1, x2), then z_i and zdot_i: (z (3), zdot (3))."""
-    if kind == KIND_COMPLEMENTARY:
-        complementary_step(lp, lv, x1, x2, c)
-    else:
-        differentiator_step(lp, x1, x2, c)
-    z0, z1, z2 = _mean_rows(x1)
-    if measured:
-        zd0, zd1, zd2 = _mean_rows(lv.ravel())
-    else:
-        zd0, zd1, zd2 = _mean_rows(x2)
-    return z0, z1, z2, zd0, zd1, zd2
-
-
-@kernel
-def _physical_command(step, t, h, pd, pn, pos, vel, det, st, prm, cnt, out):
+def physical_step(step, t, pd, pn, pos, vel, det, state, gains, out) -> None:
     """Eqs. (7)-(10) at sample t_k, and eq. (9) over the coming step: Follower.command's numbers.
 
-    pd, pn: p_i^d at t_k and t_k + h (3,); pos, vel: own state (3,); det: detections (K, 3);
-    st, cnt updated in place; out: u (3), e_d, rho_d, e_v, rho_v, v_col (3).
+    ``pd``, ``pn``: p_i^d at t_k and t_k + h (3,) [m]; ``pos``, ``vel``: own state (3,) [m, m/s];
+    ``det``: detections (K, 3) [m]; ``state``: the follower's :data:`PHYSICAL_STATE` record, updated;
+    ``gains``: its :data:`agents.tracking.TRACKING` record; ``out`` (10,): u (3) [m/s^2], e_d, rho_d [m],
+    e_v, rho_v [m/s], v_col (3) [m/s].
     """
-    (ratio_max, d0_gain, d0_offset, k_d, lambda_d, rho_d_inf, eta, v0_gain, v0_offset, rho_v_inf, lambda_v,
-     k_v, gamma, two_r, gap_floor, far_gain, decay, hk_v, recovery_ratio) = (
-        prm[0], prm[1], prm[2], prm[3], prm[4], prm[5], prm[6], prm[7], prm[8], prm[9], prm[10], prm[11],
-        prm[12], prm[13], prm[14], prm[15], prm[16], prm[17], prm[20])
-    d_widen = prm[18] != 0.0
-    v_widen = prm[19] != 0.0
-    r0 = (pn[0] - pd[0]) / h
-    r1 = (pn[1] - pd[1]) / h
-    r2 = (pn[2] - pd[2]) / h
-    p0, p1, p2 = pos[0], pos[1], pos[2]
-    ud0, ud1, ud2, e_d = _unit3(pd[0] - p0, pd[1] - p1, pd[2] - p2)
-    c0, c1, c2, _, contacts = _repulsive(p0, p1, p2, det, two_r, gap_floor, far_gain)
+    s = state[0]
+    g = gains[0]
+    h = g.h
+    rate = ((pn[0] - pd[0]) / h, (pn[1] - pd[1]) / h, (pn[2] - pd[2]) / h)  # p_dot^d over the step
+    unit_d, e_d = unit((pd[0] - pos[0], pd[1] - pos[1], pd[2] - pos[2]))
+    v_col, _, contacts = repulsive_velocity(pos, det, g.repulsion)
     # v_r's last step predicts its next one, except where v_r jumped for a reason that does not
     # repeat: the first sample, a distance-funnel recovery (eps_d resets), a contact (eq. 8 clamped)
     predict = step != 0
     if contacts:
-        cnt[_C_CONTACT] += contacts
+        s.contacts += contacts
         predict = False
     if step == 0:
-        st[_RHO_D] = initial_width(e_d, d0_gain, d0_offset)  # Table 1's rho(0)
-    rho_d = st[_RHO_D]
+        s.rho_d = initial_funnel(e_d, g.distance)
+    rho_d = s.rho_d
     r_d = e_d / rho_d
-    if r_d > st[_PEAK_D]:
-        st[_PEAK_D] = r_d
-    if r_d >= ratio_max:
-        cnt[_C_DIST] += 1
-        rho_d = recovered_width(e_d, d0_gain, d0_offset, d_widen, recovery_ratio)
-        st[_RHO_D] = rho_d
+    if r_d > s.peak_d:
+        s.peak_d = r_d
+    if r_d >= g.distance.ratio_max:
+        s.distance_breaches += 1
+        rho_d = recovered_funnel(e_d, g.distance)
+        s.rho_d = rho_d
         r_d = e_d / rho_d
         predict = False
-    eps_d = transformed_scalar(r_d)
-    s = _reference_gain(eps_d, r_d, rho_d, k_d, lambda_d, rho_d_inf)
-    vr0 = s * ud0 + r0 + eta * c0
-    vr1 = s * ud1 + r1 + eta * c1
-    vr2 = s * ud2 + r2 + eta * c2
-    w0 = vr0 - vel[0]
-    w1 = vr1 - vel[1]
-    w2 = vr2 - vel[2]
-    e_v = math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
+    eps_d = transformed_distance(r_d)
+    v_r = reference_velocity(eps_d, r_d, rho_d, unit_d, rate, v_col, g)
+    w = (v_r[0] - vel[0], v_r[1] - vel[1], v_r[2] - vel[2])
+    _, e_v = unit(w)
     if step == 0:
-        st[_RHO_V0] = initial_width(e_v, v0_gain, v0_offset)
-        st[_T_V0] = t
-    rho_v = (st[_RHO_V0] - rho_v_inf) * math.exp(-lambda_v * (t - st[_T_V0])) + rho_v_inf
+        s.rho_v0 = initial_funnel(e_v, g.velocity)
+        s.t_v0 = t
+    rho_v = exponential_funnel(s.rho_v0, funnel_decay(t - s.t_v0, g.velocity), g.velocity)
     r_v = e_v / rho_v
-    if r_v > st[_PEAK_V]:
-        st[_PEAK_V] = r_v
-    if r_v >= ratio_max:
-        cnt[_C_VEL] += 1
-        st[_RHO_V0] = recovered_width(e_v, v0_gain, v0_offset, v_widen, recovery_ratio)
-        st[_T_V0] = t
-        rho_v = st[_RHO_V0]
-    # eq. (10) at t_k + h: w = (v_r - v)(t_k) + predicted step of v_r; u = k_v eps(e+/rho_v+) w/|w|
+    if r_v > s.peak_v:
+        s.peak_v = r_v
+    if r_v >= g.velocity.ratio_max:
+        s.velocity_breaches += 1
+        s.rho_v0 = recovered_funnel(e_v, g.velocity)
+        s.t_v0 = t
+        rho_v = s.rho_v0
+    # eq. (10) at t_k + h: w = (v_r - v)(t_k) + the predicted step of v_r
     if predict:
-        w0 += vr0 - st[_VR]
-        w1 += vr1 - st[_VR + 1]
-        w2 += vr2 - st[_VR + 2]
-    st[_VR] = vr0
-    st[_VR + 1] = vr1
-    st[_VR + 2] = vr2
-    rho_next = (st[_RHO_V0] - rho_v_inf) * math.exp(-lambda_v * (t + h - st[_T_V0])) + rho_v_inf
-    uw0, uw1, uw2, wn = _unit3(w0, w1, w2)
-    eps_v = _hold_eps(wn, rho_next, hk_v, st[_EPS_V])
-    st[_EPS_V] = eps_v
-    g = k_v * eps_v
-    u0 = g * uw0
-    u1 = g * uw1
-    u2 = g * uw2
-    if not (math.isfinite(u0) and math.isfinite(u1) and math.isfinite(u2)):
-        cnt[_C_NONFINITE] += 1
-        u0 = u1 = u2 = 0.0
-        st[_EPS_V] = 0.0
-    out[0] = u0
-    out[1] = u1
-    out[2] = u2
+        w = (w[0] + (v_r[0] - s.v_r[0]), w[1] + (v_r[1] - s.v_r[1]), w[2] + (v_r[2] - s.v_r[2]))
+    s.v_r[0] = v_r[0]
+    s.v_r[1] = v_r[1]
+    s.v_r[2] = v_r[2]
+    rho_next = exponential_funnel(s.rho_v0, funnel_decay(t + h - s.t_v0, g.velocity), g.velocity)
+    u, eps_v = end_of_hold_command(w, rho_next, s.eps_v, g)
+    s.eps_v = eps_v
+    if not (math.isfinite(u[0]) and math.isfinite(u[1]) and math.isfinite(u[2])):
+        s.nonfinite_commands += 1
+        u = (0.0, 0.0, 0.0)
+        s.eps_v = 0.0
+    out[0] = u[0]
+    out[1] = u[1]
+    out[2] = u[2]
     out[_O_E_D] = e_d
     out[_O_RHO_D] = rho_d
     out[_O_E_V] = e_v
     out[_O_RHO_V] = rho_v
-    out[_O_VCOL] = c0
-    out[_O_VCOL + 1] = c1
-    out[_O_VCOL + 2] = c2
-    # eq. (9) over [t, t + h): the linear decay exactly, the relaxation input held
+    out[_O_VCOL] = v_col[0]
+    out[_O_VCOL + 1] = v_col[1]
+    out[_O_VCOL + 2] = v_col[2]
     # (e_d^T v_col summed left to right: numpy's BLAS dot may fuse or reorder, so this differs by rounding)
-    push = eps_d * (ud0 * c0 + ud1 * c1 + ud2 * c2)
-    relax = -gamma * (push if push < 0.0 else 0.0)  # min(0, push), as Python's min(0.0, push)
-    st[_RHO_D] = rho_d_inf + (rho_d - rho_d_inf) * decay + relax * (1.0 - decay) / lambda_d
+    s.rho_d = distance_funnel_step(rho_d, eps_d, unit_d, v_col, g)
 
 
 _kernels_loaded = False
@@ -210,25 +173,26 @@ def _load_kernels(f) -> None:
         return
     z3 = np.zeros(3)
     _all_finite(z3, z3, np.zeros((0, 3)))
-    _physical_command(0, 0.0, f.h, np.ones(3), z3, z3, z3, np.ones((1, 3)), f._phys.copy(), f._prm_phys,
-                      f._cnt.copy(), np.zeros(_N_OUT))
+    physical_step(0, 0.0, np.ones(3), z3, z3, z3, np.ones((1, 3)), f._state.copy(), f.gains, np.zeros(_N_OUT))
     est = f.estimator
     d = est._orient.shape[0]
-    _consensus_update(0.0, z3, z3, np.zeros((d, 3)), np.zeros((d, 3)), np.ones(d), est._orient,
-                      est._edges.copy(), False, est._prm)
+    consensus_step(0.0, z3, z3, np.zeros((d, 3)), np.zeros((d, 3)), np.ones(d), est._orient, est._edges.copy(),
+                   False, est.gains)
     rows = np.zeros((1, 3))
     _all_finite_rows(rows, rows)
-    filt = f.filter
-    if filt is not None:
-        _filtered_average(filt._kind, rows, rows, np.zeros(3), np.zeros(3), filt._c, f._measured)
+    if f.filter is not None:
+        scratch = copy.copy(f.filter)
+        scratch.reset(rows, rows)
+        scratch.average(rows, rows)
     _kernels_loaded = True
 
 
 class Follower:
     """Follower ``follower`` of ``scenario``: the whole per-agent controller.
 
-    The step's arithmetic runs in compiled kernels (agents._jit) over the state arrays
-    ``_phys``, ``_cnt`` and the estimator's; the methods only move numbers in and out.
+    The step's arithmetic runs in compiled kernels (agents.jit) over the records ``gains``
+    (:data:`agents.tracking.TRACKING`, built once from the scenario), ``_state``
+    (:data:`PHYSICAL_STATE`) and the estimator's; the methods only move numbers in and out.
     Besides the object interface above, a transport may call the same steps on arrays
     (``sense_state``, ``exchange_received``, ``command_values``, ``status_values``,
     ``last_status``): agents/runtime.py does, and gets the same numbers.
@@ -239,12 +203,6 @@ class Follower:
         sc = scenario
         self.h = sc.dt
         self.substeps = sc.numerics.consensus_substeps
-        self.ratio_max = sc.numerics.funnel_ratio_max
-        self.ph = sc.physical
-        self.radius = sc.team.radius_m
-        self.detection_radius = sc.sensing.detection_radius_m
-        self.gap_floor = sc.numerics.repulsion_gap_floor_m
-        self.velocity_source = sc.sensing.leader_velocity
         self.estimator = ConsensusEstimator(
             follower=follower,
             neighbors=sc.neighbors[follower],
@@ -252,9 +210,8 @@ class Follower:
             dt=self.h / self.substeps,
             numerics=sc.numerics,
         )
-        self.recovery_d = (sc.numerics.distance_recovery, sc.numerics.recovery_ratio)
-        self.recovery_v = (sc.numerics.velocity_recovery, sc.numerics.recovery_ratio)
-        self.filter = make_leader_filter(sc.sensing.leader_filter, self.h)
+        self.filter = make_leader_filter(sc.sensing, self.h)
+        self.gains = tracking_gains(sc)
         self.step_index = -1
         self.obs: FollowerObservation | None = None
         self._sensed_step = -1
@@ -269,35 +226,19 @@ class Follower:
         self._pos = self._vel = np.zeros(3)
         self._det = np.zeros((0, 3))
         self.counters = {"rejected_observations": 0}
-        ph = self.ph
-        # rho_d, rho_v(0), t_v0, eps_v (the warm start of the end-of-hold solve), v_r at the last sample
-        # (its step predicts the coming one), the peak e/rho of the two funnels
-        self._phys = np.zeros(_N_PHYS)
-        self._cnt = np.zeros(4, dtype=np.int64)  # distance and velocity breaches, contacts, nonfinite commands
+        self._state = records(PHYSICAL_STATE)
         self._out = np.zeros(_N_OUT)
-        # the constants, each the value the formula it belongs to would compute
-        self._prm_phys = np.array([
-            self.ratio_max, ph.rho_d0_gain, ph.rho_d0_offset, ph.k_d, ph.lambda_d, ph.rho_d_inf, ph.eta,
-            ph.rho_v0_gain, ph.rho_v0_offset, ph.rho_v_inf, ph.lambda_v, ph.k_v, ph.gamma,
-            2.0 * self.radius, self.gap_floor,
-            1.0 / (self.detection_radius - 2.0 * self.radius),  # eq. (8)'s 1/(d_r - 2R)
-            math.exp(-ph.lambda_d * self.h),  # eq. (9)'s linear decay over one step
-            self.h * ph.k_v,  # h k_v of the end-of-hold solve of eq. (10)
-            1.0 if self.recovery_d[0] == "widen" else 0.0, 1.0 if self.recovery_v[0] == "widen" else 0.0,
-            sc.numerics.recovery_ratio], dtype=np.float64)
         self._hs = self.h / self.substeps
-        self._measured = self.velocity_source == "measured"
         _load_kernels(self)
 
     # -- counters, with the estimator's -----------------------------------------------
     def report(self) -> dict:
-        c = self._cnt.tolist()
-        ph = self._phys
-        return {"distance_breaches": c[_C_DIST], "velocity_breaches": c[_C_VEL], "contacts": c[_C_CONTACT],
-                "nonfinite_commands": c[_C_NONFINITE], **self.counters,
+        s = self._state[0]
+        return {**{k: int(s[k]) for k in ("distance_breaches", "velocity_breaches", "contacts", "nonfinite_commands")},
+                **self.counters,
                 "consensus_breaches": self.estimator.breaches,
                 "worst_consensus_ratio": self.estimator.worst_ratio,
-                "worst_distance_ratio": float(ph[_PEAK_D]), "worst_velocity_ratio": float(ph[_PEAK_V])}
+                "worst_distance_ratio": float(s["peak_d"]), "worst_velocity_ratio": float(s["peak_v"])}
 
     @property
     def z(self) -> np.ndarray:
@@ -314,13 +255,8 @@ class Follower:
         """z_i and its velocity from the observed leaders (L, 3) each, through the leader filter."""
         filt = self.filter
         if filt is None:
-            return _mean_rows(lp.ravel()), _mean_rows(lv.ravel())
-        if step == 0:
-            filt._reset_flat(lp, lv)
-            return _mean_rows(filt._x1), _mean_rows(lv.ravel() if self._measured else filt._x2)
-        z0, z1, z2, zd0, zd1, zd2 = _filtered_average(filt._kind, lp, lv, filt._x1, filt._x2, filt._c,
-                                                      self._measured)
-        return (z0, z1, z2), (zd0, zd1, zd2)
+            return mean_rows(lp.ravel()), mean_rows(lv.ravel())
+        return filt.reset(lp, lv) if step == 0 else filt.average(lp, lv)
 
     def begin(self, obs: FollowerObservation) -> ConsensusMessage:
         """Take step k's observation; return exchange 0's message for the G^f neighbours.
@@ -432,8 +368,8 @@ class Follower:
         if self._sensed_step != self.step_index:
             raise RuntimeError(f"follower {self.i}: command() needs sense() and prepare() of the same step")
         out = self._out
-        _physical_command(self._sensed_step, self._sensed_t, self.h, self._pd_k, self.estimator._p, self._pos,
-                          self._vel, self._det, self._phys, self._prm_phys, self._cnt, out)
+        physical_step(self._sensed_step, self._sensed_t, self._pd_k, self.estimator._p, self._pos, self._vel,
+                      self._det, self._state, self.gains, out)
         return out
 
     def status_values(self) -> list:

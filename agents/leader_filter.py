@@ -1,16 +1,14 @@
-"""Leader measurement filter: a linear tracking differentiator (Remark 2, ref. [30]).
+"""Leader measurement filters (Remark 2, ref. [30]) and z_i, the average of the observed leaders.
 
-x1' = x2, x2' = -r^2 (x1 - y) - 2 r x2: critically damped, x1 follows the noisy
-samples y, x2 reconstructs their velocity. Discretised exactly for y held over
-one step, so the filter adds no error of its own beyond the hold.
+Tracking differentiator: x1' = x2, x2' = -r^2 (x1 - y) - 2 r x2: critically damped, x1 follows
+the noisy samples y, x2 reconstructs their velocity. Discretised exactly for y held over one
+step, so the filter adds no error of its own beyond the hold. Complementary filter:
+x1' = v + r (y - x1), trusting the measured leader velocity v.
 
-The filters keep their state as flat float64 arrays ``_x1``, ``_x2`` (leader-major,
-3 per leader), advanced in place by compiled kernels (a follower filters a few
-leaders times three axes; numpy's per-call overhead would dominate).
-``reset``/``update`` take arrays, ``position``/``velocity`` read the state out as
-arrays of the samples' shape; step code uses the flat methods ``_reset_flat``/
-``_update_flat`` (lists or arrays) and the kernels :func:`complementary_step` and
-:func:`differentiator_step` directly.
+Each filter is one compiled function over one step (a follower filters a few leaders times
+three axes: numpy's per-call overhead would dominate), advancing the flat state ``x1``, ``x2``
+(leader-major, 3 per leader) in place, with its coefficients in one record. The filter objects
+hold that state and the record; ``average`` is their compiled step followed by z_i and its rate.
 """
 
 from __future__ import annotations
@@ -20,129 +18,139 @@ import math
 import numpy as np
 from scipy.linalg import expm
 
-from agents._jit import kernel
+from agents.jit import kernel, record
 
-__all__ = ["TrackingDifferentiator", "ComplementaryFilter", "make_leader_filter", "complementary_step",
-           "differentiator_step", "KIND_NONE", "KIND_COMPLEMENTARY", "KIND_DIFFERENTIATOR"]
+__all__ = ["TrackingDifferentiator", "ComplementaryFilter", "make_leader_filter", "tracking_differentiator",
+           "complementary_filter", "mean_rows", "DIFFERENTIATOR", "COMPLEMENTARY"]
 
+DIFFERENTIATOR = np.dtype([(name, "f8") for name in ("a11", "a12", "b1", "a21", "a22", "b2")], align=True)
+"""The tracking differentiator's exact step: x1+ = a11 x1 + a12 x2 + b1 y, x2+ = a21 x1 + a22 x2 + b2 y."""
 
-KIND_NONE, KIND_COMPLEMENTARY, KIND_DIFFERENTIATOR = 0, 1, 2
-"""``_kind`` of each filter class (and 0 for raw samples), as the step kernels take it."""
-
-
-def _flat(a) -> np.ndarray:
-    return np.array(a, dtype=np.float64).reshape(-1)
+COMPLEMENTARY = np.dtype([
+    ("h", "f8"),  # the step [s]
+    ("decay", "f8"),  # exp(-r h)
+], align=True)
+"""The complementary filter's exact step."""
 
 
 @kernel
-def differentiator_step(y, x1, x2, c) -> None:
-    """:class:`TrackingDifferentiator` over one step, in place: y (L, 3) held; c = (a11, a12, b1, a21, a22, b2)."""
-    a11, a12, b1, a21, a22, b2 = c[0], c[1], c[2], c[3], c[4], c[5]
+def mean_rows(x) -> tuple[float, float, float]:
+    """Mean over the rows of a flat (K, 3) array exactly as numpy's mean(axis=0): 0 + rows in order, / K."""
+    k = x.shape[0] // 3
+    if k == 0:
+        return math.nan, math.nan, math.nan
+    s0 = s1 = s2 = 0.0
+    for r in range(0, 3 * k, 3):
+        s0 += x[r]
+        s1 += x[r + 1]
+        s2 += x[r + 2]
+    return s0 / k, s1 / k, s2 / k
+
+
+@kernel
+def tracking_differentiator(y, x1, x2, c) -> None:
+    """Remark 2's tracking differentiator over one step with ``y`` (L, 3) [m] held, in place on the flat
+    x1 [m], x2 [m/s] (3 L,); ``c`` a :data:`DIFFERENTIATOR` record."""
     for r in range(y.shape[0]):
         for m in range(3):
             e = 3 * r + m
             p = x1[e]
             q = x2[e]
             s = y[r, m]
-            x1[e] = a11 * p + a12 * q + b1 * s
-            x2[e] = a21 * p + a22 * q + b2 * s
+            x1[e] = c.a11 * p + c.a12 * q + c.b1 * s
+            x2[e] = c.a21 * p + c.a22 * q + c.b2 * s
 
 
 @kernel
-def complementary_step(y, v, x1, x2, c) -> None:
-    """:class:`ComplementaryFilter` over one step, in place: y, v (L, 3); c = (dt, exp(-r dt))."""
-    dt, decay = c[0], c[1]
+def complementary_filter(y, v, x1, x2, c) -> None:
+    """The complementary filter over one step, in place: exact for y moving with v (y + v tau),
+    x1+ = y + v h + (x1 - y) exp(-r h), x2+ = v; ``y`` [m], ``v`` [m/s] (L, 3); ``c`` :data:`COMPLEMENTARY`."""
     for r in range(y.shape[0]):
         for m in range(3):
             e = 3 * r + m
             s = y[r, m]
             w = v[r, m]
             x2[e] = w
-            x1[e] = s + w * dt + (x1[e] - s) * decay
+            x1[e] = s + w * c.h + (x1[e] - s) * c.decay
 
 
-class _FlatState:
-    """x1 (position) and x2 (velocity) as flat float64 arrays, shaped like the samples on read-out."""
-
-    _shape: tuple = (0, 3)
-    _x1: np.ndarray | None = None
-    _x2: np.ndarray | None = None
-
-    @property
-    def position(self) -> np.ndarray | None:
-        return None if self._x1 is None else np.array(self._x1, dtype=np.float64).reshape(self._shape)
-
-    @property
-    def velocity(self) -> np.ndarray | None:
-        return None if self._x2 is None else np.array(self._x2, dtype=np.float64).reshape(self._shape)
+@kernel
+def _averages(x1, x2, v, measured):
+    """z_i = mean of x1 and its rate: the measured velocities ``v`` (L, 3), or x2."""
+    z = mean_rows(x1)
+    if measured:
+        return z, mean_rows(v.ravel())
+    return z, mean_rows(x2)
 
 
-class TrackingDifferentiator(_FlatState):
-    """Filters (L, 3) leader positions; ``position`` and ``velocity`` are its estimates."""
+@kernel
+def _differentiated_average(y, v, x1, x2, gains, measured):
+    tracking_differentiator(y, x1, x2, gains[0])
+    return _averages(x1, x2, v, measured)
 
-    def __init__(self, *, bandwidth: float, dt: float):
+
+@kernel
+def _complementary_average(y, v, x1, x2, gains, measured):
+    complementary_filter(y, v, x1, x2, gains[0])
+    return _averages(x1, x2, v, measured)
+
+
+class _LeaderFilter:
+    """A filter's flat state x1, x2 (3 L,) and its coefficients ``gains`` (a one-record array)."""
+
+    x1: np.ndarray | None = None
+    x2: np.ndarray | None = None
+    gains: np.ndarray
+    _step_average = None
+
+    def reset(self, y, v) -> tuple:
+        """Start from the samples y (L, 3) [m] and velocities v (L, 3) [m/s], or zero velocities if v is
+        empty (the sensor sends none); returns (z_i, z_dot_i) as :meth:`average` does."""
+        v = np.asarray(v, dtype=np.float64)
+        self.x1 = np.array(y, dtype=np.float64).reshape(-1)
+        self.x2 = v.reshape(-1).copy() if v.size else np.zeros_like(self.x1)
+        return _averages(self.x1, self.x2, v, self.measured)
+
+    def average(self, y, v) -> tuple:
+        """One step with y, v (L, 3) held; returns (z_i, z_dot_i), 3-tuples [m], [m/s]."""
+        return self._step_average(y, v, self.x1, self.x2, self.gains, self.measured)
+
+
+class TrackingDifferentiator(_LeaderFilter):
+    """Filters (L, 3) leader positions; z_dot_i is its x2 unless ``measured`` (the sensor's velocities)."""
+
+    _step_average = staticmethod(_differentiated_average)
+
+    def __init__(self, *, bandwidth: float, dt: float, measured: bool):
         r = bandwidth
         a = np.array([[0.0, 1.0, 0.0], [-r * r, -2.0 * r, r * r], [0.0, 0.0, 0.0]])
         phi = expm(a * dt)
-        self.a11, self.a12, self.b1 = (float(v) for v in phi[0])
-        self.a21, self.a22, self.b2 = (float(v) for v in phi[1])
-        self._c = np.array([self.a11, self.a12, self.b1, self.a21, self.a22, self.b2], dtype=np.float64)
-
-    _kind = KIND_DIFFERENTIATOR
-
-    def reset(self, y, v=None) -> None:
-        y = np.asarray(y, dtype=np.float64)
-        self._reset_flat(y, None if v is None or len(v) == 0 else v)
-        self._shape = y.shape
-
-    def update(self, y, v=None) -> None:
-        """Advance one step with the sample y held (v unused: this filter reconstructs it)."""
-        self._update_flat(y, None)
-
-    def _reset_flat(self, y, v) -> None:
-        self._x1 = _flat(y)
-        self._shape = (self._x1.size // 3, 3)
-        self._x2 = np.zeros_like(self._x1) if v is None or len(v) == 0 else _flat(v)
-
-    def _update_flat(self, y, v) -> None:
-        differentiator_step(_flat(y).reshape(-1, 3), self._x1, self._x2, self._c)
+        (a11, a12, b1), (a21, a22, b2) = phi[0].tolist(), phi[1].tolist()
+        self.gains = record(DIFFERENTIATOR, a11=a11, a12=a12, b1=b1, a21=a21, a22=a22, b2=b2)
+        self.measured = measured
 
 
-class ComplementaryFilter(_FlatState):
+class ComplementaryFilter(_LeaderFilter):
     """x1' = v + r (y - x1): trusts the measured leader velocity v, corrects drift from y.
 
-    Exact over one step for y moving with v (y + v tau): x1+ = y + v h + (x1 - y) exp(-r h),
-    so a leader in steady motion is tracked with no lag, unlike a pure low-pass.
+    Exact over one step for y moving with v, so a leader in steady motion is tracked with no lag,
+    unlike a pure low-pass.
     """
 
-    def __init__(self, *, bandwidth: float, dt: float):
-        self.decay = math.exp(-bandwidth * dt)
-        self.dt = dt
-        self._c = np.array([dt, self.decay], dtype=np.float64)
+    _step_average = staticmethod(_complementary_average)
 
-    _kind = KIND_COMPLEMENTARY
-
-    def reset(self, y, v) -> None:
-        y = np.asarray(y, dtype=np.float64)
-        self._reset_flat(y, v)
-        self._shape = y.shape
-
-    def update(self, y, v) -> None:
-        self._update_flat(y, v)
-
-    def _reset_flat(self, y, v) -> None:
-        self._x1 = _flat(y)
-        self._shape = (self._x1.size // 3, 3)
-        self._x2 = _flat(v)
-
-    def _update_flat(self, y, v) -> None:
-        complementary_step(_flat(y).reshape(-1, 3), _flat(v).reshape(-1, 3), self._x1, self._x2, self._c)
+    def __init__(self, *, bandwidth: float, dt: float, measured: bool):
+        self.gains = record(COMPLEMENTARY, h=dt, decay=math.exp(-bandwidth * dt))
+        self.measured = measured
 
 
-def make_leader_filter(spec, dt: float):
-    """The filter the scenario's sensing.leader_filter names, or None for raw samples."""
+def make_leader_filter(sensing, dt: float):
+    """The filter the scenario's ``sensing.leader_filter`` names (its velocity source
+    ``sensing.leader_velocity``), or None for raw samples."""
+    spec = sensing.leader_filter
+    measured = sensing.leader_velocity == "measured"
     if spec.kind == "tracking_differentiator":
-        return TrackingDifferentiator(bandwidth=spec.bandwidth_radps, dt=dt)
+        return TrackingDifferentiator(bandwidth=spec.bandwidth_radps, dt=dt, measured=measured)
     if spec.kind == "complementary":
-        return ComplementaryFilter(bandwidth=spec.bandwidth_radps, dt=dt)
+        return ComplementaryFilter(bandwidth=spec.bandwidth_radps, dt=dt, measured=measured)
     return None

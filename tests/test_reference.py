@@ -8,15 +8,10 @@ import numpy as np
 import pytest
 
 from agents.funnels import barrier_flow, transformed_distance
-from agents.tracking import (
-    acceleration_command,
-    distance_funnel_rate,
-    reference_velocity,
-    repulsive_velocity,
-    unit,
-)
+from agents.tracking import (acceleration_command, distance_funnel_rate, reference_velocity, repulsion,
+                             repulsive_velocity, tracking_gains, unit)
 from launch.engines.inprocess import run_inprocess
-from launch.engines.reference import ReferenceModel, _fast_leaders, recovery_modes, run_reference
+from launch.engines.reference import ReferenceModel, fast_leaders, run_reference
 from protocol.scenario import load_scenario
 from sim_server.world import World
 
@@ -60,7 +55,8 @@ def noise_free_2s(noise_free_sc):
 
 # ---- the right-hand side is eqs. (2), (7)-(10) as the agents compute them ---------------------------
 def test_rhs_matches_the_agents_formulas():
-    """evaluate() at an arbitrary state equals a per-follower evaluation with agents.tracking / funnels."""
+    """evaluate() at an arbitrary state equals eqs. (1), (2), (7)-(10) assembled here, follower by follower:
+    the leader averages, the detection sets, eq. (2)'s coupling over G^f, as the agents' equations take them."""
     sc = load_scenario("paper").replace(**{"sensing.detection_radius_m": 2.5})  # so that eq. (8) is active
     world = World(sc, 3)
     model = ReferenceModel(sc, world)
@@ -77,6 +73,7 @@ def test_rhs_matches_the_agents_formulas():
     ev = model.evaluate(t, y)
     assert np.abs(ev.xi).max() < 0.9 and ev.r_d.max() < 0.9 and ev.r_v.max() < 0.9  # no cap is active
     ph, cy = sc.physical, sc.cyber
+    g, rep = tracking_gains(sc)[0], repulsion(sc)[0]
 
     p, v, pd = (y[a * 3 * n:(a + 1) * 3 * n].reshape(n, 3) for a in range(3))
     rho_d = y[9 * n:]
@@ -89,23 +86,19 @@ def test_rhs_matches_the_agents_formulas():
         for j in sc.neighbors[i]:
             q = sc.edges.index((min(i, j), max(i, j)))
             rho = rho_c[q]
-            coupling += cy.k / rho * barrier_flow((pd[i] - pd[j]) / rho)  # eq. (2), per axis
+            coupling += cy.k / rho * np.vectorize(barrier_flow)((pd[i] - pd[j]) / rho)  # eq. (2), per axis
         pd_dot = -cy.k_r * (pd[i] - z) + zdot - coupling
         others = np.vstack([np.delete(p, i, axis=0), lp])
         det = others[np.linalg.norm(p[i] - others, axis=1) <= sc.sensing.detection_radius_m]
-        v_col, _, _ = repulsive_velocity(p[i], det, radius=sc.team.radius_m,
-                                         detection_radius=sc.sensing.detection_radius_m,
-                                         gap_floor=sc.numerics.repulsion_gap_floor_m)
+        v_col, _, _ = repulsive_velocity(p[i], det, rep)
         ud, e_d = unit(pd[i] - p[i])
         r_d = e_d / rho_d[i]
-        eps_d = float(transformed_distance(r_d))
-        v_r = reference_velocity(eps_d, ud, r_d, rho_d[i], pd_dot, v_col, k_d=ph.k_d, lam=ph.lambda_d,
-                                 rho_d_inf=ph.rho_d_inf, eta=ph.eta)
-        rho_d_dot = distance_funnel_rate(rho_d[i], eps_d, ud, v_col, lam=ph.lambda_d, rho_d_inf=ph.rho_d_inf,
-                                         gamma=ph.gamma)
+        eps_d = transformed_distance(r_d)
+        v_r = np.array(reference_velocity(eps_d, r_d, rho_d[i], ud, pd_dot, v_col, g))
+        rho_d_dot = distance_funnel_rate(rho_d[i], eps_d, ud, v_col, g)
         uv, e_v = unit(v_r - v[i])
         rho_v = (model.v_rho0[i] - ph.rho_v_inf) * math.exp(-ph.lambda_v * (t - model.v_t0[i])) + ph.rho_v_inf
-        u = acceleration_command(float(transformed_distance(e_v / rho_v)), uv, k_v=ph.k_v)
+        u = acceleration_command(transformed_distance(e_v / rho_v), uv, g)
         np.testing.assert_allclose(ev.dy[6 * n + 3 * i: 6 * n + 3 * i + 3], pd_dot, rtol=1e-12, atol=1e-12)
         np.testing.assert_allclose(ev.v_col[i], v_col, rtol=1e-12, atol=1e-12)
         np.testing.assert_allclose(ev.dy[9 * n + i], rho_d_dot, rtol=1e-12, atol=1e-12)
@@ -139,7 +132,7 @@ def test_initial_state_is_table1():
 def test_fast_leader_path_is_active_and_exact():
     """The RHS evaluates the leaders' spline pieces directly; it must reproduce World.leaders."""
     world = World(load_scenario("paper"), 5)
-    fast = _fast_leaders(world.leaders)
+    fast = fast_leaders(world.leaders)
     assert fast is not None
     for t in (0.0, 0.123, 17.5, 39.999, 40.0, 63.2):
         p, v = fast(t)
@@ -147,10 +140,13 @@ def test_fast_leader_path_is_active_and_exact():
         np.testing.assert_allclose(v, world.leaders.velocities(t), rtol=0, atol=1e-12)
 
 
-def test_recovery_modes_read_the_scenario():
-    assert recovery_modes(load_scenario("paper").numerics)["velocity"][0] in ("reinitialise", "widen")
+def test_the_funnel_records_read_the_scenario():
+    model = ReferenceModel(load_scenario("paper"), World(load_scenario("paper"), 1))
+    assert {k: bool(f["widen"]) for k, f in model.funnels.items()} == {"consensus": False, "distance": False,
+                                                                       "velocity": False}
     sc = load_scenario("paper").replace(**{"numerics.velocity_recovery": "widen", "numerics.recovery_ratio": 0.99})
-    assert recovery_modes(sc.numerics)["velocity"] == ("widen", 0.99)
+    f = ReferenceModel(sc, World(sc, 1)).funnels["velocity"]
+    assert bool(f["widen"]) and f["recovery_ratio"] == 0.99 and f["rho_inf"] == sc.physical.rho_v_inf
 
 
 # ---- whole runs -------------------------------------------------------------------------------------

@@ -29,9 +29,10 @@ Breaches: a terminal event fires when the largest normalised error (|xi_ij^m|
 per edge and axis, e_i^d / rho_i^d, e_i^v / rho_i^v) reaches
 ``numerics.funnel_ratio_max``. The breached funnels are recovered as
 agents/consensus.py and agents/follower.py do, with
-``agents.funnels.recovered_funnel`` and the scenario's recovery mode for that
-funnel ("reinitialise": rho^0 = gain |e| + offset; "widen": rho^0 = |e| /
-recovery_ratio; t^0 = t_event; rho_i^d is a state and is simply reset), counted,
+``agents.funnels.recovered_funnel`` and the scenario's funnel records
+(agents.funnels.consensus_funnel, distance_funnel, velocity_funnel: "reinitialise":
+rho^0 = gain |e| + offset; "widen": rho^0 = |e| / recovery_ratio; t^0 = t_event;
+rho_i^d is a state and is simply reset), counted,
 and the integration restarts from there. The event is checked at the end of
 every solver step; limiting the step to dt changed no breach count and moved the
 positions by < 2e-6 m over 6 s (paper gains with lambda_d = lambda_v = 0.5), so
@@ -58,13 +59,17 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.integrate import solve_ivp
 
-from protocol.messages import FollowerStatus
-from agents.funnels import recovered_funnel
-from launch.engines.inprocess import true_estimate_target
+from agents.consensus import consensus_gains, edge_flow, estimate_rate
+from agents.funnels import exponential_funnel, funnel_decay, initial_funnel, recovered_funnel, transformed_distance
+from agents.jit import kernel, records
+from agents.tracking import (acceleration_command, distance_funnel_rate, reference_velocity, repulsive_velocity,
+                             tracking_gains, unit)
 from launch.analysis.metrics import Recorder
+from launch.engines.inprocess import true_estimate_target
+from protocol.messages import FollowerStatus
 from sim_server.world import World
 
-__all__ = ["run_reference", "ReferenceModel", "recovery_modes", "MAX_RESTARTS", "MAX_RHS_EVALUATIONS"]
+__all__ = ["run_reference", "ReferenceModel", "closed_loop", "fast_leaders", "MAX_RESTARTS", "MAX_RHS_EVALUATIONS"]
 
 MAX_RESTARTS = 10_000
 """Breach restarts allowed in one run before it is stopped with an error."""
@@ -74,6 +79,15 @@ WINDOW_S = 1.0
 """Length of one solve_ivp call [s]: the recorder and ``progress`` are fed after each window."""
 _EVENT_TOL = 1e-9
 """At a breach event, every normalised error within this of funnel_ratio_max is recovered."""
+
+FOLLOWER_EVAL = np.dtype([
+    ("e_d", "f8"), ("r_d", "f8"),  # |e_d| [m], |e_d|/rho_d (unclamped)
+    ("e_v", "f8"), ("rho_v", "f8"), ("r_v", "f8"),  # |e_v| [m/s], rho_v [m/s], |e_v|/rho_v (unclamped)
+    ("u", "f8", (3,)),  # eq. (10) [m/s^2]
+    ("v_col", "f8", (3,)),  # eq. (8) [m/s]
+    ("contacts", "i8"),  # detected agents closer than 2R + gap floor
+], align=True)
+"""What :func:`closed_loop` computes for one follower besides the state derivative."""
 
 
 class ReferenceBudgetExceeded(RuntimeError):
@@ -99,21 +113,85 @@ class _Eval:
     rho_v: np.ndarray
     u: np.ndarray
     v_col: np.ndarray
-    min_gap: np.ndarray  # (N,) smallest surface gap to a detected agent, inf if none
     contacts: int
 
 
-def recovery_modes(numerics) -> dict[str, tuple[str, float]]:
-    """(mode, recovery_ratio) per funnel kind, as agents.funnels.recovered_funnel takes them.
+@kernel
+def closed_loop(t, y, z, zdot, leaders, accel, ea, eb, c_rho0, c_t0, v_rho0, v_t0, cons, track, detection_radius,
+                dy, xi, out) -> None:
+    """Eqs. (1), (2), (7)-(10) of the whole team at (t, y), per follower with the agents' equations.
 
-    From ``numerics.{consensus,distance,velocity}_recovery`` and ``numerics.recovery_ratio``,
-    the same fields agents/consensus.py and agents/follower.py read.
+    ``y`` (10 N) is p (N, 3), v (N, 3), p^d (N, 3), rho^d (N); ``z``, ``zdot`` (N, 3) the observed
+    leaders' averages, ``leaders`` (M, 3) their positions, ``accel`` (N, 3) the disturbance; ``ea``,
+    ``eb`` (Q,) the edges (a < b) with their funnels' rho0, t0 (Q, 3); ``v_rho0``, ``v_t0`` (N,) the
+    velocity funnels'; ``cons``, ``track``: the CONSENSUS and TRACKING records. Writes dy (10 N),
+    xi (Q, 3) unclamped and ``out`` (N,) :data:`FOLLOWER_EVAL`. Normalised errors are capped at the
+    funnels' ratio_max inside the barrier terms (eqs. 2, 7, 9, 10): the solver may probe trial states
+    past a funnel; the breach event, which sees the uncapped ratios, stops the integration there.
     """
-    ratio = float(numerics.recovery_ratio)
-    return {kind: (getattr(numerics, f"{kind}_recovery"), ratio) for kind in ("consensus", "distance", "velocity")}
+    c = cons[0]
+    g = track[0]
+    n = z.shape[0]
+    p = y[:3 * n].reshape(n, 3)
+    v = y[3 * n:6 * n].reshape(n, 3)
+    pd = y[6 * n:9 * n].reshape(n, 3)
+    rmax = c.funnel.ratio_max
+    # eq. (2): each edge's flow, taken from its lower end and given to its upper one
+    coupling = np.zeros((n, 3))
+    for q in range(ea.shape[0]):
+        a, b = ea[q], eb[q]
+        for m in range(3):
+            rho = exponential_funnel(c_rho0[q, m], funnel_decay(t - c_t0[q, m], c.funnel), c.funnel)
+            x = (pd[a, m] - pd[b, m]) / rho
+            xi[q, m] = x
+            flow = edge_flow(min(max(x, -rmax), rmax), rho, c.k)
+            coupling[a, m] += flow
+            coupling[b, m] -= flow
+    # eq. (8) sees every other follower and every leader within d_r (true positions)
+    centres = np.concatenate((p, leaders))
+    det = np.empty_like(centres)
+    for i in range(n):
+        pi = p[i]
+        k = 0
+        for j in range(centres.shape[0]):
+            d0, d1, d2 = pi[0] - centres[j, 0], pi[1] - centres[j, 1], pi[2] - centres[j, 2]
+            if j != i and math.sqrt(d0 * d0 + d1 * d1 + d2 * d2) <= detection_radius:
+                det[k] = centres[j]
+                k += 1
+        v_col, _, contacts = repulsive_velocity(pi, det[:k], g.repulsion)
+        pd_dot = estimate_rate(pd[i], z[i], zdot[i], coupling[i], c.k_r)
+        unit_d, e_d = unit((pd[i, 0] - pi[0], pd[i, 1] - pi[1], pd[i, 2] - pi[2]))
+        rho_d = y[9 * n + i]
+        r_d = e_d / max(rho_d, 1e-300)
+        r_dc = min(r_d, rmax)
+        eps_d = transformed_distance(r_dc)
+        v_r = reference_velocity(eps_d, r_dc, rho_d, unit_d, pd_dot, v_col, g)
+        unit_v, e_v = unit((v_r[0] - v[i, 0], v_r[1] - v[i, 1], v_r[2] - v[i, 2]))
+        rho_v = exponential_funnel(v_rho0[i], funnel_decay(t - v_t0[i], g.velocity), g.velocity)
+        r_v = e_v / rho_v
+        u = acceleration_command(transformed_distance(min(r_v, rmax)), unit_v, g)
+        o = out[i]
+        for m in range(3):
+            dy[3 * i + m] = v[i, m]  # eq. (1)
+            dy[3 * n + 3 * i + m] = u[m] + accel[i, m]
+            dy[6 * n + 3 * i + m] = pd_dot[m]
+            o.u[m] = u[m]
+            o.v_col[m] = v_col[m]
+        dy[9 * n + i] = distance_funnel_rate(rho_d, eps_d, unit_d, v_col, g)
+        o.e_d = e_d
+        o.r_d = r_d
+        o.e_v = e_v
+        o.rho_v = rho_v
+        o.r_v = r_v
+        o.contacts = contacts
 
 
-def _fast_leaders(lead):
+def _each(fn, x: np.ndarray, f) -> np.ndarray:
+    """``fn(x, f)`` for every element of the array ``x`` (agents.funnels' scalar functions)."""
+    return np.array([fn(e, f) for e in np.ravel(x).tolist()], dtype=np.float64).reshape(np.shape(x))
+
+
+def fast_leaders(lead):
     """A cheaper evaluation of ``lead.positions(t)``, ``lead.velocities(t)`` from the same spline pieces.
 
     ``LeaderTrajectory`` is a rigid translation along a periodic cubic spline; its
@@ -164,13 +242,11 @@ class ReferenceModel:
         self.world = world
         self.n = n = sc.team.followers
         self.m = m = sc.team.leaders
-        cy, ph = sc.cyber, sc.physical
-        self.cy, self.ph = cy, ph
         self.ratio_max = float(sc.numerics.funnel_ratio_max)
-        self.two_r = 2.0 * sc.team.radius_m
-        self.d_r = float(sc.sensing.detection_radius_m)
-        self.gap_floor = float(sc.numerics.repulsion_gap_floor_m)
-        self.inv_range = 1.0 / (self.d_r - self.two_r)
+        self.cons = consensus_gains(sc.cyber, sc.numerics, sc.dt)  # its funnel, k and k_r (not its sampling)
+        self.track = tracking_gains(sc)  # its gains, funnels and eq. (8)'s geometry
+        self.funnels = {"consensus": self.cons[0]["funnel"], "distance": self.track[0]["distance"],
+                        "velocity": self.track[0]["velocity"]}
         # z_i = W_i . p^l: the average of the leaders follower i observes (true states)
         self.W = np.zeros((n, m))
         for i, s in enumerate(sc.leader_sets):
@@ -179,17 +255,12 @@ class ReferenceModel:
         self.q = len(edges)
         self.ea = np.array([a for a, _ in edges], dtype=np.intp)
         self.eb = np.array([b for _, b in edges], dtype=np.intp)
-        # incidence: edge (a, b), a < b, with xi = (p_a - p_b)/rho; a receives -flow, b +flow
-        self.inc = np.zeros((n, self.q))
-        self.inc[self.ea, np.arange(self.q)] = 1.0
-        self.inc[self.eb, np.arange(self.q)] = -1.0
-        self.edge_k = np.full((self.q, 1), cy.k)  # (Q, 1): the gain of each edge in eq. (2)
         # each follower's incident edges, for its FollowerStatus.consensus_ratio
-        self.incident = [np.flatnonzero(self.inc[i] != 0.0) for i in range(n)]
-        self._not_self = ~np.eye(n, n + m, dtype=bool)
-        self._centres = np.empty((n + m, 3))
+        self.incident = [np.flatnonzero((self.ea == i) | (self.eb == i)) for i in range(n)]
         self._dy = np.empty(10 * n)
-        self._fast = _fast_leaders(world.leaders)
+        self._xi = np.empty((self.q, 3))
+        self._out = records(FOLLOWER_EVAL, n)
+        self._fast = fast_leaders(world.leaders)
         # piecewise-constant funnel parameters (set by init_state / recover)
         self.c_rho0 = np.zeros((self.q, 3))
         self.c_t0 = np.zeros((self.q, 3))
@@ -198,26 +269,23 @@ class ReferenceModel:
         self.rhs_evals = 0
         self.rhs_budget = MAX_RHS_EVALUATIONS
         self.worst = {"consensus": 0.0, "distance": 0.0, "velocity": 0.0, "accel": 0.0}
-        self.recovery = recovery_modes(sc.numerics)
 
     # ---- state -------------------------------------------------------------
     def init_state(self) -> np.ndarray:
         """y(0) and the initial funnels of Table 1 (every t^0 = 0)."""
-        n, cy, ph = self.n, self.cy, self.ph
+        n, f = self.n, self.funnels
         w = self.world
         p0 = np.array(w.positions, dtype=np.float64)
         v0 = np.zeros((n, 3))
         pd0 = self.W @ w.leaders.positions(0.0)  # p_i^d(0) = z_i(0)
-        e_d0 = np.linalg.norm(pd0 - p0, axis=1)
-        rho_d0 = ph.rho_d0_gain * e_d0 + ph.rho_d0_offset
-        self.c_rho0 = cy.rho0_gain * np.abs(pd0[self.ea] - pd0[self.eb]) + cy.rho0_offset
+        rho_d0 = _each(initial_funnel, np.linalg.norm(pd0 - p0, axis=1), f["distance"])
+        self.c_rho0 = _each(initial_funnel, pd0[self.ea] - pd0[self.eb], f["consensus"])
         self.c_t0 = np.zeros((self.q, 3))
         y0 = np.concatenate([p0.ravel(), v0.ravel(), pd0.ravel(), rho_d0])
         # rho_v^0 = gain e_v(0) + offset; e_v does not depend on rho_v, so any positive value sizes it
         self.v_rho0 = np.ones(n)
         self.v_t0 = np.zeros(n)
-        ev = self.evaluate(0.0, y0)
-        self.v_rho0 = ph.rho_v0_gain * ev.e_v + ph.rho_v0_offset
+        self.v_rho0 = _each(initial_funnel, self.evaluate(0.0, y0).e_v, f["velocity"])
         return y0
 
     # ---- the closed loop ---------------------------------------------------
@@ -229,77 +297,25 @@ class ReferenceModel:
         return lead.positions(t), lead.velocities(t)
 
     def evaluate(self, t: float, y: np.ndarray, full: bool = True):
-        """Eqs. (1), (2), (7)-(10) at (t, y), vectorised over followers and edges.
+        """Eqs. (1), (2), (7)-(10) at (t, y) (:func:`closed_loop`, leaders true, disturbance the world's).
 
-        Returns the state derivative, or with ``full`` an :class:`_Eval` with every
-        intermediate. Normalised errors are capped at funnel_ratio_max inside the
-        barrier terms (ln(1/(1-r)), atanh, 1/(1-xi^2)): the solver may probe trial
-        states past a funnel; the breach event, which sees the uncapped ratios,
-        stops the integration there, so no kept state ever uses the cap.
+        Returns the state derivative, or with ``full`` an :class:`_Eval` with every intermediate.
         """
-        cy, ph, n = self.cy, self.ph, self.n
-        rmax = self.ratio_max
-        p = y[: 3 * n].reshape(n, 3)
-        v = y[3 * n: 6 * n].reshape(n, 3)
-        pd = y[6 * n: 9 * n].reshape(n, 3)
-        rho_d = y[9 * n:]
+        n = self.n
+        y = np.ascontiguousarray(y, dtype=np.float64)
         lp, lv = self.leader_states(t)
         z = self.W @ lp  # z_i: average of the observed leaders (true positions)
-        zdot = self.W @ lv
-
-        # eq. (2): per edge and axis, xi = (p_a^d - p_b^d)/rho_ab(t), flow = k/rho J_T(xi) T(xi)
-        rho_c = (self.c_rho0 - cy.rho_inf) * np.exp(-cy.lambda_ * (t - self.c_t0)) + cy.rho_inf
-        xi = (pd[self.ea] - pd[self.eb]) / rho_c
-        xc = np.minimum(np.maximum(xi, -rmax), rmax)
-        flow = (self.edge_k / rho_c) * np.arctanh(xc) / (1.0 - xc * xc)
-        pd_dot = -cy.k_r * (pd - z) + zdot - self.inc @ flow
-
-        # eq. (8): repulsion from every other follower and every leader within d_r (true positions)
-        centres = self._centres
-        centres[:n] = p
-        centres[n:] = lp
-        diff = p[:, None, :] - centres[None, :, :]
-        dist = np.sqrt((diff * diff).sum(axis=2))
-        gap = dist - self.two_r
-        detected = self._not_self & (dist <= self.d_r)
-        gain = np.maximum(1.0 / np.maximum(gap, self.gap_floor) - self.inv_range, 0.0)
-        gain[~detected] = 0.0
-        v_col = (gain[:, :, None] * diff).sum(axis=1)
-
-        # distance error, eqs. (7) and (9)
-        ed_vec = pd - p
-        e_d = np.sqrt((ed_vec * ed_vec).sum(axis=1))
-        ud = ed_vec / np.where(e_d > 0.0, e_d, 1.0)[:, None]  # the zero vector maps to itself (tracking.unit)
-        r_d = e_d / np.maximum(rho_d, 1e-300)
-        r_dc = np.minimum(r_d, rmax)
-        eps_d = -np.log1p(-r_dc)
-        v_r = ((ph.k_d * eps_d + ph.lambda_d * (rho_d - ph.rho_d_inf) * r_dc)[:, None] * ud
-               + pd_dot + ph.eta * v_col)
-        push = eps_d * (ud * v_col).sum(axis=1)
-        rho_d_dot = -ph.lambda_d * (rho_d - ph.rho_d_inf) - ph.gamma * np.minimum(0.0, push)
-
-        # velocity error and eq. (10)
-        ev_vec = v_r - v
-        e_v = np.sqrt((ev_vec * ev_vec).sum(axis=1))
-        uv = ev_vec / np.where(e_v > 0.0, e_v, 1.0)[:, None]
-        rho_v = (self.v_rho0 - ph.rho_v_inf) * np.exp(-ph.lambda_v * (t - self.v_t0)) + ph.rho_v_inf
-        r_v = e_v / rho_v
-        eps_v = -np.log1p(-np.minimum(r_v, rmax))
-        u = (ph.k_v * eps_v)[:, None] * uv
-
-        # eq. (1)
-        dy = self._dy
-        dy[: 3 * n] = y[3 * n: 6 * n]
-        dy[3 * n: 6 * n] = (u + self.world.disturbance.accel(t)).ravel()
-        dy[6 * n: 9 * n] = pd_dot.ravel()
-        dy[9 * n:] = rho_d_dot
+        closed_loop(t, y, z, self.W @ lv, np.ascontiguousarray(lp), self.world.disturbance.accel(t), self.ea, self.eb,
+                    self.c_rho0, self.c_t0, self.v_rho0, self.v_t0, self.cons, self.track,
+                    self.sc.sensing.detection_radius_m, self._dy, self._xi, self._out)
         if not full:
-            return dy.copy()
-        contacts = int((detected & (gap < self.gap_floor)).sum())
-        min_gap = np.where(detected, gap, np.inf).min(axis=1)
-        return _Eval(dy=dy.copy(), p=p.copy(), v=v.copy(), pd=pd.copy(), rho_d=rho_d.copy(), leaders=lp.copy(),
-                     z=z, xi=xi, r_d=r_d, r_v=r_v, e_d=e_d, e_v=e_v, rho_v=rho_v, u=u, v_col=v_col,
-                     min_gap=min_gap, contacts=contacts)
+            return self._dy.copy()
+        o = self._out
+        return _Eval(dy=self._dy.copy(), p=y[:3 * n].reshape(n, 3).copy(), v=y[3 * n:6 * n].reshape(n, 3).copy(),
+                     pd=y[6 * n:9 * n].reshape(n, 3).copy(), rho_d=y[9 * n:].copy(), leaders=lp.copy(), z=z,
+                     xi=self._xi.copy(), r_d=o["r_d"].copy(), r_v=o["r_v"].copy(), e_d=o["e_d"].copy(),
+                     e_v=o["e_v"].copy(), rho_v=o["rho_v"].copy(), u=o["u"].copy(), v_col=o["v_col"].copy(),
+                     contacts=int(o["contacts"].sum()))
 
     def rhs(self, t, y):
         self.rhs_evals += 1
@@ -340,7 +356,7 @@ class ReferenceModel:
 
     def recover(self, t: float, y: np.ndarray) -> tuple[np.ndarray, dict]:
         """At a breach: re-initialise every funnel at the limit from its current error (as the agents do)."""
-        cy, ph, n = self.cy, self.ph, self.n
+        n, f = self.n, self.funnels
         ev = self.evaluate(t, y)
         rat = self.ratios(ev)
         hit = rat >= self.ratio_max - _EVENT_TOL
@@ -350,20 +366,19 @@ class ReferenceModel:
         hd = hit[q3: q3 + n]
         hv = hit[q3 + n:]
         y = y.copy()
-        rec = self.recovery
         if hc.any():
-            delta = ev.xi * ((self.c_rho0 - cy.rho_inf) * np.exp(-cy.lambda_ * (t - self.c_t0)) + cy.rho_inf)
-            new = recovered_funnel(delta, cy.rho0_gain, cy.rho0_offset, *rec["consensus"])
+            fc = f["consensus"]
+            rho = [exponential_funnel(r0, funnel_decay(t - t0, fc), fc) for r0, t0 in zip(self.c_rho0.ravel().tolist(),
+                                                                                           self.c_t0.ravel().tolist())]
+            new = _each(recovered_funnel, ev.xi * np.reshape(rho, (-1, 3)), fc)
             self.c_rho0 = np.where(hc, new, self.c_rho0)
             self.c_t0 = np.where(hc, t, self.c_t0)
         if hd.any():
-            new = recovered_funnel(ev.e_d, ph.rho_d0_gain, ph.rho_d0_offset, *rec["distance"])
-            y[9 * n: 10 * n] = np.where(hd, new, y[9 * n: 10 * n])
+            y[9 * n: 10 * n] = np.where(hd, _each(recovered_funnel, ev.e_d, f["distance"]), y[9 * n: 10 * n])
         if hv.any():
             # e_v depends on rho_d through eq. (7): size rho_v from e_v after the rho_d reset
             ev2 = self.evaluate(t, y) if hd.any() else ev
-            new = recovered_funnel(ev2.e_v, ph.rho_v0_gain, ph.rho_v0_offset, *rec["velocity"])
-            self.v_rho0 = np.where(hv, new, self.v_rho0)
+            self.v_rho0 = np.where(hv, _each(recovered_funnel, ev2.e_v, f["velocity"]), self.v_rho0)
             self.v_t0 = np.where(hv, t, self.v_t0)
         return y, {"consensus_breaches": int(hc.sum()), "distance_breaches": int(hd.sum()),
                    "velocity_breaches": int(hv.sum())}

@@ -1,0 +1,45 @@
+"""How the step kernels are compiled (numba's ``njit``, cached on disk, IEEE arithmetic), and the
+records their constants and state live in.
+
+The kernels are the follower's step code written over float64 arrays and scalars; this is
+the one place that says how they are compiled. No ``fastmath``: every operation is rounded
+as Python would round it, in the order written (no reassociation, no fused multiply-add),
+and ``math`` functions go to the same libm as CPython's, so a kernel returns the numbers
+the same source gives when run by the interpreter (``NUMBA_DISABLE_JIT=1``).
+``error_model="python"`` keeps Python's ZeroDivisionError on a float division by zero.
+
+Gains and state reach the kernels as records: a numpy structured dtype names and types every
+field, and a kernel reads ``rec.field``. A record travels as a one-element structured array
+(``a[0]`` is the record): a numpy scalar is not. A typing.NamedTuple would read the same but costs
+about 2 us per kernel call to type from Python, a structured array about 0.2 us.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+__all__ = ["kernel", "record", "records"]
+
+
+def kernel(fn):
+    """``fn`` compiled to machine code on first call (and cached in __pycache__ for the next process)."""
+    return numba.njit(cache=True, nogil=True, error_model="python")(fn)
+
+
+def records(dtype: np.dtype, n: int = 1) -> np.ndarray:
+    """``n`` zeroed records of the structured ``dtype``, as kernels take them (``a[i].field``).
+
+    The interpreter reads fields by attribute only on a recarray, which is what it gets when numba is
+    disabled (compiled, a recarray costs ~4 us a call to type, a plain structured array ~0.2 us).
+    """
+    a = np.zeros(n, dtype=dtype)
+    return a.view(np.recarray) if numba.config.DISABLE_JIT else a
+
+
+def record(dtype: np.dtype, **values) -> np.ndarray:
+    """One record of ``dtype`` (a one-element array: ``a[0]`` is the record), fields set from ``values``."""
+    a = records(dtype)
+    for name, value in values.items():
+        a[name] = value
+    return a
