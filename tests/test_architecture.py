@@ -86,6 +86,37 @@ def test_no_import_cycle_between_modules():
     assert not cycles, cycles
 
 
+def _private_imports(path: Path, own: str) -> list[str]:
+    """Underscore names ``path`` imports from another module, and underscore modules of another package."""
+    bad = []
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.ImportFrom) and node.module and node.level == 0 \
+                and node.module.split(".")[0] in PACKAGES:
+            modules = [node.module]
+            bad += [f"{node.module}.{a.name}" for a in node.names if a.name.startswith("_")]
+        elif isinstance(node, ast.Import):
+            modules = [a.name for a in node.names if a.name.split(".")[0] in PACKAGES]
+        else:
+            continue
+        bad += [m for m in modules if m.split(".")[0] != own and any(p.startswith("_") and p != "__main__"
+                                                                       for p in m.split("."))]
+    return bad
+
+
+def test_no_module_imports_another_modules_private_names():
+    """An underscore name stays in its module (an underscore module in its package): what is shared is public."""
+    files = [p for pkg in (*PACKAGES, "tests") for p in (ROOT / pkg).rglob("*.py")]
+    bad = {str(p.relative_to(ROOT)): b for p in files if (b := _private_imports(p, p.relative_to(ROOT).parts[0]))}
+    assert not bad, bad
+
+
+def test_no_positional_gain_arrays_in_agents():
+    """Gains reach the kernels as named records (agents.jit.record), never as ``prm[0]``, ``prm[1]``, ..."""
+    hits = [f"{p.relative_to(ROOT)}:{n}" for p in (ROOT / "agents").rglob("*.py")
+            for n, line in enumerate(p.read_text().splitlines(), 1) if "prm[" in line]
+    assert not hits, hits
+
+
 def test_the_graph_sees_the_modules_it_checks():
     graph = _graph()
     assert "launch.engines.inprocess" in graph and "agents.follower" in graph

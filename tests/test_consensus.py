@@ -6,8 +6,12 @@ import math
 
 import numpy as np
 import pytest
+from scipy.integrate import solve_ivp
 
-from agents.consensus import ConsensusEstimator
+from agents.consensus import (EDGE, ConsensusEstimator, consensus_gains, consensus_step, edge_flow, estimate_rate,
+                              node_drift, solve_edge_barrier)
+from agents.funnels import barrier_flow, exponential_funnel, funnel_decay, recovered_funnel
+from agents.jit import records
 from protocol.scenario import load_scenario
 from sim_server.world import World
 
@@ -131,3 +135,61 @@ def test_a_breach_is_recovered_counted_and_finite(tuned):
         ra = ea.funnel(steps * tuned.dt)[ea.neighbors.index(b)]
         rb = eb.funnel(steps * tuned.dt)[eb.neighbors.index(a)]
         np.testing.assert_array_equal(ra, rb)
+
+
+def test_the_node_drift_is_the_exact_increment_of_the_node_term(tuned):
+    """D_i = p(t + h) - p(t) for p' = -k_r (p - z(t)) + zdot with z linear: eq. (2) without its edges."""
+    rng = np.random.default_rng(4)
+    k_r = tuned.cyber.k_r
+    for h in (1e-3, 0.1, 1.0):
+        p, z, zdot = rng.normal(0.0, 1.0, (3, 3))
+        exact = solve_ivp(lambda t, x: -k_r * (x - (z + zdot * t)) + zdot, (0.0, h), p, rtol=1e-12, atol=1e-14).y[:, -1]
+        np.testing.assert_allclose(node_drift(p, z, zdot, h, math.expm1(-k_r * h)), exact - p, rtol=1e-9, atol=1e-13)
+
+
+def test_eq2_as_printed_by_hand():
+    assert edge_flow(0.5, 2.0, 4.0) == pytest.approx(4.0 / 2.0 * math.atanh(0.5) / 0.75, rel=1e-15)
+    rate = estimate_rate(np.array([1.0, 0.0, -1.0]), np.array([0.5, 0.5, 0.5]), np.array([0.1, 0.2, 0.3]),
+                         np.array([0.01, 0.02, 0.03]), 2.0)
+    np.testing.assert_allclose(rate, [-2.0 * 0.5 + 0.1 - 0.01, -2.0 * -0.5 + 0.2 - 0.02, -2.0 * -1.5 + 0.3 - 0.03])
+
+
+def test_the_compiled_exchange_is_the_named_equations(tuned):
+    """consensus_step on random states (breaches included) gives, to the bit, the sampled eq. (2) written out with
+    the funnels, the edge solve and J_T T called one by one."""
+    rng = np.random.default_rng(21)
+    sc = tuned.replace(**{"numerics.consensus_recovery": "widen"})
+    gains = consensus_gains(sc.cyber, sc.numerics, sc.dt)
+    g = gains[0]
+    f = g["funnel"]
+    breaches = 0
+    for _ in range(200):
+        d = int(rng.integers(1, 4))
+        t = rng.uniform(0.5, 3.0)
+        p, dr = rng.normal(0.0, 1.0, 3), rng.normal(0.0, 1e-3, 3)
+        nb_p, nb_d = p + rng.normal(0.0, 0.05, (d, 3)), rng.normal(0.0, 1e-3, (d, 3))
+        nb_deg, orient = rng.integers(1, 4, d).astype(float), rng.choice([-1.0, 1.0], d)
+        edges = records(EDGE, 3 * d)
+        edges["rho0"], edges["t0"] = rng.uniform(0.02, 0.5, 3 * d), rng.uniform(0.0, t, 3 * d)
+        edges["xi"] = rng.uniform(-0.9, 0.9, 3 * d)
+        want_edges = edges.copy()
+        flows, new_breaches, ratios = np.zeros(3), 0, []
+        for r in range(d):
+            for m in range(3):
+                e = want_edges[3 * r + m]
+                delta = orient[r] * (p[m] - nb_p[r, m])
+                ratio = abs(delta) / exponential_funnel(e["rho0"], funnel_decay(t - e["t0"], f), f)
+                e["ratio"] = ratio
+                ratios.append(ratio)
+                if ratio >= f["ratio_max"]:
+                    new_breaches += 1
+                    e["rho0"], e["t0"] = recovered_funnel(delta, f), t
+                rho = exponential_funnel(e["rho0"], funnel_decay(t + g["h"] - e["t0"], f), f)
+                c = delta + orient[r] * (dr[m] - nb_d[r, m])
+                e["xi"] = solve_edge_barrier(c, rho, max(nb_deg[r], float(d)) * g["edge_barrier"] / rho, e["xi"])
+                flows[m] += orient[r] * (g["flow_gain"] / rho * barrier_flow(e["xi"]))
+        got = consensus_step(t, p, dr, nb_p, nb_d, nb_deg, orient, edges, True, gains)
+        assert got == (*(p + dr - flows), new_breaches, max(ratios))
+        np.testing.assert_array_equal(edges, want_edges)
+        breaches += new_breaches
+    assert breaches > 0

@@ -185,10 +185,10 @@ def test_pre_assigned_endpoints_are_distinct_and_outside_the_ephemeral_range():
 
     1000 independent uniform draws from the ~27,000 ports would repeat one with probability 1 - 1e-8.
     """
-    from protocol.plumbing.ports import _ephemeral_range
+    from protocol.plumbing.ports import ephemeral_range
     from protocol.plumbing.ports import free_loopback_endpoint
 
-    lo, hi = _ephemeral_range()
+    lo, hi = ephemeral_range()
     ports = [int(free_loopback_endpoint().rsplit(":", 1)[1]) for _ in range(1000)]
     assert len(set(ports)) == len(ports)
     assert not any(lo <= p <= hi for p in ports)

@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from agents.baselines import check_exponent_condition
-from launch.analysis.metrics import _clean, write_outputs
+from launch.analysis.metrics import json_safe, write_outputs
 from protocol.scenario import ScenarioError, load_scenario
 from sim_server.world import hull_inradius
 
@@ -441,7 +441,7 @@ def compare(scenario, *, seeds: list[int], out: Path, variants: list[str] | None
     }
     if figures:
         result["figures"] = _figures(out, first, consts, f"{scenario.name} · seed {seeds[0]}")
-    (out / "compare.json").write_text(json.dumps(_clean(result), indent=2) + "\n")
+    (out / "compare.json").write_text(json.dumps(json_safe(result), indent=2) + "\n")
     (out / "compare.md").write_text(render_markdown(result))
     return result
 

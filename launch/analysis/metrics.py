@@ -16,7 +16,7 @@ import numpy as np
 from protocol.messages import TeamStatus
 from sim_server.world import hull_centre, hull_inradius, inside_hull
 
-__all__ = ["Recorder", "write_outputs", "SUMMARY_KEYS", "true_estimate_target"]
+__all__ = ["Recorder", "write_outputs", "SUMMARY_KEYS", "true_estimate_target", "estimate_target", "json_safe"]
 
 SUMMARY_KEYS = (
     "scenario", "engine", "seed", "duration_s", "dt_s", "steps", "wall_s", "rtf", "min_distance_m",
@@ -109,10 +109,10 @@ def true_estimate_target(scenario, leaders: np.ndarray) -> np.ndarray:
     On Python floats, summed in numpy's order (from 0, rows in turn, then divided by the count),
     so it equals ``np.mean([leaders[s].mean(axis=0) for s in leader_sets], axis=0)`` bit for bit.
     """
-    return _estimate_target(scenario.leader_sets, np.asarray(leaders, dtype=np.float64).tolist())
+    return estimate_target(scenario.leader_sets, np.asarray(leaders, dtype=np.float64).tolist())
 
 
-def _estimate_target(leader_sets: list[list[int]], rows: list) -> np.ndarray:
+def estimate_target(leader_sets: list[list[int]], rows: list) -> np.ndarray:
     """:func:`true_estimate_target` from the 0-based leader sets and the leaders as lists of rows."""
     a0 = a1 = a2 = 0.0
     for s in leader_sets:
@@ -348,18 +348,18 @@ class Recorder:
         return {k: np.asarray(v, dtype=bool if k == "inside" else float) for k, v in self.series.items()}
 
 
-def _clean(obj):
+def json_safe(obj):
     """JSON has no inf/NaN: write them as null."""
     if isinstance(obj, float) and not math.isfinite(obj):
         return None
     if isinstance(obj, dict):
-        return {k: _clean(v) for k, v in obj.items()}
+        return {k: json_safe(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
-        return [_clean(v) for v in obj]
+        return [json_safe(v) for v in obj]
     return obj
 
 
 def write_outputs(out: Path, summary: dict, series: dict[str, np.ndarray]) -> None:
     out.mkdir(parents=True, exist_ok=True)
     np.savez_compressed(out / "timeseries.npz", **series)
-    (out / "summary.json").write_text(json.dumps(_clean(summary), indent=2) + "\n")
+    (out / "summary.json").write_text(json.dumps(json_safe(summary), indent=2) + "\n")

@@ -14,7 +14,7 @@ import time
 import numpy as np
 
 from agents.controllers import make_controller
-from launch.analysis.metrics import Recorder, _estimate_target, true_estimate_target
+from launch.analysis.metrics import Recorder, estimate_target, true_estimate_target
 from protocol.messages import mavlink_float, merge_counters
 from sim_server.world import World
 
@@ -56,7 +56,7 @@ def run_inprocess(scenario, *, seed: int, progress=None, logger=None) -> tuple[R
             rec.record(
                 k, world.t, world.positions, leaders,
                 estimates=np.array([s.estimate for s in statuses]),
-                target=_estimate_target(leader_sets, leaders.tolist()), statuses=statuses, accel=u,
+                target=estimate_target(leader_sets, leaders.tolist()), statuses=statuses, accel=u,
             )
             if progress is not None:
                 progress(k, world.t, statuses)

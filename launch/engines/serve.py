@@ -50,7 +50,7 @@ def serve(sc, *, seed: int, run_id: str, out: Path, zenoh_cfg, stall_timeout_s: 
     """Run the server to the end (or to a fault); write the outputs; return (exit code, summary)."""
     import zenoh
 
-    from launch.analysis.metrics import Recorder, _estimate_target, write_outputs
+    from launch.analysis.metrics import Recorder, estimate_target, write_outputs
     from launch.progress import StatusProgress
     from protocol import wire
     from protocol.keys import RunKeys
@@ -74,7 +74,7 @@ def serve(sc, *, seed: int, run_id: str, out: Path, zenoh_cfg, stall_timeout_s: 
 
     def on_sample(k, t, positions, leaders, statuses, u):  # statuses: the step's TeamStatus
         estimates = statuses.estimate
-        target = _estimate_target(leader_sets, leaders.tolist()) if rec.uses_target(k) else None
+        target = estimate_target(leader_sets, leaders.tolist()) if rec.uses_target(k) else None
         rec.record(k, t, positions, leaders, estimates=estimates, target=target, statuses=statuses, accel=u)
         if world_log is not None:
             world_log.step(k, t, positions, leaders, estimates=estimates)

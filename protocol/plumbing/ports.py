@@ -5,10 +5,11 @@ from __future__ import annotations
 import random
 import socket
 
-__all__ = ["free_loopback_endpoint"]
+__all__ = ["free_loopback_endpoint", "ephemeral_range"]
 
 
-def _ephemeral_range() -> tuple[int, int]:
+def ephemeral_range() -> tuple[int, int]:
+    """The kernel's ephemeral port range (lo, hi): where binding port 0 draws from."""
     try:
         with open("/proc/sys/net/ipv4/ip_local_port_range") as f:
             lo, hi = (int(v) for v in f.read().split())
@@ -31,7 +32,7 @@ def free_loopback_endpoint(host: str = "127.0.0.1", *, tries: int = 200) -> str:
     51 independent draws from ~27,000 ports collide in a few percent of runs (measured: once in a
     bench's N = 50 run, "Address already in use").
     """
-    lo, hi = _ephemeral_range()
+    lo, hi = ephemeral_range()
     ports = [p for r0, r1 in ((10000, lo - 1), (hi + 1, 65535)) if r1 - r0 >= 1000 for p in range(r0, r1 + 1)]
     rng = random.SystemRandom()
     for _ in range(tries if ports else 0):
