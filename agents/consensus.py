@@ -34,12 +34,13 @@ from agents.funnels import (FUNNEL, barrier_flow, consensus_funnel, exponential_
 from agents.jit import kernel, record, records
 from protocol.messages import ConsensusMessage
 
-__all__ = ["ConsensusEstimator", "CONSENSUS", "EDGE", "consensus_gains", "node_drift", "solve_edge_barrier",
+__all__ = ["ConsensusEstimator", "CONSENSUS", "EDGE", "consensus_gains", "node_drift", "solve_edge_barrier", "EDGE_TOL",
            "consensus_step", "edge_flow", "estimate_rate"]
 
 _NEWTON_ITERATIONS = 40  # worst case; from last step's root Newton takes 3 (sometimes 4) iterations
 _START_LIMIT = 0.999  # the warm start is clipped to [-0.999, 0.999]: atanh and 1/(1 - xi^2) stay finite there
-_EDGE_TOL = 1e-14  # Newton stops at a step below this: tens of ulp of a root in (-1, 1), quadratic convergence
+EDGE_TOL = 1e-14
+"""The edge solve stops at a Newton step below this: tens of ulp of a root in (-1, 1), quadratic convergence."""
 
 CONSENSUS = np.dtype([
     ("funnel", FUNNEL),  # rho_ij: every edge and axis alike (Table 1)
@@ -62,9 +63,9 @@ EDGE = np.dtype([
 
 
 def consensus_gains(cyber, numerics, h: float) -> np.ndarray:
-    """The :data:`CONSENSUS` record of the scenario's ``cyber`` and ``numerics`` sections, exchanging every ``h`` [s]."""
-    return record(CONSENSUS, funnel=consensus_funnel(cyber, numerics), k=cyber.k, k_r=cyber.k_r, h=h, edge_barrier=2.0 * h * cyber.k, flow_gain=h * cyber.k,
-                  tol=_EDGE_TOL)
+    """The :data:`CONSENSUS` record of the scenario's ``cyber`` and ``numerics`` sections, exchanging every h [s]."""
+    return record(CONSENSUS, funnel=consensus_funnel(cyber, numerics), k=cyber.k, k_r=cyber.k_r, h=h,
+                  edge_barrier=2.0 * h * cyber.k, flow_gain=h * cyber.k, tol=EDGE_TOL)
 
 
 def node_drift(p, z, zdot, h: float, decay: float) -> tuple[float, float, float]:
@@ -91,12 +92,16 @@ def estimate_rate(p, z, zdot, coupling, k_r: float):
 
 
 @kernel
-def _edge_root(c: float, rho: float, a: float, x: float, tol: float) -> tuple[float, float]:
-    """One element of :func:`solve_edge_barrier`: (xi, J_T(xi) T(xi)).
+def solve_edge_barrier(c: float, rho: float, a: float, x: float, tol: float) -> tuple[float, float]:
+    """Solve rho xi + a J_T(xi) T(xi) = c for xi in (-1, 1): (xi, J_T(xi) T(xi)), the sampled eq. (2)'s edge.
 
-    The second value is :func:`agents.funnels.barrier_flow` as ``atanh(xi) / (1 - xi^2)``, and the
-    Newton slope its derivative, from one atanh; when the last Newton step leaves xi unchanged it is
-    the value the iteration already computed (the same numbers).
+    The left side is odd and strictly increasing, so the root is unique. Newton from ``x`` (last
+    step's root: the roots move little per step), falling back to bisection of the bracket whenever
+    a Newton step would leave it; it stops at a Newton step below ``tol``, so the root depends only
+    on its own numbers and is reproducible (both ends of an edge get it bit for bit). The second
+    value is :func:`agents.funnels.barrier_flow` as ``atanh(xi) / (1 - xi^2)``, and the Newton slope
+    its derivative, from one atanh; when the last Newton step leaves xi unchanged it is the value the
+    iteration already computed (the same numbers).
     """
     lo = -1.0
     hi = 1.0
@@ -129,23 +134,6 @@ def _edge_root(c: float, rho: float, a: float, x: float, tol: float) -> tuple[fl
                 # T and J_T are infinite; numpy's arctanh returns +-inf there, so does this
                 return x, math.copysign(math.inf, x)
     return x, math.atanh(x) / (1.0 - x * x)
-
-
-def solve_edge_barrier(c, rho, a, xi0, *, tol=_EDGE_TOL):
-    """Solve rho xi + a J_T(xi) T(xi) = c for xi in (-1, 1), element-wise.
-
-    The left side is odd and strictly increasing, so the root is unique. Newton
-    from ``xi0`` (last step's root: the roots move little per step), falling back
-    to bisection of the bracket whenever a Newton step would leave it. Each
-    element stops when its own Newton step is below ``tol``, so its root depends
-    only on its own four numbers (not on the other elements solved with it) and
-    is reproducible. Arguments broadcast; returns an array of their shape.
-    """
-    c, rho, a, xi0 = np.broadcast_arrays(*(np.asarray(v, dtype=np.float64) for v in (c, rho, a, xi0)))
-    tol = float(tol)
-    out = [_edge_root(*e, tol)[0] for e in zip(c.ravel().tolist(), rho.ravel().tolist(),
-                                            a.ravel().tolist(), xi0.ravel().tolist())]
-    return np.array(out, dtype=np.float64).reshape(c.shape)
 
 
 @kernel
@@ -198,8 +186,8 @@ def consensus_step(t, p, drift, nb_estimate, nb_drift, nb_degree, orient, edges,
                 t0_next = edge.t0
                 decay_next = funnel_decay(t_next - t0_next, f)
             rho_next = exponential_funnel(edge.rho0, decay_next, f)
-            xi, bf = _edge_root(delta + o * (drift[m] - nb_drift[r, m]), rho_next, m_ab * g.edge_barrier / rho_next,
-                                edge.xi, g.tol)
+            xi, bf = solve_edge_barrier(delta + o * (drift[m] - nb_drift[r, m]), rho_next,
+                                        m_ab * g.edge_barrier / rho_next, edge.xi, g.tol)
             edge.xi = xi
             # F = h k / rho+ J_T(xi) T(xi): h edge_flow(xi, rho+, k) taken at the implicit root
             flow = o * (g.flow_gain / rho_next * bf)

@@ -240,16 +240,6 @@ class Follower:
                 "worst_consensus_ratio": self.estimator.worst_ratio,
                 "worst_distance_ratio": float(s["peak_d"]), "worst_velocity_ratio": float(s["peak_v"])}
 
-    @property
-    def z(self) -> np.ndarray:
-        """z_i(t_k): filtered average of the observed leaders, (3,) [m; world]."""
-        return np.array(self._z, dtype=np.float64)
-
-    @property
-    def zdot(self) -> np.ndarray:
-        """Its velocity, (3,) [m/s; world]."""
-        return np.array(self._zdot, dtype=np.float64)
-
     # -- tick ------------------------------------------------------------------------
     def _leader_average(self, step: int, lp: np.ndarray, lv: np.ndarray):
         """z_i and its velocity from the observed leaders (L, 3) each, through the leader filter."""

@@ -1,5 +1,5 @@
 """How the step kernels are compiled (numba's ``njit``, cached on disk, IEEE arithmetic), and the
-records their constants and state live in.
+records their gains and state live in.
 
 The kernels are the follower's step code written over float64 arrays and scalars; this is
 the one place that says how they are compiled. No ``fastmath``: every operation is rounded
@@ -9,9 +9,8 @@ the same source gives when run by the interpreter (``NUMBA_DISABLE_JIT=1``).
 ``error_model="python"`` keeps Python's ZeroDivisionError on a float division by zero.
 
 Gains and state reach the kernels as records: a numpy structured dtype names and types every
-field, and a kernel reads ``rec.field``. A record travels as a one-element structured array
-(``a[0]`` is the record): a numpy scalar is not. A typing.NamedTuple would read the same but costs
-about 2 us per kernel call to type from Python, a structured array about 0.2 us.
+field; a kernel reads ``rec.field``. Records travel as structured arrays (``a[0]`` is the first):
+typing one costs a call from Python ~0.2 us, a typing.NamedTuple ~2 us (measured).
 """
 
 from __future__ import annotations

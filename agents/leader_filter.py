@@ -20,8 +20,8 @@ from scipy.linalg import expm
 
 from agents.jit import kernel, record
 
-__all__ = ["TrackingDifferentiator", "ComplementaryFilter", "make_leader_filter", "tracking_differentiator",
-           "complementary_filter", "mean_rows", "DIFFERENTIATOR", "COMPLEMENTARY"]
+__all__ = ["LeaderFilter", "TrackingDifferentiator", "ComplementaryFilter", "make_leader_filter",
+           "tracking_differentiator", "complementary_filter", "mean_rows", "DIFFERENTIATOR", "COMPLEMENTARY"]
 
 DIFFERENTIATOR = np.dtype([(name, "f8") for name in ("a11", "a12", "b1", "a21", "a22", "b2")], align=True)
 """The tracking differentiator's exact step: x1+ = a11 x1 + a12 x2 + b1 y, x2+ = a21 x1 + a22 x2 + b2 y."""
@@ -95,7 +95,7 @@ def _complementary_average(y, v, x1, x2, gains, measured):
     return _averages(x1, x2, v, measured)
 
 
-class _LeaderFilter:
+class LeaderFilter:
     """A filter's flat state x1, x2 (3 L,) and its coefficients ``gains`` (a one-record array)."""
 
     x1: np.ndarray | None = None
@@ -116,7 +116,7 @@ class _LeaderFilter:
         return self._step_average(y, v, self.x1, self.x2, self.gains, self.measured)
 
 
-class TrackingDifferentiator(_LeaderFilter):
+class TrackingDifferentiator(LeaderFilter):
     """Filters (L, 3) leader positions; z_dot_i is its x2 unless ``measured`` (the sensor's velocities)."""
 
     _step_average = staticmethod(_differentiated_average)
@@ -130,7 +130,7 @@ class TrackingDifferentiator(_LeaderFilter):
         self.measured = measured
 
 
-class ComplementaryFilter(_LeaderFilter):
+class ComplementaryFilter(LeaderFilter):
     """x1' = v + r (y - x1): trusts the measured leader velocity v, corrects drift from y.
 
     Exact over one step for y moving with v, so a leader in steady motion is tracked with no lag,

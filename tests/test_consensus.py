@@ -186,8 +186,10 @@ def test_the_compiled_exchange_is_the_named_equations(tuned):
                     e["rho0"], e["t0"] = recovered_funnel(delta, f), t
                 rho = exponential_funnel(e["rho0"], funnel_decay(t + g["h"] - e["t0"], f), f)
                 c = delta + orient[r] * (dr[m] - nb_d[r, m])
-                e["xi"] = solve_edge_barrier(c, rho, max(nb_deg[r], float(d)) * g["edge_barrier"] / rho, e["xi"])
-                flows[m] += orient[r] * (g["flow_gain"] / rho * barrier_flow(e["xi"]))
+                e["xi"], flow = solve_edge_barrier(c, rho, max(nb_deg[r], float(d)) * g["edge_barrier"] / rho, e["xi"],
+                                                   g["tol"])
+                assert flow == barrier_flow(e["xi"])
+                flows[m] += orient[r] * (g["flow_gain"] / rho * flow)
         got = consensus_step(t, p, dr, nb_p, nb_d, nb_deg, orient, edges, True, gains)
         assert got == (*(p + dr - flows), new_breaches, max(ratios))
         np.testing.assert_array_equal(edges, want_edges)

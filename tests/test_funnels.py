@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from agents.consensus import solve_edge_barrier
+from agents.consensus import EDGE_TOL, solve_edge_barrier
 from agents.funnels import (
     FUNNEL,
     barrier_flow,
@@ -91,8 +91,12 @@ def test_edge_barrier_solve_is_the_root_and_stays_inside():
     c = rng.uniform(-5, 5, 500)
     rho = rng.uniform(0.01, 3, 500)
     a = rng.uniform(1e-4, 50, 500)
-    x = solve_edge_barrier(c, rho, a, np.zeros(500))
+    solve = np.vectorize(lambda *e: solve_edge_barrier(*e, EDGE_TOL), otypes=[float, float])
+    x, flow = solve(c, rho, a, 0.0)
     assert (np.abs(x) < 1).all()
+    np.testing.assert_array_equal(flow, FLOW(x))
     np.testing.assert_allclose(rho * x + a * FLOW(x), c, atol=1e-12 * np.maximum(1, np.abs(c)).max())
     # oddness: the two ends of an edge see opposite c and must get opposite roots, to the bit
-    np.testing.assert_array_equal(solve_edge_barrier(-c, rho, a, np.zeros(500)), -x)
+    np.testing.assert_array_equal(solve(-c, rho, a, 0.0)[0], -x)
+    # from any warm start (last step's root), the same root to the tolerance
+    np.testing.assert_allclose(solve(c, rho, a, rng.uniform(-1, 1, 500))[0], x, rtol=0, atol=1e-13)

@@ -14,8 +14,9 @@ What it is, and how it differs from the sampled engine (launch.engines.inprocess
 * eq. (2) in continuous time, exactly as printed: gain k on every edge, no
   sampled edge solve, no neighbour exchanges (the h -> 0 limit of
   agents/consensus.py's sampled scheme);
-* eqs. (7)-(10) with p_dot^d = the eq. (2) right-hand side, eq. (9) integrated as
-  an ODE, u applied continuously (no sample-and-hold, no float32 rounding); eq. (10)
+* eqs. (7)-(10), the agents' own functions (agents/tracking.py, funnels.py) called
+  per follower (:func:`closed_loop`), with p_dot^d = the eq. (2) right-hand side, eq. (9)
+  integrated as an ODE, u applied continuously (no sample-and-hold, no float32 rounding); eq. (10)
   as printed, at every instant (the sampled engine evaluates it at the end of each
   hold, docs/discretization.md: this is its h -> 0 limit);
 * the leaders are the TRUE noise-free states of ``World.leaders`` (positions(t),
@@ -28,12 +29,9 @@ What it is, and how it differs from the sampled engine (launch.engines.inprocess
 Breaches: a terminal event fires when the largest normalised error (|xi_ij^m|
 per edge and axis, e_i^d / rho_i^d, e_i^v / rho_i^v) reaches
 ``numerics.funnel_ratio_max``. The breached funnels are recovered as
-agents/consensus.py and agents/follower.py do, with
-``agents.funnels.recovered_funnel`` and the scenario's funnel records
-(agents.funnels.consensus_funnel, distance_funnel, velocity_funnel: "reinitialise":
-rho^0 = gain |e| + offset; "widen": rho^0 = |e| / recovery_ratio; t^0 = t_event;
-rho_i^d is a state and is simply reset), counted,
-and the integration restarts from there. The event is checked at the end of
+the agents do (``agents.funnels.recovered_funnel`` with the scenario's funnel records;
+t^0 = t_event; rho_i^d is a state and is simply reset), counted, and the integration
+restarts from there. The event is checked at the end of
 every solver step; limiting the step to dt changed no breach count and moved the
 positions by < 2e-6 m over 6 s (paper gains with lambda_d = lambda_v = 0.5), so
 ``max_step`` is unlimited by default. Restarts and right-hand-side evaluations are
