@@ -54,6 +54,7 @@ CONSENSUS = np.dtype([
 """The constants of eq. (2) and its sampled exchange."""
 
 EDGE = np.dtype([
+    ("sign", "f8"),  # +1 where this follower is the edge's lower id (it gives the flow), -1 otherwise
     ("rho0", "f8"),  # rho_ij^0 [m]
     ("t0", "f8"),  # t_ij^0 [s]: rho_ij(t) = (rho0 - rho_inf) exp(-lambda (t - t0)) + rho_inf
     ("xi", "f8"),  # the last root xi_ij (the next solve's warm start)
@@ -137,18 +138,17 @@ def solve_edge_barrier(c: float, rho: float, a: float, x: float, tol: float) -> 
 
 
 @kernel
-def consensus_step(t, p, drift, nb_estimate, nb_drift, nb_degree, orient, edges, initialised, gains):
+def consensus_step(t, p, drift, nb_estimate, nb_drift, nb_degree, edges, initialised, gains):
     """Eq. (2) over one exchange for follower i: returns (p0, p1, p2, new breaches, max ratio).
 
     ``p``, ``drift`` its p_i^d and D_i (3,); ``nb_*`` the neighbours' estimates and drifts (deg, 3) and
-    degrees (deg,); ``orient`` (deg,) +1 where this follower is the edge's lower id; ``edges`` (3 deg,)
-    :data:`EDGE` records, element e = 3 row + axis, updated in place; ``gains`` a :data:`CONSENSUS`
-    record. The max ratio is NaN if a ratio was NaN (numpy's max), -inf before the funnels are sized.
+    degrees (deg,); ``edges`` (3 deg,) :data:`EDGE` records, element e = 3 row + axis, updated in place;
+    ``gains`` a :data:`CONSENSUS` record. The max ratio is NaN if a ratio was NaN (numpy's max), -inf before the funnels are sized.
     """
     g = gains[0]
     f = g.funnel
     t_next = t + g.h
-    fd = float(orient.shape[0])
+    fd = float(nb_degree.shape[0])
     rmax = -math.inf
     nan_ratio = False
     breaches = 0
@@ -156,8 +156,8 @@ def consensus_step(t, p, drift, nb_estimate, nb_drift, nb_degree, orient, edges,
     t0_now = t0_next = decay_now = decay_next = math.nan
     # sum over edges of the signed flows, from 0 as numpy's sum(axis=0)
     s0 = s1 = s2 = 0.0
-    for r in range(orient.shape[0]):
-        o = orient[r]
+    for r in range(nb_degree.shape[0]):
+        o = edges[3 * r].sign
         deg_nb = nb_degree[r]
         m_ab = deg_nb if deg_nb > fd else fd  # max(deg a, deg b)
         for m in range(3):
@@ -220,11 +220,10 @@ class ConsensusEstimator:
         self.gains = consensus_gains(cyber, numerics, dt)
         self._h, self._drift_decay = dt, math.expm1(-cyber.k_r * dt)  # node_drift's, as Python floats
         d = len(self.neighbors)
-        # +1 where this follower is the lower id of the edge (it gives the flow), -1 otherwise
-        self._orient = np.array([1.0 if follower < j else -1.0 for j in self.neighbors], dtype=np.float64)
         self._p = np.zeros(3)  # replaced on update, never written in place (the follower keeps p(t_k))
         self._drift = np.zeros(3)
         self._edges = records(EDGE, 3 * d)
+        self._edges["sign"] = [1.0 if follower < j else -1.0 for j in self.neighbors for _ in range(3)]
         self.last_ratio_max = 0.0
         """max of ``last_ratio`` (0 before the first sample, or with no edges)."""
         self.initialised = False
@@ -290,9 +289,8 @@ class ConsensusEstimator:
     def _update_arrays(self, t: float) -> None:
         """:meth:`update` from the neighbours' messages already in ``_nb_estimate``, ``_nb_drift``, ``_nb_degree``."""
         p0, p1, p2, breaches, rmax = consensus_step(t, self._p, self._drift, self._nb_estimate, self._nb_drift,
-                                                    self._nb_degree, self._orient, self._edges, self.initialised,
-                                                    self.gains)
-        if self._orient.shape[0]:  # with no edge there are no funnels to size: never initialised
+                                                    self._nb_degree, self._edges, self.initialised, self.gains)
+        if self.neighbors:  # with no edge there are no funnels to size: never initialised
             if self.initialised:
                 self.breaches += breaches
                 w = self.worst_ratio

@@ -32,11 +32,11 @@ from agents.consensus import ConsensusEstimator, consensus_step
 from agents.funnels import exponential_funnel, funnel_decay, initial_funnel, recovered_funnel, transformed_distance
 from agents.jit import kernel, records
 from agents.leader_filter import make_leader_filter, mean_rows
-from agents.tracking import (distance_funnel_step, end_of_hold_command, reference_velocity, repulsive_velocity,
-                             tracking_gains, unit)
+from agents.tracking import (TRACKING, distance_funnel_step, end_of_hold_command, reference_velocity,
+                             repulsive_velocity, tracking_gains, unit)
 from protocol.messages import ConsensusMessage, FollowerObservation, FollowerStatus
 
-__all__ = ["Follower", "FollowerStatus", "PHYSICAL_STATE", "physical_step"]
+__all__ = ["Follower", "FollowerStatus", "PHYSICAL", "PHYSICAL_STATE", "physical_step"]
 
 PHYSICAL_STATE = np.dtype([
     ("rho_d", "f8"),  # rho_i^d over the coming step [m] (eq. 9)
@@ -52,6 +52,10 @@ PHYSICAL_STATE = np.dtype([
     ("nonfinite_commands", "i8"),
 ], align=True)
 """The physical layer's state between samples, and its counters."""
+
+PHYSICAL = np.dtype([("gains", TRACKING), ("state", PHYSICAL_STATE)], align=True)
+"""A follower's physical layer: its constants (agents.tracking.TRACKING) and its state (one argument: a kernel
+call from Python pays ~0.2 us per record it is given)."""
 
 # what a sample reports (physical_step's ``out``, (10,)): u (3), e_d, rho_d, e_v, rho_v, v_col (3)
 _O_U, _O_E_D, _O_RHO_D, _O_E_V, _O_RHO_V, _O_VCOL = 0, 3, 4, 5, 6, 7
@@ -84,16 +88,15 @@ def _all_finite_rows(a, b) -> bool:
 
 
 @kernel
-def physical_step(step, t, pd, pn, pos, vel, det, state, gains, out) -> None:
+def physical_step(step, t, pd, pn, pos, vel, det, layer, out) -> None:
     """Eqs. (7)-(10) at sample t_k, and eq. (9) over the coming step: Follower.command's numbers.
 
     ``pd``, ``pn``: p_i^d at t_k and t_k + h (3,) [m]; ``pos``, ``vel``: own state (3,) [m, m/s];
-    ``det``: detections (K, 3) [m]; ``state``: the follower's :data:`PHYSICAL_STATE` record, updated;
-    ``gains``: its :data:`agents.tracking.TRACKING` record; ``out`` (10,): u (3) [m/s^2], e_d, rho_d [m],
-    e_v, rho_v [m/s], v_col (3) [m/s].
+    ``det``: detections (K, 3) [m]; ``layer``: the follower's :data:`PHYSICAL` record (its state
+    updated); ``out`` (10,): u (3) [m/s^2], e_d, rho_d [m], e_v, rho_v [m/s], v_col (3) [m/s].
     """
-    s = state[0]
-    g = gains[0]
+    g = layer[0].gains
+    s = layer[0].state
     h = g.h
     rate = ((pn[0] - pd[0]) / h, (pn[1] - pd[1]) / h, (pn[2] - pd[2]) / h)  # p_dot^d over the step
     unit_d, e_d = unit((pd[0] - pos[0], pd[1] - pos[1], pd[2] - pos[2]))
@@ -173,11 +176,10 @@ def _load_kernels(f) -> None:
         return
     z3 = np.zeros(3)
     _all_finite(z3, z3, np.zeros((0, 3)))
-    physical_step(0, 0.0, np.ones(3), z3, z3, z3, np.ones((1, 3)), f._state.copy(), f.gains, np.zeros(_N_OUT))
+    physical_step(0, 0.0, np.ones(3), z3, z3, z3, np.ones((1, 3)), f._layer.copy(), np.zeros(_N_OUT))
     est = f.estimator
-    d = est._orient.shape[0]
-    consensus_step(0.0, z3, z3, np.zeros((d, 3)), np.zeros((d, 3)), np.ones(d), est._orient, est._edges.copy(),
-                   False, est.gains)
+    d = len(est.neighbors)
+    consensus_step(0.0, z3, z3, np.zeros((d, 3)), np.zeros((d, 3)), np.ones(d), est._edges.copy(), False, est.gains)
     rows = np.zeros((1, 3))
     _all_finite_rows(rows, rows)
     if f.filter is not None:
@@ -190,9 +192,9 @@ def _load_kernels(f) -> None:
 class Follower:
     """Follower ``follower`` of ``scenario``: the whole per-agent controller.
 
-    The step's arithmetic runs in compiled kernels (agents.jit) over the records ``gains``
-    (:data:`agents.tracking.TRACKING`, built once from the scenario), ``_state``
-    (:data:`PHYSICAL_STATE`) and the estimator's; the methods only move numbers in and out.
+    The step's arithmetic runs in compiled kernels (agents.jit) over the records ``_layer``
+    (:data:`PHYSICAL`: the gains, built once from the scenario, and the state) and the estimator's;
+    the methods only move numbers in and out.
     Besides the object interface above, a transport may call the same steps on arrays
     (``sense_state``, ``exchange_received``, ``command_values``, ``status_values``,
     ``last_status``): agents/runtime.py does, and gets the same numbers.
@@ -211,7 +213,6 @@ class Follower:
             numerics=sc.numerics,
         )
         self.filter = make_leader_filter(sc.sensing, self.h)
-        self.gains = tracking_gains(sc)
         self.step_index = -1
         self.obs: FollowerObservation | None = None
         self._sensed_step = -1
@@ -226,14 +227,15 @@ class Follower:
         self._pos = self._vel = np.zeros(3)
         self._det = np.zeros((0, 3))
         self.counters = {"rejected_observations": 0}
-        self._state = records(PHYSICAL_STATE)
+        self._layer = records(PHYSICAL)
+        self._layer["gains"] = tracking_gains(sc)
         self._out = np.zeros(_N_OUT)
         self._hs = self.h / self.substeps
         _load_kernels(self)
 
     # -- counters, with the estimator's -----------------------------------------------
     def report(self) -> dict:
-        s = self._state[0]
+        s = self._layer[0]["state"]
         return {**{k: int(s[k]) for k in ("distance_breaches", "velocity_breaches", "contacts", "nonfinite_commands")},
                 **self.counters,
                 "consensus_breaches": self.estimator.breaches,
@@ -359,7 +361,7 @@ class Follower:
             raise RuntimeError(f"follower {self.i}: command() needs sense() and prepare() of the same step")
         out = self._out
         physical_step(self._sensed_step, self._sensed_t, self._pd_k, self.estimator._p, self._pos, self._vel,
-                      self._det, self._state, self.gains, out)
+                      self._det, self._layer, out)
         return out
 
     def status_values(self) -> list:

@@ -23,12 +23,15 @@ from agents.jit import kernel, record
 __all__ = ["LeaderFilter", "TrackingDifferentiator", "ComplementaryFilter", "make_leader_filter",
            "tracking_differentiator", "complementary_filter", "mean_rows", "DIFFERENTIATOR", "COMPLEMENTARY"]
 
-DIFFERENTIATOR = np.dtype([(name, "f8") for name in ("a11", "a12", "b1", "a21", "a22", "b2")], align=True)
-"""The tracking differentiator's exact step: x1+ = a11 x1 + a12 x2 + b1 y, x2+ = a21 x1 + a22 x2 + b2 y."""
+DIFFERENTIATOR = np.dtype([*((name, "f8") for name in ("a11", "a12", "b1", "a21", "a22", "b2")),
+                           ("measured", "?")], align=True)
+"""The tracking differentiator's exact step, x1+ = a11 x1 + a12 x2 + b1 y, x2+ = a21 x1 + a22 x2 + b2 y, and
+whether z_dot_i is the sensor's velocity (else x2's)."""
 
 COMPLEMENTARY = np.dtype([
     ("h", "f8"),  # the step [s]
     ("decay", "f8"),  # exp(-r h)
+    ("measured", "?"),  # z_dot_i is the sensor's velocity (else x2's, the same numbers)
 ], align=True)
 """The complementary filter's exact step."""
 
@@ -84,15 +87,15 @@ def _averages(x1, x2, v, measured):
 
 
 @kernel
-def _differentiated_average(y, v, x1, x2, gains, measured):
+def _differentiated_average(y, v, x1, x2, gains):
     tracking_differentiator(y, x1, x2, gains[0])
-    return _averages(x1, x2, v, measured)
+    return _averages(x1, x2, v, gains[0].measured)
 
 
 @kernel
-def _complementary_average(y, v, x1, x2, gains, measured):
+def _complementary_average(y, v, x1, x2, gains):
     complementary_filter(y, v, x1, x2, gains[0])
-    return _averages(x1, x2, v, measured)
+    return _averages(x1, x2, v, gains[0].measured)
 
 
 class LeaderFilter:
@@ -113,7 +116,7 @@ class LeaderFilter:
 
     def average(self, y, v) -> tuple:
         """One step with y, v (L, 3) held; returns (z_i, z_dot_i), 3-tuples [m], [m/s]."""
-        return self._step_average(y, v, self.x1, self.x2, self.gains, self.measured)
+        return self._step_average(y, v, self.x1, self.x2, self.gains)
 
 
 class TrackingDifferentiator(LeaderFilter):
@@ -126,7 +129,7 @@ class TrackingDifferentiator(LeaderFilter):
         a = np.array([[0.0, 1.0, 0.0], [-r * r, -2.0 * r, r * r], [0.0, 0.0, 0.0]])
         phi = expm(a * dt)
         (a11, a12, b1), (a21, a22, b2) = phi[0].tolist(), phi[1].tolist()
-        self.gains = record(DIFFERENTIATOR, a11=a11, a12=a12, b1=b1, a21=a21, a22=a22, b2=b2)
+        self.gains = record(DIFFERENTIATOR, a11=a11, a12=a12, b1=b1, a21=a21, a22=a22, b2=b2, measured=measured)
         self.measured = measured
 
 
@@ -140,7 +143,7 @@ class ComplementaryFilter(LeaderFilter):
     _step_average = staticmethod(_complementary_average)
 
     def __init__(self, *, bandwidth: float, dt: float, measured: bool):
-        self.gains = record(COMPLEMENTARY, h=dt, decay=math.exp(-bandwidth * dt))
+        self.gains = record(COMPLEMENTARY, h=dt, decay=math.exp(-bandwidth * dt), measured=measured)
         self.measured = measured
 
 

@@ -170,6 +170,7 @@ def test_the_compiled_exchange_is_the_named_equations(tuned):
         nb_p, nb_d = p + rng.normal(0.0, 0.05, (d, 3)), rng.normal(0.0, 1e-3, (d, 3))
         nb_deg, orient = rng.integers(1, 4, d).astype(float), rng.choice([-1.0, 1.0], d)
         edges = records(EDGE, 3 * d)
+        edges["sign"] = np.repeat(orient, 3)
         edges["rho0"], edges["t0"] = rng.uniform(0.02, 0.5, 3 * d), rng.uniform(0.0, t, 3 * d)
         edges["xi"] = rng.uniform(-0.9, 0.9, 3 * d)
         want_edges = edges.copy()
@@ -190,7 +191,7 @@ def test_the_compiled_exchange_is_the_named_equations(tuned):
                                                    g["tol"])
                 assert flow == barrier_flow(e["xi"])
                 flows[m] += orient[r] * (g["flow_gain"] / rho * flow)
-        got = consensus_step(t, p, dr, nb_p, nb_d, nb_deg, orient, edges, True, gains)
+        got = consensus_step(t, p, dr, nb_p, nb_d, nb_deg, edges, True, gains)
         assert got == (*(p + dr - flows), new_breaches, max(ratios))
         np.testing.assert_array_equal(edges, want_edges)
         breaches += new_breaches

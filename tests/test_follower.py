@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from agents.follower import PHYSICAL_STATE, Follower, physical_step
+from agents.follower import PHYSICAL, PHYSICAL_STATE, Follower, physical_step
 from agents.funnels import exponential_funnel, funnel_decay, initial_funnel, recovered_funnel, transformed_distance
 from agents.jit import records
 from agents.tracking import (acceleration_command, distance_funnel_rate, distance_funnel_step, end_of_hold_command,
@@ -155,7 +155,7 @@ def test_the_compiled_step_is_the_named_equations(tuned):
     """On random inputs (first steps, breaches, contacts, a NaN estimate), physical_step gives, to the bit, the
     numbers of eqs. (7)-(10) called one by one: the kernel and the paper's equations cannot drift apart."""
     rng = np.random.default_rng(14)
-    g = tracking_gains(tuned.replace(**{"sensing.detection_radius_m": 1.5}))
+    g = tracking_gains(tuned.replace(**{"sensing.detection_radius_m": 1.5}))[0]
     seen = {"breach": 0, "contact": 0, "nonfinite": 0, "first": 0}
     for case in range(400):
         step = int(rng.integers(0, 3))
@@ -166,18 +166,19 @@ def test_the_compiled_step_is_the_named_equations(tuned):
         if case % 50 == 7:
             pd[1] = np.nan
         det = pos + rng.normal(0.0, 0.5, (int(rng.integers(0, 4)), 3))
-        state = records(PHYSICAL_STATE)
-        s0 = state[0]
+        layer = records(PHYSICAL)
+        layer["gains"] = g
+        s0 = layer[0]["state"]
         s0["rho_d"], s0["rho_v0"] = rng.uniform(0.05, 3.0, 2)
         s0["t_v0"], s0["eps_v"] = rng.uniform(0.0, t), rng.uniform(0.0, 5.0)
         s0["v_r"], s0["peak_d"], s0["peak_v"] = rng.normal(0.0, 1.0, 3), rng.uniform(0.0, 1.0), rng.uniform(0.0, 1.0)
         expected = {name: (s0[name].copy() if name == "v_r" else s0[name].item()) for name in PHYSICAL_STATE.names}
-        want = _step_by_the_equations(step, t, pd, pn, pos, vel, det, expected, g[0])
+        want = _step_by_the_equations(step, t, pd, pn, pos, vel, det, expected, g)
         out = np.zeros(10)
-        physical_step(step, t, pd, pn, pos, vel, det, state, g, out)
+        physical_step(step, t, pd, pn, pos, vel, det, layer, out)
         np.testing.assert_array_equal(out, want)
         for name in PHYSICAL_STATE.names:
-            np.testing.assert_array_equal(state[0][name], expected[name], err_msg=name)
+            np.testing.assert_array_equal(layer[0]["state"][name], expected[name], err_msg=name)
         seen["breach"] += expected["distance_breaches"] + expected["velocity_breaches"] > 0
         seen["contact"] += expected["contacts"] > 0
         seen["nonfinite"] += expected["nonfinite_commands"] > 0
