@@ -112,7 +112,7 @@ class LeaderFilter:
         v = np.asarray(v, dtype=np.float64)
         self.x1 = np.array(y, dtype=np.float64).reshape(-1)
         self.x2 = v.reshape(-1).copy() if v.size else np.zeros_like(self.x1)
-        return _averages(self.x1, self.x2, v, self.measured)
+        return _averages(self.x1, self.x2, v, self.gains["measured"][0])
 
     def average(self, y, v) -> tuple:
         """One step with y, v (L, 3) held; returns (z_i, z_dot_i), 3-tuples [m], [m/s]."""
@@ -130,7 +130,6 @@ class TrackingDifferentiator(LeaderFilter):
         phi = expm(a * dt)
         (a11, a12, b1), (a21, a22, b2) = phi[0].tolist(), phi[1].tolist()
         self.gains = record(DIFFERENTIATOR, a11=a11, a12=a12, b1=b1, a21=a21, a22=a22, b2=b2, measured=measured)
-        self.measured = measured
 
 
 class ComplementaryFilter(LeaderFilter):
@@ -144,7 +143,6 @@ class ComplementaryFilter(LeaderFilter):
 
     def __init__(self, *, bandwidth: float, dt: float, measured: bool):
         self.gains = record(COMPLEMENTARY, h=dt, decay=math.exp(-bandwidth * dt), measured=measured)
-        self.measured = measured
 
 
 def make_leader_filter(sensing, dt: float):

@@ -143,6 +143,7 @@ def findings(tuned):
             for name, d in durations.items()}
 
 
+@pytest.mark.slow
 def test_baseline_without_repulsion_reaches_the_hull_and_collides(findings, tuned):
     m = findings["prescribed_time"]
     assert m["contained_from_s"] is not None  # Fig. 9
@@ -150,6 +151,7 @@ def test_baseline_without_repulsion_reaches_the_hull_and_collides(findings, tune
     assert not m["failed"] and m["distance_breaches"] == 0  # Fig. 10: inside its funnels
 
 
+@pytest.mark.slow
 def test_repulsion_on_the_fixed_funnel_of_the_baseline_fails_at_a_close_approach(findings, tuned):
     m = findings["prescribed_time_repulsive"]
     f = m["failure"]
@@ -159,6 +161,7 @@ def test_repulsion_on_the_fixed_funnel_of_the_baseline_fails_at_a_close_approach
     assert m["collisions"] == 0 and m["nonfinite_commands"] == 0
 
 
+@pytest.mark.slow
 def test_proposed_without_adaptation_breaches_at_a_close_approach(findings, tuned):
     m = findings["proposed_gamma0"]
     assert m["distance_breaches"] + m["velocity_breaches"] > 0
@@ -166,6 +169,7 @@ def test_proposed_without_adaptation_breaches_at_a_close_approach(findings, tune
     assert b is not None and b["gap_m"] < tuned.sensing.detection_radius_m - 2 * tuned.team.radius_m
 
 
+@pytest.mark.slow
 def test_proposed_scheme_neither_collides_nor_fails(findings, tuned):
     m = findings["proposed"]
     assert not m["failed"] and m["collisions"] == 0 and m["min_distance_m"] > 2 * tuned.team.radius_m
@@ -173,6 +177,7 @@ def test_proposed_scheme_neither_collides_nor_fails(findings, tuned):
     assert m["duration_s"] == pytest.approx(tuned.run.duration_s)
 
 
+@pytest.mark.slow
 def test_unbounded_time_scaling_is_a_recorded_result_not_a_crash(tuned):
     sc = tuned.replace(**{"run.duration_s": 3.2, "controller.phi_max": math.inf})
     m, _ = run_variant(sc, "prescribed_time", seed=SEED)
@@ -182,6 +187,7 @@ def test_unbounded_time_scaling_is_a_recorded_result_not_a_crash(tuned):
 
 
 # ---- the command ------------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_corral_compare_writes_table_json_and_figures(tmp_path, capsys):
     out = tmp_path / "cmp"
     code = compare_main(["paper-tuned", "--out", str(out), "--seeds", "2", "--duration", "0.7"])

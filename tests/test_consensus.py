@@ -71,6 +71,7 @@ def test_average_tracks_mean_of_z_at_rate_kr(tuned):
     assert spread <= rho_end * tuned.diameter
 
 
+@pytest.mark.slow
 def test_consensus_errors_stay_inside_their_funnels_with_the_papers_leaders(tuned):
     """Theorem 1, first part, on the paper's moving leaders (noise-free): |delta_ij| < rho_ij at every sample."""
     world = World(tuned, 1)

@@ -25,6 +25,7 @@ def tuned_run(tmp_path_factory):
     return code, out, summary
 
 
+@pytest.mark.slow
 def test_paper_tuned_meets_the_guarantees(tuned_run):
     code, out, s = tuned_run
     assert code == 0 and s["status"] == "ok"
@@ -36,6 +37,7 @@ def test_paper_tuned_meets_the_guarantees(tuned_run):
     assert s["steps"] == 20000 and s["duration_s"] == pytest.approx(20.0)
 
 
+@pytest.mark.slow
 def test_outputs_hold_every_summary_key_and_the_figure_signals(tuned_run):
     _, out, s = tuned_run
     data = json.loads((out / "summary.json").read_text())
@@ -103,6 +105,7 @@ def test_cli_refuses_a_bad_scenario_naming_the_field(tmp_path):
     assert not (tmp_path / "o").exists()
 
 
+@pytest.mark.slow
 def test_cli_run_prints_where_its_outputs_are(tmp_path):
     r = subprocess.run([sys.executable, "-m", "launch.cli", "run", "--duration", "0.2", "--quiet", "--out", str(tmp_path / "o")],
                        capture_output=True, text=True, timeout=120)
@@ -150,6 +153,7 @@ print(rec.digest, counters["consensus_breaches"] + counters["velocity_breaches"]
     ["run.duration_s=0.3", 'sensing.leader_filter.kind="tracking_differentiator"',
      'sensing.leader_velocity="differentiator"'],
 ])
+@pytest.mark.slow
 def test_the_compiled_step_kernels_give_the_numbers_of_their_source_run_by_python(overrides):
     # NUMBA_DISABLE_JIT runs agents/' kernels as plain Python: the compiler must not change one bit
     def run(env_extra):

@@ -33,6 +33,7 @@ def _assert_pictures(paths, min_size=(200, 300)):
         assert img[..., :3].std() > 0.05, f"{p.name} looks blank"
 
 
+@pytest.mark.slow
 def test_nan_columns_and_partial_runs_still_give_every_figure(run, tmp_path):
     ts = dict(np.load(run / "timeseries.npz"))
     summary = json.loads((run / "summary.json").read_text())
@@ -45,6 +46,7 @@ def test_nan_columns_and_partial_runs_still_give_every_figure(run, tmp_path):
     _assert_pictures(make_figures(tmp_path, radius_m=0.2, dpi=40), min_size=(100, 200))
 
 
+@pytest.mark.slow
 def test_report_prints_the_summary_and_rebuilds_real_pictures(run, capsys):
     shutil.rmtree(run / "figures", ignore_errors=True)
     assert corral(["report", str(run)]) == 0

@@ -286,6 +286,7 @@ def _mavproxy() -> str | None:
 
 
 # ---- the simulated vehicle's rules --------------------------------------------------------------
+@pytest.mark.slow
 def test_sim_vehicle_refuses_offboard_before_the_stream_accepts_after_and_fails_safe(tmp_path):
     from pymavlink.dialects.v20 import common as mav2
 
@@ -367,6 +368,7 @@ def test_sim_vehicle_refuses_offboard_before_the_stream_accepts_after_and_fails_
 
 
 # ---- end to end -------------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_three_followers_over_signed_mavlink_reach_containment_one_through_mavproxy(tmp_path):
     mavproxy = _mavproxy()
     if mavproxy is None:
@@ -463,6 +465,7 @@ def test_three_followers_over_signed_mavlink_reach_containment_one_through_mavpr
         assert steps == sorted(steps), text[-3000:]
 
 
+@pytest.mark.slow
 def test_detections_from_the_vehicles_own_reports_filtered_by_d_r(tmp_path):
     """The other detection source: every vehicle's reported state over Zenoh (leaders from the server)."""
     ports = _free_udp_ports(3)

@@ -90,4 +90,4 @@ def test_the_scenario_chooses_the_filter(kind, cls):
     f = make_leader_filter(sc.sensing, sc.dt)
     assert type(f) is cls
     if f is not None:
-        assert f.measured == (sc.sensing.leader_velocity == "measured")
+        assert f.gains["measured"][0] == (sc.sensing.leader_velocity == "measured")

@@ -20,6 +20,8 @@ import pytest
 from launch.engines.inprocess import run_inprocess
 from protocol.scenario import load_scenario
 
+pytestmark = pytest.mark.slow  # processes and a recording: the full suite runs it, not the fast loop
+
 ROOT = Path(__file__).resolve().parent.parent
 PY = sys.executable
 DURATION = 0.3

@@ -180,6 +180,7 @@ def test_estimate_status_hello_round_trip_and_refusals():
     assert wire.parse_progress("hello") is None
 
 
+@pytest.mark.slow
 def test_pre_assigned_endpoints_are_distinct_and_outside_the_ephemeral_range():
     """A launcher draws one endpoint per follower before any of them binds: no two may be the same port.
 
@@ -194,6 +195,7 @@ def test_pre_assigned_endpoints_are_distinct_and_outside_the_ephemeral_range():
     assert not any(lo <= p <= hi for p in ports)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("scenario", ["paper-tuned", "paper"])
 def test_the_team_sensors_are_encode_sensors_byte_for_byte(scenario):
     """The sim server's path (World.observe_team + wire.encode_sensors_team, which frames LOCAL_POSITION_NED

@@ -101,6 +101,7 @@ def merged(tmp_path_factory):
     return {"path": path, "sc": sc, "kept": kept, "unchanged": unchanged, "xdg": xdg}
 
 
+@pytest.mark.slow
 def test_one_recording_with_every_role_and_both_timelines(merged):
     r = RrdReader(merged["path"])
     recs = r.recordings()
@@ -126,6 +127,7 @@ def test_one_recording_with_every_role_and_both_timelines(merged):
     assert merged["unchanged"]
 
 
+@pytest.mark.slow
 def test_events_from_world_and_followers(merged):
     chunks = _chunks(merged["path"])
     world = [s for rows in _column(chunks[Paths.EVENTS], "TextLog:text") for s in rows]
@@ -136,10 +138,12 @@ def test_events_from_world_and_followers(merged):
     assert Paths.follower(1, "events") not in chunks  # no breach, no event
 
 
+@pytest.mark.slow
 def test_merge_writes_no_analytics(merged):
     assert not [p for p in merged["xdg"].rglob("*") if p.is_file()]
 
 
+@pytest.mark.slow
 def test_logging_never_changes_the_trajectory_and_matches_timeseries(tmp_path):
     sc = load_scenario("paper-tuned").replace(**{"run.duration_s": 1.0})
     plain, _, _, err0 = run_inprocess(sc, seed=1)

@@ -150,6 +150,7 @@ def test_the_funnel_records_read_the_scenario():
 
 
 # ---- whole runs -------------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_paper_2s_is_finite_and_the_average_estimate_tracks(paper_2s):
     """Table 1 as printed, 2 s: finite everywhere, and Theorem 1's second part.
 
@@ -177,6 +178,7 @@ def test_paper_2s_is_finite_and_the_average_estimate_tracks(paper_2s):
         assert 0.0 < counters[key] <= sc.numerics.funnel_ratio_max
 
 
+@pytest.mark.slow
 def test_consensus_funnel_holds_without_noise(noise_free_sc, noise_free_2s):
     """lambda_d = lambda_v = 0.5, no noise: the consensus funnels of eq. (2) hold (measured worst |xi| 0.717)."""
     rec, counters, wall, error = noise_free_2s
@@ -188,6 +190,7 @@ def test_consensus_funnel_holds_without_noise(noise_free_sc, noise_free_2s):
     assert avg_err < 1e-6
 
 
+@pytest.mark.slow
 def test_breach_events_are_located_and_recovered(noise_free_sc, noise_free_2s):
     """The same run breaches the velocity funnel (first at t = 1.2 ms, where eq. (2)'s stiff edges move
     p_dot^d at ~1.5e3 m/s^2); every breach is located on the limit, recovered and counted once."""
@@ -201,6 +204,7 @@ def test_breach_events_are_located_and_recovered(noise_free_sc, noise_free_2s):
     assert np.all(ts["distance_error"] < ts["distance_funnel"])
 
 
+@pytest.mark.slow
 def test_inprocess_engine_against_the_reference():
     """The sampled engine (1 kHz, consensus_substeps = 1) against the continuous-time loop, eq. (2) as printed.
 
@@ -255,6 +259,7 @@ def test_restart_budget_stops_the_run(noise_free_sc):
     assert rec.samples >= 1
 
 
+@pytest.mark.slow
 def test_widen_recovery_runs():
     """velocity_recovery = "widen": rho_v^0 = e_v / recovery_ratio at each breach; the run completes."""
     sc = load_scenario("paper").replace(**{"run.duration_s": 0.2, **NOISE_FREE,

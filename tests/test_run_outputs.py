@@ -17,6 +17,8 @@ from rerun.chunk import RrdReader
 from launch.run import execute
 from protocol.recording import FOLLOWER_LEAVES, Paths
 
+pytestmark = pytest.mark.slow  # processes and a recording: the full suite runs it, not the fast loop
+
 DURATION = 1.0
 N = 5
 

@@ -123,6 +123,7 @@ def test_processes_engine_matches_inprocess_bit_for_bit(tmp_path):
     assert s["exit_codes"] == {r: 0 for r in pids}
 
 
+@pytest.mark.slow
 def test_a_killed_follower_stops_the_run_with_its_name(tmp_path):
     out = tmp_path / "run"
     proc = _launch(out, duration=20.0, run_id="kill")
@@ -153,6 +154,7 @@ def test_a_killed_follower_stops_the_run_with_its_name(tmp_path):
     assert all(_gone(p) for p in pids.values()), "a process was left behind"
 
 
+@pytest.mark.slow
 def test_a_stopped_follower_is_detected_within_the_stall_timeout(tmp_path):
     out = tmp_path / "run"
     timeout = 1.0
@@ -197,6 +199,7 @@ with zenoh.open(zenoh_config(listen=["tcp/127.0.0.1:0"], connect=[sys.argv[2]]))
 """
 
 
+@pytest.mark.slow
 def test_malformed_setpoints_are_rejected_and_counted(tmp_path):
     out = tmp_path / "run"
     ep = free_loopback_endpoint()
@@ -226,6 +229,7 @@ def _scenario_with_graph(tmp_path: Path, neighbors: str) -> Path:
     return path
 
 
+@pytest.mark.slow
 def test_the_follower_graph_decides_who_hears_whom(tmp_path):
     ring = "[[2, 3], [1, 5], [1, 4], [3, 5], [2, 4]]"  # paper's G^f without edge 1-5: still connected
     path = _scenario_with_graph(tmp_path, ring)
@@ -247,6 +251,7 @@ def test_the_follower_graph_decides_who_hears_whom(tmp_path):
     assert s["trajectory_digest"] == ring_inprocess != paper_inprocess
 
 
+@pytest.mark.slow
 def test_ctrl_c_saves_the_partial_run_and_leaves_nothing(tmp_path):
     out = tmp_path / "run"
     proc = _launch(out, duration=20.0, run_id="sigint", extra=("--scheduling", "normal"))
@@ -261,6 +266,7 @@ def test_ctrl_c_saves_the_partial_run_and_leaves_nothing(tmp_path):
     assert all(_gone(p) for p in pids.values())
 
 
+@pytest.mark.slow
 def test_a_baseline_runs_on_the_processes_engine_too(tmp_path):
     """The comparison baselines sit behind the same step interface: the distributed runtime runs them."""
     text = (ROOT / "scenarios" / "paper-tuned.toml").read_text() + '\n[controller]\nkind = "prescribed_time"\n'
@@ -277,6 +283,7 @@ def test_a_baseline_runs_on_the_processes_engine_too(tmp_path):
     assert s["trajectory_digest"] == baseline != proposed
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("topology", ["mesh", "router"])
 def test_every_topology_gives_the_same_trajectory(tmp_path, topology):
     """graph (the default, tested above), mesh and router wire the same processes differently:
@@ -291,6 +298,7 @@ def test_every_topology_gives_the_same_trajectory(tmp_path, topology):
     assert s["trajectory_digest"] == ref
 
 
+@pytest.mark.slow
 def test_a_follower_that_fails_before_joining_stops_the_run_with_its_name(tmp_path):
     """It holds no liveliness token yet, so the launcher names it (and stops the waiting server)
     well before the server's 60 s startup timeout."""
@@ -329,6 +337,7 @@ sys.exit(main(["run", "--engine", "processes", "--duration", "0.5", "--out", sys
 """
 
 
+@pytest.mark.slow
 def test_the_transport_floor_probe_steps_every_process_through_the_lockstep():
     """``corral bench``'s floor (launch/bench/floor.py): 1 + N processes complete every step, the synthetic work is spent.
 

@@ -193,6 +193,7 @@ def test_start_positions_respect_separation(sc):
     assert min(ff, fl) > 2 * sc.team.radius_m + 1.0
 
 
+@pytest.mark.slow
 def test_start_impossible_raises(sc):
     tiny = sc.replace(**{"followers.start_box_m": 0.2})
     with pytest.raises(ValueError, match="followers.start_box_m"):
