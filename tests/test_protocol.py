@@ -180,20 +180,22 @@ def test_estimate_status_hello_round_trip_and_refusals():
     assert wire.parse_progress("hello") is None
 
 
+@pytest.mark.slow
 def test_pre_assigned_endpoints_are_distinct_and_outside_the_ephemeral_range():
     """A launcher draws one endpoint per follower before any of them binds: no two may be the same port.
 
     1000 independent uniform draws from the ~27,000 ports would repeat one with probability 1 - 1e-8.
     """
-    from protocol.plumbing.ports import _ephemeral_range
+    from protocol.plumbing.ports import ephemeral_range
     from protocol.plumbing.ports import free_loopback_endpoint
 
-    lo, hi = _ephemeral_range()
+    lo, hi = ephemeral_range()
     ports = [int(free_loopback_endpoint().rsplit(":", 1)[1]) for _ in range(1000)]
     assert len(set(ports)) == len(ports)
     assert not any(lo <= p <= hi for p in ports)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("scenario", ["paper-tuned", "paper"])
 def test_the_team_sensors_are_encode_sensors_byte_for_byte(scenario):
     """The sim server's path (World.observe_team + wire.encode_sensors_team, which frames LOCAL_POSITION_NED
