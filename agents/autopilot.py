@@ -23,6 +23,10 @@ Each request is repeated every ``retry_s`` until the HEARTBEAT confirms it (a re
 is reported and retried). Once engaged, a HEARTBEAT that shows another mode, or disarmed, means
 someone (a pilot, a failsafe) took the vehicle: the machine reports it and stops requesting
 (``disengaged``); it never takes a vehicle back by itself.
+
+Handing back (agents/safety.py decides when): :meth:`Engagement.stop` ends every request, and
+:meth:`Engagement.hold_command` is the autopilot's own hold mode, confirmed by :meth:`Engagement.in_hold`
+from the HEARTBEAT: PX4 AUTO.LOITER (main mode 4, sub mode 3), ArduCopter BRAKE (17; LOITER, 5, counts too).
 """
 
 from __future__ import annotations
@@ -42,7 +46,11 @@ MAV_MODE_FLAG_SAFETY_ARMED = 128
 MAV_RESULT_ACCEPTED = 0
 MAV_RESULT_IN_PROGRESS = 5
 PX4_OFFBOARD = 6
+PX4_AUTO = 4
+PX4_AUTO_LOITER = 3
 COPTER_GUIDED = 4
+COPTER_LOITER = 5
+COPTER_BRAKE = 17
 
 
 def recognise(autopilot: int) -> str | None:
@@ -92,6 +100,8 @@ class Engagement:
         self.custom_mode = int(custom_mode)
         if self.state == "wait_heartbeat":
             self._to(t, "streaming" if not self.engage else self._first_state())
+        elif self.state == "stopped":
+            pass
         elif self.state == "link_lost":
             if not self.engage:
                 self._to(t, "streaming")
@@ -117,10 +127,19 @@ class Engagement:
     def on_altitude(self, t: float, altitude_m: float) -> None:
         """Height above the vehicle's local origin [m] (the ArduCopter take-off watches it)."""
 
+    def stop(self, t: float, why: str) -> None:
+        """No more requests, whatever the vehicle does (the follower hands it back)."""
+        self._to(t, "stopped", why)
+
     # -- outputs --------------------------------------------------------------------
     @property
     def engaged(self) -> bool:
         return self.state == "engaged"
+
+    @property
+    def requesting_since(self) -> float | None:
+        """When the first engagement request went out (None: none yet)."""
+        return self._started_at
 
     @property
     def wants_setpoints(self) -> bool:
@@ -130,9 +149,10 @@ class Engagement:
     def poll(self, t: float) -> list[Command]:
         """The commands to send now (often none)."""
         if self.last_heartbeat is not None and t - self.last_heartbeat > self.heartbeat_timeout_s \
-                and self.state not in ("link_lost", "wait_heartbeat"):
+                and self.state not in ("link_lost", "wait_heartbeat", "stopped"):
             self._to(t, "link_lost", f"no HEARTBEAT for {self.heartbeat_timeout_s:g} s")
-        if not self.engage or self.state in ("streaming", "engaged", "disengaged", "link_lost", "wait_heartbeat"):
+        if not self.engage or self.state in ("streaming", "engaged", "disengaged", "link_lost", "wait_heartbeat",
+                                             "stopped"):
             return []
         if t < self._next_try:
             return []
@@ -150,6 +170,12 @@ class Engagement:
         raise NotImplementedError
 
     def engaged_mode(self) -> bool:
+        raise NotImplementedError
+
+    def hold_command(self) -> Command:
+        raise NotImplementedError
+
+    def in_hold(self) -> bool:
         raise NotImplementedError
 
     def _to(self, t: float, state: str, why: str = "") -> None:
@@ -176,6 +202,13 @@ class Px4Engagement(Engagement):
 
     def engaged_mode(self) -> bool:
         return self.armed and ((self.custom_mode >> 16) & 0xFF) == PX4_OFFBOARD
+
+    def hold_command(self) -> Command:
+        return Command(MAV_CMD_DO_SET_MODE, (MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, PX4_AUTO, PX4_AUTO_LOITER),
+                       "set AUTO.LOITER (hand back)")
+
+    def in_hold(self) -> bool:
+        return ((self.custom_mode >> 16) & 0xFF, (self.custom_mode >> 24) & 0xFF) == (PX4_AUTO, PX4_AUTO_LOITER)
 
     def on_setpoint(self, t: float) -> None:
         if self._last_sp is None or t - self._last_sp >= 1.0 / self.min_rate_hz:
@@ -235,6 +268,12 @@ class ArduCopterEngagement(Engagement):
 
     def engaged_mode(self) -> bool:
         return self.armed and self.custom_mode == COPTER_GUIDED
+
+    def hold_command(self) -> Command:
+        return Command(MAV_CMD_DO_SET_MODE, (MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, COPTER_BRAKE), "set BRAKE (hand back)")
+
+    def in_hold(self) -> bool:
+        return self.custom_mode in (COPTER_BRAKE, COPTER_LOITER)
 
     @property
     def wants_setpoints(self) -> bool:

@@ -18,20 +18,30 @@ Every control period (1 / run.control_rate_hz of wall clock, absolute deadlines)
    over their age, a neighbour's estimate by its drift D_j over its age (D_j is its node increment
    over one period), all capped at the staleness limit. A neighbour never heard from, or staler than
    ``vehicles.estimate_stale_s``, contributes no edge flow that period;
-4. sends one SET_POSITION_TARGET_LOCAL_NED, accel only (type_mask 3135, MAV_FRAME_LOCAL_NED),
-   clamped to ``vehicles.accel_limit_mps2``, never NaN/inf. It is zero acceleration (hold) whenever
-   an input is staler than its limit (own state, the observed leaders, a neighbour), and before
-   engagement; every change of hold is reported, and the command resumes by itself when the
-   inputs are fresh again;
+4. sends one SET_POSITION_TARGET_LOCAL_NED, accel only (type_mask 3135, MAV_FRAME_LOCAL_NED), never
+   NaN/inf, as the safety policy of agents/safety.py decides: the controller's u clamped to
+   ``vehicles.accel_limit_mps2`` (engaged, recovered), a brake (starting, degraded, handing back), or
+   nothing (handed back: the autopilot owns the vehicle). Every state change is reported;
 5. publishes its own estimate, and its vehicle's state (with the ``vehicles`` source), and sends
    HEARTBEAT at 1 Hz as an onboard controller (MAV_TYPE_ONBOARD_CONTROLLER, component
    MAV_COMP_ID_ONBOARD_COMPUTER, the vehicle's system id).
 
-Start: until its own state and detections have arrived the follower only streams zero setpoints
-(PX4 needs the stream). Then it announces its step-0 estimate (a fresh controller's first message)
+Inputs are checked before they are used: heartbeats, states and acks count only from the vehicle's
+own system and component id (an autopilot-type change from that id is an alarm: hand back); acks
+only for our own pending commands; the own state through :class:`agents.safety.OwnStateGate`, each
+neighbour's estimate through an :class:`agents.safety.EstimateGate`; a neighbour staler than
+``estimate_stale_s`` is dropped from G^f if the rest stays connected (its edge funnels re-initialised),
+else it is a fault. Every refusal is counted and reported.
+
+Start: nothing is sent before the vehicle's heartbeat identified it. Until its own state and
+detections have arrived the follower streams brake setpoints (PX4 needs the stream; near hover they
+are about zero). Then it announces its step-0 estimate (a fresh controller's first message)
 so its neighbours can start; it starts its own controller once every neighbour has been heard and,
 with ``--engage``, once the vehicle is engaged. Without ``--engage`` it never commands a mode or
 arms: it streams its commands and reports (a pilot may hand the vehicle over).
+
+Exit (SIGTERM, SIGINT, the end of ``--duration``) is a hand-back: brake, command the hold mode,
+stop streaming once it is confirmed (a second signal exits at once).
 
 Exit codes: 0 done (``--duration`` elapsed or SIGTERM/SIGINT), 2 refused input, 3 no vehicle.
 """
@@ -50,6 +60,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from agents import safety
 from protocol.plumbing.resources import peak_rss_mib
 from protocol.transport import undeclare_all
 
@@ -108,6 +119,9 @@ def aged_message(msg, *, step: int, age_s: float, period_s: float, max_age_s: fl
                             drift=msg.drift, degree=msg.degree)
 
 
+_ACK_WINDOW_S = 5.0  # a COMMAND_ACK counts only for a command of ours sent this recently
+
+
 @dataclass
 class _Latest:
     value: object
@@ -156,10 +170,24 @@ class FlightFollower:
         self.sensors: _Latest | None = None  # FollowerObservation from the sim server
         self.nb: dict[int, _Latest] = {}
         self.agents: dict[tuple[str, int], _Latest] = {}  # (kind, id) -> (position, velocity)
-        self.hold_reasons: tuple = ("starting",)
-        self.hold_since = 0.0
-        self.holds = 0
-        self.hold_s = 0.0
+        self.faults_now: list[str] = ["starting"]
+        self.alarms: list[str] = []
+        """Latched: what made this follower hand back for good (an autopilot change, a reboot)."""
+        self.identity: tuple[int, int] | None = None  # (autopilot, type) of the vehicle's first heartbeat
+        self.safety = safety.SafetyPolicy(vehicles, may_command=engage)
+        self.gate = safety.OwnStateGate(accel_limit=vehicles.accel_limit_mps2, gate_accel=vehicles.gate_accel_mps2,
+                                        position_tolerance=vehicles.position_tolerance_m,
+                                        velocity_tolerance=vehicles.velocity_tolerance_mps)
+        self.estimate_gates = {j: safety.EstimateGate(degree=len(sc.neighbors[j]), speed=vehicles.estimate_speed_mps,
+                                                      spread=vehicles.estimate_spread_m,
+                                                      tolerance=vehicles.position_tolerance_m, period_s=sc.dt)
+                               for j in self.neighbors}
+        self.lost: frozenset = frozenset()  # neighbours the consensus goes on without
+        self._cut: str | None = None  # why G^f does not survive losing them
+        self._pending: dict[int, float] = {}  # command id -> when we sent it (COMMAND_ACKs must match one)
+        self._own_estimate: np.ndarray | None = None
+        self.exiting = False
+        self.decision: safety.Decision | None = None
         self.counts: Counter = Counter()
         self.rejected: Counter = Counter()
         self.events: list[str] = []
@@ -195,6 +223,34 @@ class FlightFollower:
         else:
             self._sub_states = s.declare_subscriber(all_states_key(k), ring(256))
             self._declared.append(self._sub_states)
+        self._warm_up()
+
+    def _warm_up(self) -> None:
+        """Run every step once on made-up inputs, so nothing compiles or loads after the first setpoint.
+
+        (Numba's kernels, numpy's and pymavlink's first calls: measured 0.4-1.7 s of stream pause
+        just after start-up when left to the first periods.)"""
+        from protocol import wire
+        from protocol.messages import ConsensusMessage, FollowerObservation
+
+        sc = self.sc
+        z = np.zeros(3)
+        obs = FollowerObservation(follower=self.i, step=0, t=0.0, position=z, velocity=z, detections=np.zeros((0, 3)),
+                                  leader_positions=np.eye(3)[:1].repeat(len(self.leader_set), 0),
+                                  leader_velocities=np.zeros((len(self.leader_set), 3)))
+        ctrl = self._make()
+        msg = ctrl.begin(obs)
+        wire.decode_estimate(wire.encode_estimate(msg, 0))
+        ctrl.exchange([ConsensusMessage(follower=j, step=0, estimate=msg.estimate, drift=msg.drift,
+                                        degree=len(sc.neighbors[j])) for j in self.neighbors])
+        u, _ = ctrl.command()
+        clamp_accel(u, self.vehicles.accel_limit_mps2)
+        wire.encode_setpoint(wire.MavlinkEndpoint(system=self.system_id, component=wire.ONBOARD_COMPONENT),
+                             follower=self.system_id - 1, t=0.0, accel=safety.brake(z, 1.0, 1.0))
+        gate = safety.OwnStateGate(accel_limit=1.0, gate_accel=1.0, position_tolerance=1.0, velocity_tolerance=1.0)
+        gate.offer(z, z, 0.0)
+        gate.advance(self.dt, z, True)
+        gate.offer(z, (math.nan, 0.0, 0.0), 0.02)
 
     def close(self) -> None:
         undeclare_all(self._declared)
@@ -208,7 +264,6 @@ class FlightFollower:
     # -- inputs ---------------------------------------------------------------------
     def service_link(self, t: float) -> None:
         """Everything the vehicle sent since the last call."""
-        from agents.autopilot import make_engagement
         from protocol import wire
         from protocol.mavlink_link import MavlinkLink
 
@@ -216,47 +271,71 @@ class FlightFollower:
             if msg.get_srcSystem() != self.system_id:
                 self.counts["other_system"] += 1
                 continue
+            if msg.get_srcComponent() != wire.AUTOPILOT_COMPONENT:
+                self.counts["other_component"] += 1
+                continue
             kind = msg.get_type()
             if kind == "HEARTBEAT":
                 hb = MavlinkLink.heartbeat_of(msg)
-                if not hb.is_vehicle or hb.component != wire.AUTOPILOT_COMPONENT:
+                if self.identity is None:
+                    if not hb.is_vehicle:
+                        self.counts["not_a_vehicle"] += 1
+                        continue
+                    self.identity = (hb.autopilot, hb.type)
+                    self._vehicle_found(t, hb)
+                elif (hb.autopilot, hb.type) != self.identity:
+                    self._alarm(t, f"the vehicle's heartbeat changed to autopilot {hb.autopilot}, type {hb.type} "
+                                   f"(was {self.identity[0]}, {self.identity[1]})")
                     continue
-                if self.vehicle_seen_at is None:
-                    self._vehicle_found(t, hb, make_engagement)
                 self.vehicle_seen_at = t
                 if self.engagement is not None:
                     self.engagement.on_heartbeat(t, base_mode=hb.base_mode, custom_mode=hb.custom_mode)
                     self._engagement_events()
             elif kind == "LOCAL_POSITION_NED":
-                p = self.origin + np.array(wire.ned_to_world((msg.x, msg.y, msg.z)))
-                v = np.array(wire.ned_to_world((msg.vx, msg.vy, msg.vz)))
-                if not (np.isfinite(p).all() and np.isfinite(v).all()):
-                    self.rejected["nonfinite_state"] += 1
-                    continue
-                self.state = _Latest((p, v), t)
                 self._positions_window.append(t)
+                got = self.gate.offer(self.origin + np.array(wire.ned_to_world((msg.x, msg.y, msg.z))),
+                                      wire.ned_to_world((msg.vx, msg.vy, msg.vz)), msg.time_boot_ms * 1e-3)
+                if self.gate.rebooted:
+                    self._alarm(t, "the vehicle rebooted (its clock went back)")
+                if got is None:
+                    continue
+                self.state = _Latest(got, t)
                 if self.engagement is not None:
                     self.engagement.on_altitude(t, -float(msg.z))
                     self._engagement_events()
             elif kind == "COMMAND_ACK":
+                c, r = int(msg.command), int(msg.result)
+                ours = msg.target_system in (0, self.system_id) and msg.target_component in (0, wire.ONBOARD_COMPONENT)
+                if not ours or t - self._pending.get(c, -math.inf) > _ACK_WINDOW_S:
+                    self.counts["foreign_ack"] += 1
+                    continue
                 if self.engagement is not None:
-                    self.engagement.on_ack(t, int(msg.command), int(msg.result))
-                if int(msg.result) not in (0, 5):
-                    self._event(t, f"vehicle refused command {int(msg.command)} (MAV_RESULT {int(msg.result)})")
+                    self.engagement.on_ack(t, c, r)
+                if r not in (0, 5):
+                    self._event(t, f"vehicle refused command {c} (MAV_RESULT {r})")
 
-    def _vehicle_found(self, t: float, hb, make_engagement) -> None:
+    def _alarm(self, t: float, text: str) -> None:
+        if text not in self.alarms:
+            self.alarms.append(text)
+            self._event(t, f"alarm: {text}")
+
+    def _vehicle_found(self, t: float, hb) -> None:
         from agents.autopilot import recognise
 
         self.autopilot = recognise(hb.autopilot)
-        self.engagement = make_engagement(hb.autopilot, engage=self.engage,
-                                          takeoff_altitude_m=self.vehicles.takeoff_altitude_m,
-                                          heartbeat_timeout_s=self.vehicles.heartbeat_timeout_s)
+        self._new_engagement(t)
         what = self.autopilot or f"an autopilot of MAV_AUTOPILOT {hb.autopilot} (not PX4 or ArduPilot)"
         self._event(t, f"vehicle {self.system_id} found: {what}, type {hb.type}"
                        + ("" if self.engagement is not None or not self.engage else "; cannot engage it: stream only"))
-        if self.engagement is not None:
-            self.engagement.on_heartbeat(t, base_mode=hb.base_mode, custom_mode=hb.custom_mode)
         self._request_interval(t)
+
+    def _new_engagement(self, t: float) -> None:
+        """A fresh engagement machine for the identified vehicle (at start, and on an allowed re-engagement)."""
+        from agents.autopilot import make_engagement
+
+        self.engagement = make_engagement(self.identity[0], engage=self.engage,
+                                          takeoff_altitude_m=self.vehicles.takeoff_altitude_m,
+                                          heartbeat_timeout_s=self.vehicles.heartbeat_timeout_s)
 
     def _engagement_events(self) -> None:
         """Report what the engagement machine logged."""
@@ -272,6 +351,7 @@ class FlightFollower:
 
         self.link.request_message_interval(self.system_id, wire.AUTOPILOT_COMPONENT,
                                            mav2.MAVLINK_MSG_ID_LOCAL_POSITION_NED, self.sc.run.control_rate_hz)
+        self._pending[mav2.MAV_CMD_SET_MESSAGE_INTERVAL] = t
         self._interval_requested_at = t
         self.counts["interval_requests"] += 1
 
@@ -291,6 +371,10 @@ class FlightFollower:
                     continue
                 if msg.follower != j:
                     self.rejected["wrong_follower"] += 1
+                    continue
+                refusal = self.estimate_gates[j].refusal(t, msg.estimate, msg.drift, msg.degree, self._own_estimate)
+                if refusal is not None:
+                    self.rejected[refusal] += 1
                     continue
                 self.nb[j] = _Latest(msg, t)
         if self._sub_sensors is not None:
@@ -376,7 +460,6 @@ class FlightFollower:
     def tick(self, t: float) -> None:
         """One control period at time ``t`` [s since start]."""
         from protocol import wire
-        from protocol.messages import ConsensusMessage
 
         vs = self.vehicles
         self.service_link(t)
@@ -387,12 +470,13 @@ class FlightFollower:
         self._watch_rate(t)
         eng = self.engagement
         obs, reasons = self._observation(t)
-        u = (0.0, 0.0, 0.0)
+        u_ctrl = None
         if obs is None:
             pass
         elif self.ctrl is None:
             probe = self._make().begin(obs)  # announce p_i^d(0) so the neighbours can start
             self._pub_est.put(wire.encode_estimate(probe, 0))
+            self._own_estimate = probe.estimate
             heard = all(j in self.nb for j in self.neighbors)
             if not heard:
                 reasons.append("neighbours " + ", ".join(f"f{j + 1}" for j in self.neighbors if j not in self.nb)
@@ -409,46 +493,120 @@ class FlightFollower:
             ctrl = self.ctrl
             msg = ctrl.begin(obs)
             self._pub_est.put(wire.encode_estimate(msg, 0))
-            received = []
-            for j in self.neighbors:
-                got = self.nb.get(j)
-                age = math.inf if got is None else t - got.arrived
-                if age > vs.estimate_stale_s:
-                    reasons.append(f"estimate of f{j + 1} " + ("never heard" if got is None else f"{age:.2f} s old"))
-                    received.append(ConsensusMessage(follower=j, step=self.k, estimate=msg.estimate, drift=msg.drift,
-                                                     degree=got.value.degree if got else len(self.sc.neighbors[j])))
-                else:
-                    received.append(aged_message(got.value, step=self.k, age_s=age, period_s=self.dt,
-                                                 max_age_s=vs.estimate_stale_s))
+            received = self._received(t, msg, reasons)
             ctrl.exchange(received)
             u_ctrl, status = ctrl.command()
             self.last_status = status
             self.k += 1
-            if self.engage and not (eng is not None and eng.engaged):
-                reasons.append(f"not engaged ({eng.state if eng is not None else 'no vehicle'})")
-            if not reasons:
-                u, what = clamp_accel(u_ctrl, vs.accel_limit_mps2)
-                if what:
-                    self.counts[what] += 1
-        self._hold(t, tuple(reasons))
-        self.last_u = u
-        if eng is None or eng.wants_setpoints:
-            if self.vehicle_seen_at is not None or eng is None:
-                self.link.send_setpoint(target_system=self.system_id, t=t, accel_world=u)
-                self.counts["setpoints"] += 1
-                if eng is not None:
-                    eng.on_setpoint(t)
-        if eng is not None:
-            for cmd in eng.poll(t):
-                self.link.command_long(self.system_id, wire.AUTOPILOT_COMPONENT, cmd.command, cmd.params)
-                self._event(t, f"request: {cmd.label}")
-            self._engagement_events()
+            self._own_estimate = msg.estimate
+        self._command(t, u_ctrl, reasons)
         if self.detections == "vehicles" and self.state is not None and t - self.state.arrived <= vs.state_stale_s:
             p, v = self.state.value
             self._pub_state.put(wire.encode_state(agent=self.i, leader=False, step=self.k, t=t, position=p, velocity=v))
         if t >= self._next_report:
             self._next_report = t + 1.0
             self.out(self.progress_line(t))
+
+    def _received(self, t: float, msg, faults: list[str]) -> list:
+        """The neighbours' latest estimates, aged; one lost (staler than its limit) contributes no edge flow.
+
+        Losing neighbours the rest of G^f does without (connected, every follower reaching a leader
+        observer) re-initialises this follower's edge funnels and the consensus goes on; otherwise the
+        loss is a fault (``faults``): brake, and hand back if it lasts.
+        """
+        from protocol.messages import ConsensusMessage
+
+        vs = self.vehicles
+        received, stale = [], []
+        for j in self.neighbors:
+            got = self.nb.get(j)
+            age = math.inf if got is None else t - got.arrived
+            if age > vs.estimate_stale_s:
+                stale.append(j)
+                received.append(ConsensusMessage(follower=j, step=self.k, estimate=msg.estimate, drift=msg.drift,
+                                                 degree=len(self.sc.neighbors[j])))
+            else:
+                received.append(aged_message(got.value, step=self.k, age_s=age, period_s=self.dt,
+                                             max_age_s=vs.estimate_stale_s))
+        lost = frozenset(stale)
+        if lost != self.lost:
+            self._cut = safety.graph_after_loss(self.sc.neighbors, self.sc.leader_sets, lost) if lost else None
+            est = getattr(self.ctrl, "estimator", None)
+            if est is not None and self._cut is None:
+                est.reset(est.estimate)  # every edge funnel sized again from its error now (Table 1's rule)
+            names = ", ".join(f"f{j + 1}" for j in sorted(lost)) or "none"
+            self._event(t, f"neighbours lost: {names}; " + (self._cut or "consensus on the remaining graph, "
+                                                                         "edge funnels re-initialised"))
+            self.lost = lost
+        if self._cut is not None:
+            faults.append(f"neighbours lost: {self._cut}")
+        return received
+
+    def _command(self, t: float, u_ctrl, faults: list[str]) -> None:
+        """The safety policy's period: what is sent to the vehicle (or not), and the hand-back commands."""
+        from protocol import wire
+
+        vs, eng = self.vehicles, self.engagement
+        u = None
+        if u_ctrl is not None:
+            u, what = clamp_accel(u_ctrl, vs.accel_limit_mps2)
+            if what:
+                self.counts[what] += 1
+            if what == "nonfinite":
+                u = None
+                faults.append("the controller's command is not finite")
+        if eng is not None and eng.state == "link_lost":
+            faults.append(f"no vehicle heartbeat for {vs.heartbeat_timeout_s:g} s")
+        alarms = list(self.alarms)
+        if (self.engage and eng is not None and not eng.engaged and eng.requesting_since is not None
+                and t - eng.requesting_since > vs.engage_timeout_s and self.safety.state == safety.STARTING):
+            alarms.append(f"not engaged within {vs.engage_timeout_s:g} s of the first request ({eng.state})")
+        taken = None
+        if eng is not None and eng.state == "disengaged":
+            taken = "the vehicle left the engaged mode or disarmed (a pilot or a failsafe)"
+        v = self.gate.v if self.gate.v is not None else np.zeros(3)
+        before = self.safety.state
+        d = self.safety.step(t, faults=faults, alarms=alarms,
+                             controlling=u is not None and (not self.engage or (eng is not None and eng.engaged)),
+                             identified=self.identity is not None, in_hold=eng is not None and eng.in_hold(),
+                             taken_over=taken, exiting=self.exiting, speed=float(np.linalg.norm(v)))
+        self.decision = d
+        self.faults_now = faults
+        while self.safety.events:
+            self._event(*self.safety.events.pop(0))
+        if d.state != before and d.state == safety.HAND_BACK and eng is not None:
+            eng.stop(t, "handing back")
+        if d.reengage and self.identity is not None:
+            self._new_engagement(t)
+            eng = self.engagement
+        if d.request_hold and eng is not None:
+            self._send_command(t, eng.hold_command())
+        if d.command == "control" and u is not None:
+            sent = u
+        elif d.command != "none":
+            sent = safety.brake(v, vs.brake_time_constant_s, vs.accel_limit_mps2)
+        else:
+            sent = None
+        self.last_u = sent or (0.0, 0.0, 0.0)
+        applied = False
+        if sent is not None and self.identity is not None and (eng is None or eng.wants_setpoints):
+            self.link.send_setpoint(target_system=self.system_id, t=t, accel_world=sent)
+            self.counts["setpoints"] += 1
+            if eng is not None:
+                eng.on_setpoint(t)
+                applied = eng.engaged_mode()
+        self.gate.advance(self.dt, sent if applied else (0.0, 0.0, 0.0), applied)
+        if eng is not None:
+            for cmd in eng.poll(t):
+                self._send_command(t, cmd)
+            self._engagement_events()
+
+    def _send_command(self, t: float, cmd) -> None:
+        from protocol import wire
+
+        self.link.command_long(self.system_id, wire.AUTOPILOT_COMPONENT, cmd.command, cmd.params)
+        self._pending[cmd.command] = t
+        self._event(t, f"request: {cmd.label}")
 
     def _watch_rate(self, t: float) -> None:
         """Ask again for LOCAL_POSITION_NED at the control rate when it does not arrive at that rate."""
@@ -460,20 +618,6 @@ class FlightFollower:
         if t - self._interval_requested_at > 2.0 and len(w) < 0.8 * self.sc.run.control_rate_hz:
             self._request_interval(t)
 
-    def _hold(self, t: float, reasons: tuple) -> None:
-        held = bool(reasons)
-        was = bool(self.hold_reasons)
-        if held and not was:
-            self.holds += 1
-            self.hold_since = t
-            self._event(t, "hold (zero acceleration): " + "; ".join(reasons))
-        elif was and not held:
-            self.hold_s += t - self.hold_since
-            self._event(t, f"resumed after {t - self.hold_since:.2f} s of hold ({'; '.join(self.hold_reasons)})")
-        elif held and {r.split(" ")[0] for r in reasons} != {r.split(" ")[0] for r in self.hold_reasons}:
-            self._event(t, "hold: " + "; ".join(reasons))
-        self.hold_reasons = reasons
-
     def progress_line(self, t: float) -> str:
         st = self.last_status
         age = (t - self.state.arrived) if self.state else math.inf
@@ -482,33 +626,42 @@ class FlightFollower:
         if st is not None:
             extra = (f" e_d/rho_d={st.distance_error / st.distance_funnel:.2f}"
                      f" e_v/rho_v={st.velocity_error / st.velocity_funnel:.2f}")
-        return (f"@flight {self.name} t={t:.1f} engagement={eng} hold={'yes' if self.hold_reasons else 'no'} "
+        return (f"@flight {self.name} t={t:.1f} engagement={eng} safety={self.safety.state} "
                 f"state_age={age:.3f} |u|={math.sqrt(sum(c * c for c in self.last_u)):.2f}{extra}")
 
     def report(self, t: float) -> dict:
-        if self.hold_reasons:
-            self.hold_s += t - self.hold_since
-            self.hold_since = t
         return {
             "follower": self.name, "system_id": self.system_id, "autopilot": self.autopilot,
             "engagement": self.engagement.state if self.engagement else None,
-            "controller_steps": self.k, "holds": self.holds, "hold_s": round(self.hold_s, 3),
-            "holding_now": list(self.hold_reasons), "overruns": self.overruns,
+            "safety": self.safety.report(t), "alarms": self.alarms, "faults_now": self.faults_now,
+            "lost_neighbours": [f"f{j + 1}" for j in sorted(self.lost)],
+            "controller_steps": self.k, "overruns": self.overruns,
             "counts": dict(self.counts), "rejected": dict(self.rejected),
+            "state_rejected": dict(self.gate.rejected), "state_replaced": dict(self.gate.replaced),
             "link_rejected": dict(self.link.rejected), "link_sent": dict(self.link.sent),
             "link_received": dict(self.link.received),
             "controller": self.ctrl.report() if self.ctrl is not None else None,
         }
 
     def run(self, duration_s: float | None, stop, vehicle_timeout_s: float) -> int:
-        """The wall-clock loop; returns 0 when done, 3 when no vehicle answered within the timeout."""
+        """The wall-clock loop; returns 0 when done, 3 when no vehicle answered within the timeout.
+
+        ``stop()`` > 0 asks for an exit, which is a hand-back (the loop goes on until the policy has
+        handed the vehicle back, or ``hand_back_timeout_s`` and a period more); ``stop()`` > 1 exits at once.
+        """
         start = self.clock()
         next_t = start
         dt = self.dt
-        while not stop():
+        exit_by = math.inf
+        while True:
             now = self.clock()
             t = now - start
-            if duration_s is not None and t >= duration_s:
+            level = stop()
+            if not self.exiting and (level or (duration_s is not None and t >= duration_s)):
+                self.exiting = True
+                exit_by = t + self.vehicles.hand_back_timeout_s + 1.0
+                self._event(t, "exit asked: handing back" if level else "duration elapsed: handing back")
+            if level > 1 or t >= exit_by or (self.exiting and self.decision is not None and self.decision.done):
                 break
             if self.vehicle_seen_at is None and t > vehicle_timeout_s:
                 self._event(t, f"no vehicle HEARTBEAT from system {self.system_id} within {vehicle_timeout_s:g} s")
@@ -588,10 +741,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"refused: {err}", file=sys.stderr)
         return 2
     detections = args.detections or vehicles.detections
-    stopping = {"why": None}
+    stopping = {"why": None, "level": 0}
 
     def _on_signal(signum, _frame):
         stopping["why"] = f"signal {signum}"
+        stopping["level"] += 1  # the first one hands back, a second exits at once
 
     signal.signal(signal.SIGTERM, _on_signal)
     signal.signal(signal.SIGINT, _on_signal)
@@ -603,7 +757,9 @@ def main(argv: list[str] | None = None) -> int:
                        config_file=args.zenoh_config)
     sid = vehicles.system_id(i)
     try:
-        link = MavlinkLink(link_cfg.url, system=sid, component=wire.ONBOARD_COMPONENT, baud=link_cfg.baud, key=key)
+        # udpin: the first sender of the vehicle's heartbeat (signed, when signing is on) is the only peer
+        link = MavlinkLink(link_cfg.url, system=sid, component=wire.ONBOARD_COMPONENT, baud=link_cfg.baud, key=key,
+                           lock_to=(sid, wire.AUTOPILOT_COMPONENT))
     except (OSError, ValueError) as err:
         print(f"refused: cannot open {link_cfg.url}: {err}", file=sys.stderr)
         return 2
@@ -618,7 +774,7 @@ def main(argv: list[str] | None = None) -> int:
                   f"{', signed' if key else ''}), {sc.run.control_rate_hz:g} Hz, detections from {detections}, "
                   f"{'engage' if args.engage else 'stream only'}", flush=True)
             t0 = time.monotonic()
-            code = f.run(args.duration, lambda: stopping["why"] is not None, args.vehicle_timeout)
+            code = f.run(args.duration, lambda: stopping["level"], args.vehicle_timeout)
             t_end = time.monotonic() - t0
         finally:
             summary = f.report(t_end)

@@ -8,6 +8,14 @@ packed by :func:`protocol.wire.encode_setpoint` (the one place that builds it) w
 sequence numbers and signature. Receiving never blocks: :meth:`MavlinkLink.poll` drains what has
 arrived, drops what failed to parse or to authenticate, and counts it by reason.
 
+Who may talk on a UDP link. ``udpout`` takes datagrams only from the address it sends to; ``udpin``
+with ``lock_to=(system, component)`` answers nobody and drops everything but that sender's HEARTBEAT
+until one arrives (authenticated, on a signed link), then locks to the address it came from: other
+senders are dropped (``other_peer``) and never become recipients. (pymavlink's own ``udpin`` sends
+to every address it ever heard from.) Unknown message ids are dropped (``unknown_id``); on a signed
+link so is every frame without a verified signature, unknown ids included (pymavlink returns those
+before it checks any signature).
+
 Signing (MAVLink 2, optional per link): the 32-byte key comes from a file (:func:`read_key_file`),
 never from the command line, and is never logged. With a key, every incoming message must carry a
 valid signature with a timestamp newer than the last one of its stream (link id, system,
@@ -22,10 +30,12 @@ with one that verifies first and only then stores the timestamp (as the C librar
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import hmac
 import os
 import select
+import socket
 import stat
 import struct
 import time
@@ -189,8 +199,11 @@ class MavlinkLink:
     """
 
     def __init__(self, url: str, *, system: int, component: int, baud: int | None = None,
-                 key: bytes | None = None, link_id: int = 0):
+                 key: bytes | None = None, link_id: int = 0, lock_to: tuple[int, int] | None = None):
         self.url = url
+        self.lock_to = lock_to
+        self.peer: tuple[str, int] | None = None
+        """The one address a UDP link takes datagrams from (udpout: its destination; udpin: the locked peer)."""
         self.system = system
         self.component = component
         self.rejected: Counter = Counter()
@@ -210,6 +223,10 @@ class MavlinkLink:
         # wire.encode_setpoint packs with this endpoint: this link's sequence numbers and signature
         self.endpoint = wire.MavlinkEndpoint(system=system, component=component)
         self.endpoint.mav = self.mav
+        self._udp = url.startswith(("udpin:", "udpout:"))
+        if url.startswith("udpout:"):
+            host, port = url.split(":")[1:]
+            self.peer = (socket.gethostbyname(host), int(port))
 
     # -- receiving -------------------------------------------------------------
     def wait(self, timeout: float) -> bool:
@@ -226,6 +243,8 @@ class MavlinkLink:
 
     def poll(self, limit: int = 1000) -> list:
         """Every message that has arrived (never blocks); rejected frames are counted, not returned."""
+        if self._udp:
+            return self._poll_udp(limit)
         out = []
         for _ in range(limit):
             try:
@@ -237,14 +256,56 @@ class MavlinkLink:
                 continue
             if msg is None:
                 break
-            kind = msg.get_type()
-            if kind == "BAD_DATA":
-                reason = getattr(msg, "reason", "")
-                if "signature" not in str(reason):  # signature failures were counted by the guard
-                    self.rejected["bad_data"] += 1
+            if self._accept(msg):
+                out.append(msg)
+        return out
+
+    def _accept(self, msg) -> bool:
+        """Count ``msg`` as received, or as rejected by reason (False)."""
+        kind = msg.get_type()
+        if kind == "BAD_DATA":
+            if "signature" not in str(getattr(msg, "reason", "")):  # signature failures were counted by the guard
+                self.rejected["bad_data"] += 1
+            return False
+        if msg.get_msgId() < 0 or kind.startswith("UNKNOWN"):
+            self.rejected["unknown_id"] += 1
+            return False
+        if self.signed and not getattr(msg, "_signed", False):
+            self.rejected["unsigned"] += 1
+            return False
+        self.received[kind] += 1
+        return True
+
+    def _poll_udp(self, limit: int) -> list:
+        """:meth:`poll` on a UDP link: one datagram at a time, so each message's sender is known."""
+        sock, mav, out = self.conn.port, self.mav, []
+        for _ in range(limit):
+            try:
+                data, addr = sock.recvfrom(65535)
+            except OSError as err:
+                if err.errno in (errno.EAGAIN, errno.EWOULDBLOCK):
+                    break
+                continue  # ECONNREFUSED: an ICMP for an earlier datagram, nothing to read
+            if self.peer is not None and addr != self.peer:
+                self.rejected["other_peer"] += 1
                 continue
-            self.received[kind] += 1
-            out.append(msg)
+            try:
+                msgs = mav.parse_buffer(data) or []
+            except mav2.MAVError:
+                self.rejected["bad_data"] += 1
+                continue
+            for msg in msgs:
+                if not self._accept(msg):
+                    continue
+                if self.peer is None and self.lock_to is not None:
+                    if msg.get_type() != "HEARTBEAT" or (msg.get_srcSystem(), msg.get_srcComponent()) != self.lock_to:
+                        self.rejected["before_lock"] += 1
+                        continue
+                    self.peer = addr
+                    self.conn.clients = {addr}
+                elif self.peer is None:
+                    self.conn.clients.add(addr)  # no lock asked for: pymavlink's udpin
+                out.append(msg)
         return out
 
     @staticmethod

@@ -15,7 +15,7 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from protocol.vehicles import Vehicles
+from protocol.vehicles import Fault, Vehicles
 
 __all__ = [
     "Scenario",
@@ -221,6 +221,8 @@ class Scenario(_Section):
     controller: Controller = Controller()
     vehicles: Vehicles | None = None
     """Real-time flight's vehicle links and limits (protocol/vehicles.py, docs/flight.md); lockstep runs ignore it."""
+    faults: list[Fault] = []
+    """Faults the MAVLink vehicle simulator injects (protocol/vehicles.py, docs/flight.md); others ignore them."""
 
     @model_validator(mode="after")
     def _check(self) -> "Scenario":

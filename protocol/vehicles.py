@@ -25,11 +25,12 @@ from typing import Annotated, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 __all__ = ["VehicleLink", "Vehicles", "VehiclesError", "parse_vehicles", "load_vehicles", "parse_link",
-           "vehicles_file_for", "URL_SCHEMES"]
+           "vehicles_file_for", "URL_SCHEMES", "Fault", "FAULT_KINDS", "load_faults"]
 
 _VEHICLES_DIR = Path(__file__).resolve().parent.parent / "scenarios" / "vehicles"
 
 PosFloat = Annotated[float, Field(gt=0, allow_inf_nan=False)]
+NonNegFloat = Annotated[float, Field(ge=0, allow_inf_nan=False)]
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 
 URL_SCHEMES = ("udpin", "udpout", "tcp", "tcpin")
@@ -114,6 +115,33 @@ class Vehicles(_Section):
     """No vehicle HEARTBEAT for this long: the link is lost (reported; engagement starts over) [s]."""
     takeoff_altitude_m: PosFloat = 2.0
     """ArduCopter: MAV_CMD_NAV_TAKEOFF to this altitude before any acceleration setpoint counts [m]."""
+    brake_time_constant_s: PosFloat = 0.5
+    """Degraded: the brake u = -v / tau, clamped to accel_limit_mps2, damps the velocity to zero [s]."""
+    degraded_max_s: PosFloat = 3.0
+    """A bounded input fault (stale or rejected inputs) that lasts longer than this hands the vehicle back [s]."""
+    recover_s: PosFloat = 0.2
+    """Inputs clean for this long after a fault: recovered (the controller commands again) [s]."""
+    hand_back_timeout_s: PosFloat = 3.0
+    """Hand-back: the stream stops once the heartbeat shows the autopilot's hold mode, or after this long
+    without it (the autopilot's own offboard-loss failsafe then owns the vehicle) [s]."""
+    stopped_speed_mps: PosFloat = 0.2
+    """Hand-back without --engage (no mode may be commanded): brake until slower than this, then stop [m/s]."""
+    engage_timeout_s: PosFloat = 20.0
+    """Not engaged this long after the first engagement request (OFFBOARD refused ...): hand back [s]."""
+    reengage: bool = False
+    """The operator allows re-engagement after a hand-back, once its fault has cleared (alarms excepted)."""
+    gate_accel_mps2: PosFloat = 3.0
+    """Own-state jump gates: the acceleration the commands do not explain (disturbances, the autopilot's
+    tracking); outside our command the vehicle may add accel_limit_mps2 to it [m/s^2]."""
+    position_tolerance_m: PosFloat = 0.5
+    """Own-state position gate at zero age (navigation noise, latency) [m]."""
+    velocity_tolerance_mps: PosFloat = 1.0
+    """Own-state velocity gate at zero age (noise, a command change in flight over the latency) [m/s]."""
+    estimate_speed_mps: PosFloat = 10.0
+    """A neighbour's estimate p_j^d moving faster than this, or a drift D_j faster, is refused (flight.toml
+    measures up to ~4.5 m/s at start-up) [m/s]."""
+    estimate_spread_m: PosFloat = 30.0
+    """A neighbour's estimate farther than this from this follower's own is refused [m]."""
     detections: Literal["sim", "vehicles"] = "sim"
     """Where detections and leader observations come from: ``sim``, the sim server's sensor model on
     each follower's sensors key; ``vehicles``, the positions every vehicle (leaders included) reports
@@ -138,6 +166,89 @@ class Vehicles(_Section):
         if len(set(ids)) != len(ids):
             raise VehiclesError(f"vehicles.follower: system ids repeat ({ids})")
         return self
+
+
+FAULT_KINDS = {
+    # kind: (fields it needs, fields it may have)
+    "position_glitch": (("size_m", "samples"), ("seed",)),
+    "position_jump": (("size_m",), ("duration_s", "seed")),
+    "nan_field": (("fields", "duration_s"), ()),
+    "zero_velocity": (("duration_s",), ()),
+    "silence": (("duration_s",), ()),
+    "foreign_heartbeat": (("autopilot", "duration_s"), ("component",)),
+    "reboot": (("duration_s",), ()),
+    "reject_offboard": ((), ("duration_s",)),
+    "exit": (("signal",), ()),
+}
+"""What each fault kind of :class:`Fault` needs and may have (docs/flight.md lists what each does)."""
+
+
+class Fault(_Section):
+    """One fault the MAVLink vehicle simulator injects (``[[faults]]``; docs/flight.md, faults as data)."""
+
+    kind: Literal[tuple(FAULT_KINDS)]
+    follower: Annotated[int, Field(ge=1)]
+    """Whose vehicle (1-based)."""
+    at_s: NonNegFloat
+    """When, on the simulator's clock, from ``since`` [s]."""
+    since: Literal["start", "engaged"] = "start"
+    """``at_s`` counts from when the simulator started serving, or from when every vehicle was first
+    armed in OFFBOARD (a fault meant for a team in flight, whatever its start-up took)."""
+    size_m: PosFloat | None = None
+    """position_glitch / position_jump: the offset added to the reported position, in a seeded random
+    direction [m]."""
+    samples: Annotated[int, Field(ge=1)] | None = None
+    """position_glitch: how many LOCAL_POSITION_NED samples carry it."""
+    duration_s: PosFloat | None = None
+    """How long the fault lasts [s] (position_jump, reject_offboard: for good without it; reboot: the
+    time the vehicle is down)."""
+    fields: list[Literal["x", "y", "z", "vx", "vy", "vz"]] | None = None
+    """nan_field: the LOCAL_POSITION_NED fields sent as NaN."""
+    autopilot: Literal["ardupilot", "generic"] | None = None
+    """foreign_heartbeat: what the foreign (unsigned) heartbeat, sent with the vehicle's system id, claims."""
+    component: Annotated[int, Field(ge=0, le=255)] | None = None
+    """foreign_heartbeat: its component id (default 1, the autopilot's)."""
+    signal: Literal["TERM", "INT", "KILL"] | None = None
+    """exit: the signal sent to the follower process on the other end of the vehicle's link."""
+    seed: Annotated[int, Field(ge=0)] | None = None
+    """The direction's seed (default: the run's seed and the fault's index)."""
+
+    @model_validator(mode="after")
+    def _fields_of_kind(self) -> "Fault":
+        need, may = FAULT_KINDS[self.kind]
+        for name in need:
+            if getattr(self, name) is None:
+                raise ValueError(f"{name}: a {self.kind} fault needs it")
+        for name in ("size_m", "samples", "duration_s", "fields", "autopilot", "component", "signal", "seed"):
+            if getattr(self, name) is not None and name not in need + may:
+                raise ValueError(f"{name}: not a field of a {self.kind} fault")
+        return self
+
+
+def load_faults(scenario, path: str | Path | None = None) -> list[Fault]:
+    """The faults to inject: from ``path`` (a TOML file of ``[[faults]]`` only), else the scenario's own."""
+    if path is None:
+        faults = list(getattr(scenario, "faults", []))
+    else:
+        p = Path(path)
+        try:
+            data = tomllib.loads(p.read_text())
+        except FileNotFoundError:
+            raise VehiclesError(f"faults: no file {p}") from None
+        except tomllib.TOMLDecodeError as err:
+            raise VehiclesError(f"faults {p}: not valid TOML: {err}") from None
+        if set(data) - {"faults"} or not isinstance(data.get("faults", []), list):
+            raise VehiclesError(f"faults {p}: expected [[faults]] entries only, got {sorted(data)}")
+        faults = []
+        for k, entry in enumerate(data.get("faults", [])):
+            try:
+                faults.append(Fault.model_validate(entry))
+            except ValidationError as err:
+                raise VehiclesError(_format(err, f"faults[{k + 1}]")) from None
+    for k, f in enumerate(faults):
+        if f.follower > scenario.team.followers:
+            raise VehiclesError(f"faults[{k + 1}].follower: {f.follower} is not in 1..{scenario.team.followers}")
+    return faults
 
 
 def parse_link(text: str, *, baud: int | None = None) -> VehicleLink:

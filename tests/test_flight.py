@@ -11,6 +11,7 @@ bounded, rates are asserted with a tolerance, and the measured numbers are writt
 from __future__ import annotations
 
 import json
+import math
 import os
 import re
 import select
@@ -26,9 +27,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from agents import safety
 from agents.autopilot import ArduCopterEngagement, Px4Engagement, make_engagement, recognise
 from agents.flight import aged_message, clamp_accel, routes_here, without_zenoh_link
 from protocol.messages import ConsensusMessage
+from protocol.scenario import load_scenario
+from protocol.vehicles import VehiclesError, load_faults, parse_vehicles
 
 ROOT = Path(__file__).resolve().parent.parent
 PY = sys.executable
@@ -144,6 +148,239 @@ def test_clamp_and_aged_neighbour_and_link_routing():
     assert without_zenoh_link(["--follower", "f1", "--link", "zenoh", "--run-id", "r"]) == ["--follower", "f1",
                                                                                            "--run-id", "r"]
     assert without_zenoh_link(["--link=zenoh", "--follower", "f2"]) == ["--follower", "f2"]
+
+
+# ---- the safety policy and its gates (agents/safety.py) --------------------------------------------
+LIMITS = parse_vehicles({})
+DT = 0.02
+
+
+def test_brake_damps_the_velocity_within_the_limit_and_never_coasts_at_speed():
+    v = np.array([3.0, -2.0, 1.0])
+    for _ in range(int(3.0 / DT)):  # a double integrator under the brake, 3 s
+        u = np.array(safety.brake(v, LIMITS.brake_time_constant_s, LIMITS.accel_limit_mps2))
+        assert np.linalg.norm(u) <= LIMITS.accel_limit_mps2 * (1 + 1e-12)
+        if np.linalg.norm(v) > 0.05:  # at speed: a real deceleration, against the velocity
+            assert np.dot(u, v) < -0.05 * np.linalg.norm(v) ** 2
+        v = v + u * DT
+    assert np.linalg.norm(v) < 0.05
+    assert safety.brake((math.nan, 0.0, 0.0), 0.5, 8.0) == (0.0, 0.0, 0.0)
+
+
+def _gate():
+    return safety.OwnStateGate(accel_limit=LIMITS.accel_limit_mps2, gate_accel=LIMITS.gate_accel_mps2,
+                               position_tolerance=LIMITS.position_tolerance_m,
+                               velocity_tolerance=LIMITS.velocity_tolerance_mps)
+
+
+def _fly(gate, p, v, t, seconds, *, glitch=None, velocity=None):
+    """Samples of a vehicle at constant velocity ``v`` every DT (the gate dead-reckons with u = 0)."""
+    accepted = []
+    for _ in range(int(round(seconds / DT))):
+        t += DT
+        p = p + v * DT
+        sample = p if glitch is None else p + glitch
+        got = gate.offer(sample, v if velocity is None else velocity, t)
+        accepted.append(got)
+        gate.advance(DT, (0.0, 0.0, 0.0), True)
+    return p, t, accepted
+
+
+def test_own_state_gate_refuses_glitches_and_jumps_and_takes_the_vehicle_back_after_them():
+    gate = _gate()
+    p, v = np.array([1.0, 2.0, 3.0]), np.array([0.5, 0.0, 0.0])
+    p, t, _ = _fly(gate, p, v, 0.0, 1.0)
+    for size in (1e6, 3e38):  # the issue's glitches: five samples each
+        p, t, got = _fly(gate, p, v, t, 5 * DT, glitch=np.array([size, 0.0, 0.0]))
+        assert got == [None] * 5
+        p, t, got = _fly(gate, p, v, t, DT)
+        assert got[0] is not None and np.allclose(got[0][0], p)  # the next genuine sample is taken
+    assert gate.rejected["position_jump"] == 10
+    # +1000 m for 2 s: refused throughout (the gate grows from the acceleration limit, far below 1000 m)
+    p, t, got = _fly(gate, p, v, t, 2.0, glitch=np.array([0.0, 1000.0, 0.0]))
+    assert all(g is None for g in got)
+    p, t, got = _fly(gate, p, v, t, DT)
+    assert got[0] is not None
+    # a permanent 20 m jump: still refused 3 s later (degraded_max_s: the follower has handed back by then)
+    p, t, got = _fly(gate, p, v, t, 3.0, glitch=np.array([0.0, 0.0, 20.0]))
+    assert all(g is None for g in got)
+    # a genuine motion the gate did not predict (a 1 m/s^2 push for 1 s without samples) is taken
+    gate2 = _gate()
+    p2, t2, _ = _fly(gate2, np.zeros(3), np.zeros(3), 0.0, 0.5)
+    for _ in range(50):
+        gate2.advance(DT, (0.0, 0.0, 0.0), True)
+    assert gate2.offer(p2 + np.array([0.5, 0.0, 0.0]), (1.0, 0.0, 0.0), t2 + 1.0) is not None
+    # a non-finite position is refused and counted; the vehicle's clock going back is a reboot
+    assert gate.offer((math.nan, 0.0, 0.0), v, t + DT) is None and gate.rejected["position_nonfinite"] == 1
+    assert gate.offer(p + v * DT, v, t + DT) is not None
+    assert gate.offer(p, v, t) is None and gate.rejected["out_of_order"] == 1
+    assert not gate.rebooted and gate.offer(p, v, 0.1) is not None and gate.rebooted
+
+
+def test_own_state_gate_replaces_nan_and_all_zero_velocity_fields_by_position_differences():
+    gate = _gate()
+    v = np.array([0.4, -0.3, 0.1])
+    p, t, _ = _fly(gate, np.zeros(3), v, 0.0, 0.5)
+    p, t, got = _fly(gate, p, v, t, 1.0, velocity=(math.nan, math.nan, math.nan))
+    assert all(g is not None and np.allclose(g[1], v) for g in got)  # every message used, not refused
+    p, t, got = _fly(gate, p, v, t, 1.0, velocity=(0.0, 0.0, 0.0))  # a position-only estimator
+    assert all(g is not None and np.allclose(g[1], v) for g in got)
+    p, t, got = _fly(gate, p, v, t, DT, velocity=(0.4, math.nan, 0.1))  # one field: only it replaced
+    assert np.allclose(got[0][1], v)
+    assert dict(gate.replaced) == {"velocity_nonfinite": 51, "velocity_zero_fields": 50} and not gate.rejected
+    # a velocity that jumps by more than the gate allows is refused
+    assert gate.offer(p + v * DT, v + np.array([5.0, 0.0, 0.0]), t + DT) is None
+    assert gate.rejected["velocity_jump"] == 1
+
+
+def test_estimate_gate_finite_degree_bounded_and_plausible_steps():
+    g = safety.EstimateGate(degree=2, speed=LIMITS.estimate_speed_mps, spread=LIMITS.estimate_spread_m,
+                            tolerance=LIMITS.position_tolerance_m, period_s=DT)
+    own = np.zeros(3)
+    e, d = np.array([1.0, 0.0, 0.0]), np.array([0.01, 0.0, 0.0])
+    assert g.refusal(0.0, e, d, 2, own) is None
+    assert g.refusal(0.02, e + [math.nan, 0, 0], d, 2, own) == "estimate_nonfinite"
+    assert g.refusal(0.02, e, d, 3, own) == "estimate_wrong_degree"
+    assert g.refusal(0.02, e, d * 100, 2, own) == "estimate_drift_implausible"  # 50 m/s
+    assert g.refusal(0.02, e + [40.0, 0, 0], d, 2, own) == "estimate_out_of_bounds"
+    assert g.refusal(0.02, e + [5.0, 0, 0], d, 2, own) == "estimate_jump"  # 5 m in 20 ms
+    assert g.refusal(0.04, e + [0.05, 0, 0], d, 2, own) is None  # 2.5 m/s: plausible
+    assert g.refusal(1.04, e + [5.0, 0, 0], d, 2, own) is None  # 5 m a second later: plausible again
+
+
+def test_graph_after_loss_on_the_papers_graph_and_a_path():
+    paper = load_scenario("paper")
+    for j in range(5):  # the paper's G^f survives the loss of any one follower
+        assert safety.graph_after_loss(paper.neighbors, paper.leader_sets, {j}) is None, j
+    why = safety.graph_after_loss(paper.neighbors, paper.leader_sets, {0, 3})  # f1 and f4: f3 is cut off
+    assert why == "G^f without f1, f4 is not connected (f3 cut off)"
+    path = [[1], [0, 2], [1]]
+    assert safety.graph_after_loss(path, [[0], [1], [2]], {1}) == "G^f without f2 is not connected (f3 cut off)"
+    assert safety.graph_after_loss(path, [[0], [1], [2]], {0}) is None
+    assert safety.graph_after_loss(path, [[], [], [2]], {2}) == "no follower left without f3 observes a leader"
+
+
+def _step(policy, t, **kw):
+    args = dict(faults=[], alarms=[], controlling=True, identified=True, in_hold=False, taken_over=None,
+                exiting=False, speed=1.0)
+    args.update(kw)
+    return policy.step(t, **args)
+
+
+def _run(policy, t0, t1, **kw):
+    """Periods from t0 to t1 with the same inputs; the decisions."""
+    return [_step(policy, t0 + k * DT, **kw) for k in range(int(round((t1 - t0) / DT)))]
+
+
+def test_policy_degraded_brakes_then_recovers_when_the_inputs_are_clean():
+    pol = safety.SafetyPolicy(LIMITS, may_command=True)
+    assert _step(pol, 0.0, controlling=False).command == "brake" and pol.state == "starting"
+    assert _step(pol, 0.02).state == "engaged"
+    assert {d.command for d in _run(pol, 0.04, 1.0)} == {"control"}
+    ds = _run(pol, 1.0, 2.0, faults=["own state 0.26 s old"])
+    assert {(d.state, d.command) for d in ds} == {("degraded", "brake")} and not any(d.request_hold for d in ds)
+    ds = _run(pol, 2.0, 2.4)  # clean: recovered after recover_s (0.2 s)
+    first = next(k for k, d in enumerate(ds) if d.state == "recovered")
+    assert abs(first * DT - LIMITS.recover_s) <= DT + 1e-9 and ds[-1].command == "control"
+    (ep,) = pol.episodes
+    assert ep["outcome"] == "recovered" and abs(ep["lasted_s"] - (1.0 + LIMITS.recover_s)) < 2 * DT
+
+
+def test_policy_hands_back_after_degraded_max_and_stops_streaming_once_the_hold_is_confirmed():
+    pol = safety.SafetyPolicy(LIMITS, may_command=True)
+    _run(pol, 0.0, 1.0)
+    ds = _run(pol, 1.0, 1.0 + LIMITS.degraded_max_s + 0.5, faults=["own state 0.3 s old"])
+    k = next(k for k, d in enumerate(ds) if d.state == "hand_back")
+    assert abs(k * DT - LIMITS.degraded_max_s) <= DT + 1e-9
+    assert ds[k].request_hold and ds[k].command == "brake"
+    holds = [d.request_hold for d in _run(pol, 4.5, 5.5, faults=["own state"])]
+    assert sum(holds) == 1  # retried once a second until confirmed
+    d = _step(pol, 5.5, faults=["own state"], in_hold=True)
+    assert (d.state, d.command, d.done) == ("handed_back", "none", True)
+    assert {x.command for x in _run(pol, 5.52, 8.0)} == {"none"}  # no re-engagement without the operator
+    assert pol.episodes[-1]["outcome"] == "handed back"
+
+
+def test_policy_alarms_exit_take_over_and_an_unconfirmed_hold():
+    pol = safety.SafetyPolicy(LIMITS, may_command=True)
+    _run(pol, 0.0, 1.0)
+    d = _step(pol, 1.0, alarms=["the vehicle's heartbeat changed"])
+    assert (d.state, d.request_hold, d.command) == ("hand_back", True, "brake")
+    ds = _run(pol, 1.02, 1.0 + LIMITS.hand_back_timeout_s + 0.1)
+    assert ds[-1].state == "handed_back" and "not confirmed" in pol.events[-1][1]
+    pol = safety.SafetyPolicy(LIMITS, may_command=True)
+    _run(pol, 0.0, 1.0)
+    d = _step(pol, 1.0, taken_over="the vehicle left the engaged mode")  # a pilot: no command, no fight
+    assert (d.state, d.request_hold, d.command) == ("handed_back", False, "none")
+    pol = safety.SafetyPolicy(LIMITS, may_command=True)
+    _run(pol, 0.0, 1.0)
+    assert _step(pol, 1.0, exiting=True).state == "hand_back"
+    assert _step(pol, 1.02, exiting=True, in_hold=True).done
+    pol = safety.SafetyPolicy(LIMITS, may_command=True)
+    assert _step(pol, 0.0, exiting=True, identified=False, controlling=False).done  # nothing to hand back
+    pol = safety.SafetyPolicy(LIMITS, may_command=False)  # stream only: brake to a stop, command nothing
+    _run(pol, 0.0, 1.0)
+    ds = _run(pol, 1.0, 1.5, exiting=True, speed=1.0)
+    assert {(d.state, d.request_hold) for d in ds} == {("hand_back", False)}
+    assert _step(pol, 1.5, exiting=True, speed=0.1).done
+
+
+def test_policy_reengages_only_when_the_operator_allows_it_and_never_after_an_alarm():
+    allowed = LIMITS.model_copy(update={"reengage": True})
+    pol = safety.SafetyPolicy(allowed, may_command=True)
+    _run(pol, 0.0, 1.0)
+    _run(pol, 1.0, 4.5, faults=["detections 0.6 s old"])
+    _step(pol, 4.5, faults=["detections"], in_hold=True)
+    assert pol.state == "handed_back"
+    ds = _run(pol, 4.52, 5.0, controlling=False)
+    assert any(d.reengage for d in ds) and pol.state == "starting"
+    assert _step(pol, 5.0).state == "recovered"
+    pol = safety.SafetyPolicy(allowed, may_command=True)
+    _run(pol, 0.0, 1.0)
+    _step(pol, 1.0, alarms=["the vehicle rebooted"])
+    _step(pol, 1.02, in_hold=True)
+    assert not any(d.reengage for d in _run(pol, 1.04, 3.0, controlling=False)) and pol.state == "handed_back"
+
+
+def test_hold_modes_and_stop():
+    e = Px4Engagement(engage=True)
+    cmd = e.hold_command()
+    assert (cmd.command, cmd.params) == (176, (1, 4, 3))
+    _hb(e, 0.0, armed=True, mode=PX4_HOLD)
+    assert e.in_hold()
+    _hb(e, 0.5, armed=True, mode=PX4_OFFBOARD)
+    assert not e.in_hold()
+    e.stop(1.0, "handing back")
+    assert e.poll(5.0) == [] and e.state == "stopped"
+    _hb(e, 6.0, armed=True, mode=PX4_HOLD)  # our own hold: not a take-over
+    assert e.state == "stopped" and e.in_hold()
+    a = ArduCopterEngagement(engage=True, takeoff_altitude_m=2.0)
+    assert a.hold_command().params == (1, 17)
+    a.on_heartbeat(0.0, base_mode=1 | ARMED, custom_mode=17)
+    assert a.in_hold()
+
+
+def test_faults_are_validated_data(tmp_path):
+    sc = load_scenario("flight")
+    f = tmp_path / "faults.toml"
+    f.write_text('[[faults]]\nkind = "position_glitch"\nfollower = 2\nat_s = 3.0\nsize_m = 1e6\nsamples = 5\n'
+                 '[[faults]]\nkind = "exit"\nfollower = 1\nsince = "engaged"\nat_s = 1\nsignal = "TERM"\n')
+    got = load_faults(sc, f)
+    assert [(x.kind, x.follower, x.since) for x in got] == [("position_glitch", 2, "start"), ("exit", 1, "engaged")]
+    cases = {
+        'kind = "position_glitch"\nfollower = 1\nat_s = 1\nsize_m = 1.0': "faults[1].samples: a position_glitch fault needs it",
+        'kind = "silence"\nfollower = 1\nat_s = 1\nduration_s = 1\nsize_m = 2.0': "faults[1].size_m: not a field of a silence fault",
+        'kind = "silence"\nfollower = 4\nat_s = 1\nduration_s = 1': "faults[1].follower: 4 is not in 1..3",
+        'kind = "nan_field"\nfollower = 1\nat_s = 1\nduration_s = 1\nfields = ["w"]': "faults[1].fields[1]",
+        'kind = "exit"\nfollower = 1\nat_s = -1\nsignal = "TERM"': "faults[1].at_s",
+        'kind = "meteor"\nfollower = 1\nat_s = 1': "faults[1].kind",
+    }
+    for body, expected in cases.items():
+        f.write_text("[[faults]]\n" + body + "\n")
+        with pytest.raises(VehiclesError) as err:
+            load_faults(sc, f)
+        assert expected in str(err.value), (expected, str(err.value))
+    assert load_faults(sc) == []
 
 
 # ---- processes -------------------------------------------------------------------------------

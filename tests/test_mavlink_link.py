@@ -273,3 +273,79 @@ def test_tcp_and_serial_links():
         link.close()
         os.close(master)
         os.close(slave)
+
+
+def _unknown_id_frame(system=1, component=1, msg_id=0xABCDE) -> bytes:
+    """A MAVLink 2 frame, unsigned, of a message id no dialect defines (pymavlink returns those before any
+    signature check)."""
+    payload = b"\x01\x02\x03"
+    head = bytes([0xFD, len(payload), 0, 0, 7, system, component]) + msg_id.to_bytes(3, "little")
+    return head + payload + b"\x00\x00"
+
+
+def test_signed_link_drops_unsigned_unknown_ids_and_every_link_drops_unknown_ids():
+    key = os.urandom(32)
+    port = _free_udp_port()
+    vehicle = MavlinkLink(f"udpin:127.0.0.1:{port}", system=1, component=1, key=key)
+    raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        for _ in range(3):
+            raw.sendto(_unknown_id_frame(), ("127.0.0.1", port))
+        raw.sendto(_heartbeat(_signed_packer(key)), ("127.0.0.1", port))
+        got = _collect(vehicle, {"HEARTBEAT"})
+        assert [m.get_type() for m in got] == ["HEARTBEAT"] and vehicle.rejected["unknown_id"] == 3
+    finally:
+        raw.close()
+        vehicle.close()
+
+
+def test_udpin_locks_to_the_first_sender_of_the_vehicles_heartbeat_and_ignores_the_rest():
+    """A follower on udpin: nothing is sent before the vehicle is heard; then only the vehicle's address
+    gets our frames, and a stranger's datagrams (1000 one-byte ones included) are dropped and counted."""
+    port = _free_udp_port()
+    follower = MavlinkLink(f"udpin:127.0.0.1:{port}", system=1, component=191, lock_to=(1, 1))
+    vehicle = MavlinkLink(f"udpout:127.0.0.1:{port}", system=1, component=1)
+    stranger = MavlinkLink(f"udpout:127.0.0.1:{port}", system=1, component=1)
+    camera = MavlinkLink(f"udpout:127.0.0.1:{port}", system=1, component=100)
+    try:
+        follower.send_heartbeat()  # nobody to send to yet
+        camera.send_heartbeat(type=mav2.MAV_TYPE_CAMERA, autopilot=mav2.MAV_AUTOPILOT_INVALID)  # not the vehicle's
+        stranger.send_local_position(0.0, (0, 0, 0), (0, 0, 0))
+        assert _wait_counter(follower, "before_lock", 2) == [] and follower.peer is None
+        vehicle.send_heartbeat(type=mav2.MAV_TYPE_QUADROTOR, autopilot=mav2.MAV_AUTOPILOT_PX4)
+        got = _collect(follower, {"HEARTBEAT"})
+        assert [m.get_type() for m in got] == ["HEARTBEAT"]
+        assert follower.peer == ("127.0.0.1", vehicle.conn.port.getsockname()[1])
+        for _ in range(1000):
+            stranger.write(b"x")
+        stranger.send_heartbeat(type=mav2.MAV_TYPE_QUADROTOR, autopilot=mav2.MAV_AUTOPILOT_ARDUPILOTMEGA)
+        assert _wait_counter(follower, "other_peer", 1001) == []
+        follower.send_setpoint(target_system=1, t=0.0, accel_world=(0.0, 0.0, 0.0))
+        assert [m.get_type() for m in _collect(vehicle, {"SET_POSITION_TARGET_LOCAL_NED"})] == [
+            "SET_POSITION_TARGET_LOCAL_NED"]
+        stranger.wait(0.3)
+        assert stranger.poll() == []  # the stranger never became a recipient
+    finally:
+        for link in (follower, vehicle, stranger, camera):
+            link.close()
+
+
+def test_udpout_takes_datagrams_only_from_its_destination():
+    port = _free_udp_port()
+    vehicle = MavlinkLink(f"udpin:127.0.0.1:{port}", system=1, component=1, lock_to=(1, 191))
+    follower = MavlinkLink(f"udpout:127.0.0.1:{port}", system=1, component=191)
+    raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        follower.send_heartbeat()
+        assert [m.get_type() for m in _collect(vehicle, {"HEARTBEAT"})] == ["HEARTBEAT"]
+        m = mav2.MAVLink(None, srcSystem=1, srcComponent=1)
+        raw.sendto(m.heartbeat_encode(mav2.MAV_TYPE_QUADROTOR, mav2.MAV_AUTOPILOT_GENERIC, 0, 0, 0).pack(m),
+                   follower.conn.port.getsockname())
+        assert _wait_counter(follower, "other_peer", 1) == []
+        vehicle.send_heartbeat(type=mav2.MAV_TYPE_QUADROTOR, autopilot=mav2.MAV_AUTOPILOT_PX4)
+        got = _collect(follower, {"HEARTBEAT"})
+        assert [MavlinkLink.heartbeat_of(x).autopilot for x in got] == [mav2.MAV_AUTOPILOT_PX4]
+    finally:
+        raw.close()
+        follower.close()
+        vehicle.close()

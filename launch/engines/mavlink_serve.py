@@ -32,6 +32,8 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--host", default="127.0.0.1", help="address the vehicles' UDP ports bind to")
     ap.add_argument("--ports", default=None, help="comma-separated UDP port per follower (overrides the table)")
     ap.add_argument("--base-port", type=int, default=None, help="follower i (1-based) on BASE + i - 1")
+    ap.add_argument("--faults", default=None, metavar="FILE",
+                    help="a TOML file of [[faults]] to inject (default: the scenario's own list; docs/flight.md)")
     ap.add_argument("--signing-key-file", default=None, metavar="FILE",
                     help="sign every vehicle link with the key in FILE (else each link's from the table)")
     ap.add_argument("--listen", action="append", default=[], metavar="ENDPOINT", help="Zenoh peer mode: listen here")
@@ -68,11 +70,12 @@ def main(argv: list[str] | None = None) -> int:
     from protocol.keys import RunKeys
     from protocol.mavlink_link import SigningError, read_key_file
     from protocol.scenario import ScenarioError, load_scenario
-    from protocol.vehicles import VehiclesError, load_vehicles
+    from protocol.vehicles import VehiclesError, load_faults, load_vehicles
 
     try:
         sc = load_scenario(args.scenario)
         vehicles = load_vehicles(sc, args.vehicles)
+        faults = load_faults(sc, args.faults)
         run_keys = RunKeys(args.run_id)
         n = sc.team.followers
         ports = _ports(args, vehicles, n)
@@ -106,7 +109,8 @@ def main(argv: list[str] | None = None) -> int:
     with zenoh.open(cfg) as session:
         try:
             server = MavlinkServer(sc, vehicles, seed=seed, ports=ports, host=args.host,
-                                   keys_by_follower=keys_by_follower, session=session, run_keys=run_keys)
+                                   keys_by_follower=keys_by_follower, session=session, run_keys=run_keys,
+                                   faults=faults, log=lambda text: print(f"@fault {text}", flush=True))
         except OSError as err:
             print(f"refused: cannot bind the vehicle ports {ports}: {err}", file=sys.stderr)
             return 2
@@ -142,6 +146,7 @@ def main(argv: list[str] | None = None) -> int:
                                       if rec.contained_now and server.all_offboard_at is not None else None),
         "server_overruns": server.overruns,
         "vehicles": [v.report(configured) for v in server.vehicles],
+        "faults": [f.report() for f in server.injected],
         "stopped_by": stopping["why"],
     }
     summary = rec.summary(wall_s=wall, counters={}, status="failed" if error else "ok", error=error, extra=extra)
