@@ -220,6 +220,8 @@ class SafetyPolicy:
         self.state = STARTING
         self.since = 0.0
         self.events: list[tuple[float, str]] = []
+        """Transitions not yet reported (the caller drains them)."""
+        self.history: list[str] = []
         self.episodes: list[dict] = []
         """Every fault episode: start, end [s], what, and how it ended (recovered / handed back)."""
         self.cause = ""
@@ -230,6 +232,7 @@ class SafetyPolicy:
 
     def _to(self, t: float, state: str, why: str) -> None:
         self.events.append((t, f"safety: {self.state} -> {state} ({why})"))
+        self.history.append(f"{t:.3f} {self.state} -> {state} ({why})")
         if state in (DEGRADED, HAND_BACK) and self.state not in (DEGRADED, HAND_BACK):
             self.episodes.append({"start_s": round(t, 3), "what": why, "end_s": None, "outcome": None})
         if self.episodes and self.episodes[-1]["end_s"] is None and state in (RECOVERED, HANDED_BACK):
@@ -303,4 +306,4 @@ class SafetyPolicy:
 
     def report(self, t: float) -> dict:
         return {"state": self.state, "since_s": round(self.since, 3), "cause": self.cause,
-                "episodes": self.episodes, "transitions": [f"{tt:.3f} {text}" for tt, text in self.events]}
+                "episodes": self.episodes, "transitions": self.history}

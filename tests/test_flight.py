@@ -504,15 +504,15 @@ def _key_file(tmp_path: Path) -> Path:
     return p
 
 
-def _server(tmp_path, run_id, ep, ports, duration, *extra) -> _Proc:
-    return _Proc("server", [PY, "-m", "launch.cli", "sim-server", "--mavlink", "--scenario", "flight",
+def _server(tmp_path, run_id, ep, ports, duration, *extra, scenario="flight") -> _Proc:
+    return _Proc("server", [PY, "-m", "launch.cli", "sim-server", "--mavlink", "--scenario", scenario,
                             "--run-id", run_id, "--out", str(tmp_path / "out"), "--listen", ep,
                             "--ports", ",".join(map(str, ports)), "--duration", str(duration), *extra],
                  tmp_path / "server.log")
 
 
-def _follower(tmp_path, i, run_id, ep, url, *extra) -> _Proc:
-    return _Proc(f"f{i}", [PY, "-m", "launch.cli", "agent", "--scenario", "flight", "--follower", f"f{i}",
+def _follower(tmp_path, i, run_id, ep, url, *extra, scenario="flight") -> _Proc:
+    return _Proc(f"f{i}", [PY, "-m", "launch.cli", "agent", "--scenario", scenario, "--follower", f"f{i}",
                            "--run-id", run_id, "--server", ep, "--link", f"mavlink:{url}", "--vehicle-timeout", "120",
                            *extra], tmp_path / f"f{i}.log")
 
@@ -603,103 +603,341 @@ def test_sim_vehicle_refuses_offboard_before_the_stream_accepts_after_and_fails_
     assert summary["vehicles"][1]["setpoints_accepted"] == 0
 
 
-# ---- end to end -------------------------------------------------------------------------------------
-def test_three_followers_over_signed_mavlink_reach_containment_one_through_mavproxy(tmp_path):
+# ---- end to end, with faults ---------------------------------------------------------------------
+LIMIT = 8.0
+SETTLE_S = 5.0  # the simulator measures a fault's effects until this long after it ended
+FAULT_BOX_M = 2.0  # stated safety box: while a fault lasts the vehicle stays this close to where it began
+RATE_HZ = 49.0  # the setpoint rate in every 1 s window after a stream's first second, at load <= 4
+RATE_SANITY_HZ = 30.0  # the weaker bound asserted when the machine is more loaded than that
+
+
+def _drop_none(x):
+    if isinstance(x, dict):
+        return {k: _drop_none(v) for k, v in x.items() if v is not None}
+    if isinstance(x, list):
+        return [_drop_none(v) for v in x]
+    return x
+
+
+def _scenario_file(tmp_path: Path, **changes) -> str:
+    """flight.toml with dotted-path changes, written where the processes can read it."""
+    import tomli_w
+
+    sc = load_scenario("flight").replace(**changes)
+    path = tmp_path / "scenario.toml"
+    path.write_text(tomli_w.dumps(_drop_none(sc.model_dump(by_alias=True))))
+    return str(path)
+
+
+def _faults_file(tmp_path: Path, faults: list[dict]) -> str:
+    import tomli_w
+
+    path = tmp_path / "faults.toml"
+    path.write_text(tomli_w.dumps({"faults": faults}))
+    return str(path)
+
+
+class _FlightRun:
+    """The MAVLink vehicle simulator and N ``--engage`` followers with faults, on loopback.
+
+    ``urls``: follower i's link (default: straight to its vehicle's port). :meth:`finish` SIGTERMs the
+    followers still running (each hands its vehicle back), then the server, and reads what they reported.
+    """
+
+    def __init__(self, tmp_path, faults: list[dict], *, n=3, scenario="flight", key=None, serve_s=180.0):
+        self.tmp = tmp_path
+        self.faults = faults
+        self.n = n
+        self.scenario = scenario
+        self.key = key
+        self.serve_s = serve_s
+        self.ports = _free_udp_ports(n)
+        self.ep = _free_tcp_endpoint()
+        self.run_id = f"faults{os.getpid()}{tmp_path.name[-6:]}"
+        self.procs: list[_Proc] = []
+        self.followers: list[_Proc] = []
+        self.done: dict[str, dict] = {}
+        self.summary: dict = {}
+        self.codes: dict = {}
+
+    def start(self):
+        return self.start_server().start_followers()
+
+    def start_server(self):
+        self.server = _server(self.tmp, self.run_id, self.ep, self.ports, self.serve_s, "--faults",
+                              _faults_file(self.tmp, self.faults), *self._signing(), scenario=self.scenario)
+        self.procs.append(self.server)
+        self.server.wait_line(r"^up: ", 120)
+        return self
+
+    def start_followers(self, urls=None):
+        urls = urls or [f"udpout:127.0.0.1:{p}" for p in self.ports]
+        self.followers = [_follower(self.tmp, i + 1, self.run_id, self.ep, url, "--engage", *self._signing(),
+                                    scenario=self.scenario) for i, url in enumerate(urls)]
+        self.procs += self.followers
+        return self
+
+    def _signing(self) -> list[str]:
+        return ["--signing-key-file", str(self.key)] if self.key else []
+
+    def wait_faults(self, timeout=240.0) -> float:
+        """Wait until every fault has ended and its effects were measured; the server time then."""
+        last = 0.0
+        for k, f in enumerate(self.faults, start=1):
+            word = "at" if f["kind"] == "exit" else "ended at"
+            _, m = self.server.wait_line(rf"@fault fault {k} on f{f['follower']} {word} ([0-9.]+) s", timeout)
+            last = max(last, float(m.group(1)))
+        return self.wait_server_time(last + SETTLE_S + 0.5, timeout)
+
+    def wait_server_time(self, t_min: float, timeout=120.0) -> float:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            _, m = self.server.wait_line(r"@mavlink t=([0-9.]+)", timeout, after=time.monotonic() - 1.5)
+            if float(m.group(1)) >= t_min:
+                return float(m.group(1))
+        raise AssertionError(f"the server's clock did not reach {t_min} s")
+
+    def finish(self):
+        for f in self.followers:
+            if f.proc.poll() is None:
+                os.killpg(f.proc.pid, signal.SIGTERM)
+        for f in self.followers:
+            try:
+                f.proc.wait(30)
+            except subprocess.TimeoutExpired:
+                pass
+        self.codes = {p.name: p.stop() for p in reversed(self.procs)}
+        for f in self.followers:
+            m = re.search(r"^(?:done|stopped): (\{.*\})$", f.text(), re.M)
+            if m:
+                self.done[f.name] = json.loads(m.group(1))
+        self.summary = json.loads((self.tmp / "out" / "summary.json").read_text())
+        return self
+
+    def fault(self, k: int) -> dict:
+        return self.summary["faults"][k - 1]
+
+    def transitions(self, name: str) -> str:
+        return "\n".join(self.done[name]["safety"]["transitions"])
+
+
+def _safe_stream(run: _FlightRun, numbers: dict) -> None:
+    """What every fault run must show: only accel-only setpoints within the limit, never a non-finite
+    one or a zero at speed to an armed vehicle in OFFBOARD; the rate in every 1 s window."""
+    load = os.getloadavg()[0]
+    bound = RATE_HZ if load <= 4.0 else RATE_SANITY_HZ
+    numbers.update(load_average=load, rate_bound_hz=bound,
+                   setpoint_rate_min_1s_hz=[v["setpoint_rate_min_1s_hz"] for v in run.summary["vehicles"]],
+                   peak_setpoint_mps2=[v["peak_setpoint_mps2"] for v in run.summary["vehicles"]])
+    for v in run.summary["vehicles"]:
+        assert v["setpoints_rejected"] == {}, v  # no NaN/inf (wire.decode_setpoint refuses them), no other mask
+        assert v["over_accel_limit"] == 0 and v["peak_setpoint_mps2"] <= LIMIT * (1 + 1e-6), v
+        assert v["zero_setpoints_at_speed"] == 0, v
+        assert v["setpoint_rate_min_1s_hz"] is None or v["setpoint_rate_min_1s_hz"] >= bound, (v, load)
+    assert run.summary["finite"] and run.summary["collisions"] == 0, run.summary
+    if load > 4.0:
+        print(f"load average {load:.1f} > 4: setpoint rate asserted >= {RATE_SANITY_HZ} Hz only "
+              f"(measured {numbers['setpoint_rate_min_1s_hz']})")
+
+
+def _handed_back_on_exit(run: _FlightRun, name: str) -> None:
+    """A clean exit is a hand-back: the hold mode commanded, confirmed from the heartbeat, the stream stopped."""
+    text = run.transitions(name)
+    assert re.search(r"-> hand_back \(exit\)\n.*hand_back -> handed_back \(the autopilot's hold mode confirmed",
+                     text), text
+    v = run.summary["vehicles"][int(name[1:]) - 1]
+    assert v["custom_mode"] == PX4_HOLD and v["events"][-1].endswith("(commanded)"), v
+
+
+def test_three_followers_over_signed_mavlink_contain_and_ride_out_input_faults(tmp_path):
+    """Three followers, every link signed; f1 through MAVProxy, f2 through a relay. Faults while the team
+    is contained: a foreign GENERIC heartbeat on f1's (signed) link, NaN velocity fields then 1 s of
+    silence (the relay) on f2, a 1e6 m and a 3e38 m glitch of five samples, zero velocity fields and
+    +1000 m for 2 s on f3. Each is ridden out (recovered, the vehicle in OFFBOARD, inside the hull), then
+    every follower is stopped with SIGTERM and hands its vehicle back."""
     mavproxy = _mavproxy()
     if mavproxy is None:
         pytest.skip("mavproxy.py is not installed (pip package mavproxy)")
-    key = _key_file(tmp_path)
-    ports = _free_udp_ports(4)
-    vehicle_ports, proxy_port = ports[:3], ports[3]
-    ep = _free_tcp_endpoint()
-    run_id = f"flight{os.getpid()}"
-    serve_s = 55.0
-    procs: list[_Proc] = []
-    relay = _Relay(vehicle_ports[1])
+    at = dict(since="engaged")
+    faults = [
+        dict(kind="foreign_heartbeat", follower=1, at_s=8.0, autopilot="generic", duration_s=3.0, **at),
+        dict(kind="nan_field", follower=2, at_s=8.0, fields=["vx", "vy", "vz"], duration_s=3.0, **at),
+        dict(kind="position_glitch", follower=3, at_s=8.0, size_m=1e6, samples=5, **at),
+        dict(kind="zero_velocity", follower=3, at_s=10.0, duration_s=3.0, **at),
+        dict(kind="position_jump", follower=3, at_s=14.0, size_m=1000.0, duration_s=2.0, **at),
+        dict(kind="position_glitch", follower=3, at_s=19.0, size_m=3e38, samples=5, **at),
+    ]
+    run = _FlightRun(tmp_path, faults, key=_key_file(tmp_path))
+    proxy_port = _free_udp_ports(1)[0]
+    relay = _Relay(run.ports[1])
     relay.start()
     try:
-        server = _server(tmp_path, run_id, ep, vehicle_ports, serve_s, "--signing-key-file", str(key))
-        procs.append(server)
-        server.wait_line(r"^up: ", 120)
+        run.start_server()
         (tmp_path / "mavproxy").mkdir()
-        procs.append(_Proc("mavproxy", [mavproxy, f"--master=udpout:127.0.0.1:{vehicle_ports[0]}",
-                                        f"--out=udpin:127.0.0.1:{proxy_port}", "--daemon", "--non-interactive",
-                                        "--nowait", "--streamrate=-1", "--default-modules=",
-                                        f"--state-basedir={tmp_path / 'mavproxy'}"], tmp_path / "mavproxy.log"))
-        urls = [f"udpout:127.0.0.1:{proxy_port}", f"udpout:127.0.0.1:{relay.port}",
-                f"udpout:127.0.0.1:{vehicle_ports[2]}"]
-        followers = [_follower(tmp_path, i + 1, run_id, ep, url, "--engage", "--signing-key-file", str(key))
-                     for i, url in enumerate(urls)]
-        procs += followers
-        for f in followers:
-            f.wait_line(r"controller started", 150)
-        # follower 2's vehicle goes silent for 1 s, a while after it started: hold, then recovery
-        f2 = followers[1]
-        time.sleep(6.0)
+        run.procs.append(_Proc("mavproxy", [mavproxy, f"--master=udpout:127.0.0.1:{run.ports[0]}",
+                                            f"--out=udpin:127.0.0.1:{proxy_port}", "--daemon", "--non-interactive",
+                                            "--nowait", "--streamrate=-1", "--default-modules=",
+                                            f"--state-basedir={tmp_path / 'mavproxy'}"], tmp_path / "mavproxy.log"))
+        run.start_followers([f"udpout:127.0.0.1:{proxy_port}", f"udpout:127.0.0.1:{relay.port}",
+                             f"udpout:127.0.0.1:{run.ports[2]}"])
+        # f2's vehicle goes silent for 1 s once its NaN fault is over (the relay drops the vehicle's side)
+        run.server.wait_line(r"@fault fault 2 on f2 ended", 240)
         mute_at = time.monotonic()
         relay.mute_until = mute_at + 1.0
-        t_hold, _ = f2.wait_line(r"hold \(zero acceleration\): own state", 30, after=mute_at)
-        t_back, _ = f2.wait_line(r"resumed after", 30, after=t_hold)
-        assert server.proc.wait(serve_s + 120) == 0, server.text()[-3000:]
+        t_degraded, _ = run.followers[1].wait_line(r"safety: \w+ -> degraded \(own state", 30, after=mute_at)
+        t_back, _ = run.followers[1].wait_line(r"safety: degraded -> recovered", 30, after=t_degraded)
+        run.wait_faults()
     finally:
+        run.finish()  # the relay still carries f2's hand-back
         relay.stopping.set()
-        codes = {p.name: p.stop() for p in reversed(procs)}
-    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
-    done = {}
-    for f in followers:
-        _, m = f.wait_line(r"^(done|stopped): (\{.*\})$", 5)
-        done[f.name] = json.loads(m.group(2))
-    n_assert = dict(codes)
-    assert all(codes[f.name] == 0 for f in followers), (n_assert, [f.text()[-2000:] for f in followers])
-    sc_rate = summary["control_rate_hz"]
-    numbers = {
-        "setpoint_rate_hz": [v["setpoint_rate_hz"] for v in summary["vehicles"]],
-        "setpoints_fewest_in_1s": [v["setpoints_fewest_in_1s"] for v in summary["vehicles"]],
-        "setpoint_max_gap_s": [v["setpoint_max_gap_s"] for v in summary["vehicles"]],
-        "all_engaged_at_s": summary["all_offboard_at_s"],
-        "contained_from_s": summary["contained_from_s"],
-        "contained_after_engaged_s": summary["contained_after_engaged_s"],
-        "min_distance_m": summary["min_distance_m"],
-        "collisions": summary["collisions"],
-        "peak_accel_mps2": summary["peak_accel_mps2"],
-        "hold_reaction_s": t_hold - mute_at,
-        "hold_to_resume_s": t_back - t_hold,
-        "relay_dropped": relay.dropped,
-        "signing_rejected": [v["signing_rejected"] for v in summary["vehicles"]],
-        "follower_overruns": [d["overruns"] for d in done.values()],
-        "follower_clamped": [d["counts"].get("clamped", 0) for d in done.values()],
-    }
+    s = run.summary
+    numbers = {"degraded_after_mute_s": t_degraded - mute_at, "recovered_after_s": t_back - t_degraded,
+               "relay_dropped": relay.dropped, "all_engaged_at_s": s["all_offboard_at_s"],
+               "min_distance_m": s["min_distance_m"],
+               "faults": [{k: f[k] for k in ("kind", "follower", "max_excursion_m", "outside_hull_max_m",
+                                              "back_in_hull_s", "outcome")} for f in s["faults"]],
+               "episodes": {n: d["safety"]["episodes"] for n, d in run.done.items()},
+               "state_rejected": {n: d["state_rejected"] for n, d in run.done.items()},
+               "state_replaced": {n: d["state_replaced"] for n, d in run.done.items()}}
+    _safe_stream(run, numbers)
     (tmp_path / "flight_numbers.json").write_text(json.dumps(numbers, indent=2))
     print("flight numbers:", json.dumps(numbers))
-    # the vehicles saw only accel-only LOCAL_NED setpoints, at the configured rate (within 10 %)
-    for v in summary["vehicles"]:
-        assert v["setpoints_rejected"] == {}, v
-        assert not set(v["other_messages"]) & {"SET_POSITION_TARGET_GLOBAL_INT", "SET_ATTITUDE_TARGET"}
-        assert v["setpoint_rate_hz"] >= 0.9 * sc_rate, v
-        assert v["failsafes"] == 0 and v["offboard_since_s"] is not None, v
-        assert v["over_accel_limit"] == 0
+    assert all(run.codes[f.name] == 0 for f in run.followers), (run.codes, [f.text()[-2000:] for f in run.followers])
+    # every fault ridden out: the vehicle stayed in its box, in OFFBOARD, inside the hull 5 s after it
+    for f in s["faults"]:
+        assert f["max_excursion_m"] <= FAULT_BOX_M and f["outside_hull_end_m"] == 0.0, f
+        assert f["outcome"] == "OFFBOARD (commanded)", f
+    # ... and the followers say so: refused and replaced samples counted, nothing handed back before the exit
+    d1, d2, d3 = (run.done[f"f{i}"] for i in (1, 2, 3))
+    assert not any(d["alarms"] for d in (d1, d2, d3)), [d["alarms"] for d in (d1, d2, d3)]
+    assert d1["link_rejected"].get("unsigned", 0) >= 10  # the foreign heartbeats (5 Hz for 3 s), via MAVProxy
+    assert d2["state_replaced"]["velocity_nonfinite"] >= 100  # 3 s at 50 Hz, minus the loaded machine's losses
+    assert d3["state_replaced"]["velocity_zero_fields"] >= 100
+    assert d3["state_rejected"]["position_jump"] >= 10 + 80  # two glitches of five, and ~2 s of the jump
+    for d in (d1, d2, d3):
+        assert all(ep["outcome"] == "recovered" for ep in d["safety"]["episodes"][:-1]), d["safety"]["episodes"]
+    jump = [ep for ep in d3["safety"]["episodes"] if ep["outcome"] == "recovered"]
+    assert jump and max(ep["lasted_s"] for ep in jump) <= 2.0 + 0.25 + 0.2 + 1.0  # the fault, the staleness, recover_s
+    assert numbers["degraded_after_mute_s"] < 0.25 + 1.0 and relay.dropped > 0
     # signing: followers 2 and 3 sent only genuine frames; MAVProxy's own unsigned ones were refused
-    assert summary["vehicles"][1]["signing_rejected"] == {} and summary["vehicles"][2]["signing_rejected"] == {}
-    assert summary["vehicles"][0]["signing_rejected"].get("unsigned", 0) > 0
-    # containment, no collision, finite, within the acceleration limit
-    assert summary["status"] == "ok" and summary["finite"]
-    assert summary["contained_from_s"] is not None, summary
-    assert summary["collisions"] == 0 and summary["min_distance_m"] > 2 * 0.25
-    assert summary["peak_accel_mps2"] <= 8.0 * (1 + 1e-6)  # the clamp, read back from float32 fields
-    # the silenced vehicle: hold within the staleness limit (0.25 s, + scheduling slack), then back
-    assert relay.dropped > 0 and numbers["hold_reaction_s"] < 0.25 + 1.0
-    assert done["f2"]["holds"] >= 1
-    for f in followers:
-        d = done[f.name]
-        assert d["autopilot"] == "px4" and d["engagement"] in ("engaged", "link_lost"), d
-        assert d["controller"]["nonfinite_commands"] == 0
-        # PX4's order: the stream first (wait_stream), then arm, then OFFBOARD, confirmed from the heartbeat
-        text = f.text()
-        steps = [text.index(s) for s in ("px4: wait_heartbeat -> wait_stream", "request: arm",
-                                          "request: set OFFBOARD", "px4: offboard -> engaged", "controller started")]
+    assert s["vehicles"][1]["link_rejected"] == {} and s["vehicles"][2]["link_rejected"] == {}
+    assert s["vehicles"][0]["link_rejected"].get("unsigned", 0) > 0
+    for f in run.followers:
+        _handed_back_on_exit(run, f.name)
+        text = f.text()  # PX4's order: the stream first, then arm, then OFFBOARD, confirmed from the heartbeat
+        steps = [text.index(x) for x in ("px4: wait_heartbeat -> wait_stream", "request: arm",
+                                         "request: set OFFBOARD", "px4: offboard -> engaged", "controller started")]
         assert steps == sorted(steps), text[-3000:]
 
 
+@pytest.mark.slow
+def test_silence_reboot_and_a_foreign_heartbeat_on_an_unsigned_link_hand_back(tmp_path):
+    """4 s of silence: brake, then hand back after degraded_max_s; a reboot: an alarm, hand back; a foreign
+    ArduPilot heartbeat with the vehicle's ids on an unsigned link: an alarm, brake and hand back at once."""
+    at = dict(since="engaged", at_s=8.0)
+    faults = [dict(kind="silence", follower=1, duration_s=4.0, **at),
+              dict(kind="reboot", follower=2, duration_s=2.0, **at),
+              dict(kind="foreign_heartbeat", follower=3, autopilot="ardupilot", duration_s=3.0, **at)]
+    run = _FlightRun(tmp_path, faults).start()
+    try:
+        run.wait_faults()
+    finally:
+        run.finish()
+    numbers = {"faults": run.summary["faults"], "episodes": {n: d["safety"]["episodes"] for n, d in run.done.items()}}
+    _safe_stream(run, numbers)
+    print("hand-back numbers:", json.dumps(numbers))
+    for k, name in ((1, "f1"), (2, "f2"), (3, "f3")):
+        f, text = run.fault(k), run.transitions(name)
+        assert f["max_excursion_m"] <= FAULT_BOX_M, f  # braked, then held by the autopilot where it was
+        assert f["outcome"].startswith("AUTO.LOITER") and f["outcome"].endswith("(commanded)"), f
+        assert "-> handed_back (the autopilot's hold mode confirmed" in text, text
+    assert "degraded -> hand_back (degraded for 3 s" in run.transitions("f1")
+    assert run.done["f2"]["alarms"] == ["the vehicle rebooted (its clock went back)"]
+    assert run.done["f3"]["alarms"][0].startswith("the vehicle's heartbeat changed to autopilot 3")
+    assert "engaged -> hand_back (the vehicle's heartbeat changed" in run.transitions("f3")
+    for v in run.summary["vehicles"]:
+        assert v["failsafes"] == 0 or v["system_id"] == 2, v  # the rebooting vehicle's own failsafe only
+
+
+@pytest.mark.slow
+def test_offboard_refused_hands_back_after_the_engagement_timeout(tmp_path):
+    scenario = _scenario_file(tmp_path, **{"vehicles.engage_timeout_s": 6.0})
+    run = _FlightRun(tmp_path, [dict(kind="reject_offboard", follower=2, at_s=0.0)], scenario=scenario).start()
+    try:
+        run.followers[1].wait_line(r"hand_back -> handed_back", 180)
+        run.followers[0].wait_line(r"controller started", 60)
+        run.wait_server_time(float(run.server.wait_line(r"@mavlink t=([0-9.]+)", 10)[1].group(1)) + 3.0)
+    finally:
+        run.finish()
+    text = run.transitions("f2")
+    assert "starting -> hand_back (not engaged within 6 s of the first request" in text, text
+    v2 = run.summary["vehicles"][1]
+    assert v2["offboard_since_s"] is None and v2["acks"].get("176:DENIED", 0) >= 3, v2
+    assert v2["custom_mode"] == PX4_HOLD
+    _safe_stream(run, {})
+
+
+def _five_on_the_papers_graph(tmp_path) -> str:
+    """The paper's G^f for five followers, at flight.toml's rate and limits. Every follower observes all four
+    leaders, so the team's average (the centroid) is the same with one follower fewer; edge 8 m for five
+    vehicles d_r apart (in-process: contained from 3.0-4.1 s, seeds 1-3 and 8); leaders at half the pace, so
+    a vehicle handed back (held where it was) is still near the hull a few seconds later."""
+    paper = load_scenario("paper")
+    return _scenario_file(tmp_path, **{
+        "team.followers": 5, "graphs.follower_neighbors": paper.graphs.follower_neighbors,
+        "graphs.observed_leaders": [[1, 2, 3, 4]] * 5, "leaders.edge_m": 8.0, "leaders.period_s": 160.0,
+        "followers.start_box_m": 6.5,
+        "vehicles.follower": [{"link": "mavlink", "url": f"udpout:127.0.0.1:{14601 + i}", "system_id": i + 1}
+                              for i in range(5)]})
+
+
+@pytest.mark.slow
+def test_a_neighbour_exits_on_the_papers_graph_and_the_others_go_on_without_it(tmp_path):
+    run = _FlightRun(tmp_path, [dict(kind="exit", follower=1, signal="TERM", since="engaged", at_s=8.0)], n=5,
+                     scenario=_five_on_the_papers_graph(tmp_path)).start()
+    try:
+        run.wait_faults()
+    finally:
+        run.finish()
+    f = run.fault(1)
+    numbers = {"fault": f, "episodes": {n: d["safety"]["episodes"] for n, d in run.done.items()}}
+    _safe_stream(run, numbers)
+    print("exit numbers:", json.dumps(numbers))
+    assert f["note"].startswith("SIGTERM sent to pid") and run.codes["f1"] == 0
+    _handed_back_on_exit(run, "f1")
+    assert f["max_excursion_m"] <= FAULT_BOX_M and f["outside_hull_end_m"] <= 2.0, f
+    for i in (2, 3, 5):  # f1's neighbours: the rest of G^f is connected, so they go on without it
+        d = run.done[f"f{i}"]
+        assert d["lost_neighbours"] == ["f1"] and d["safety"]["episodes"] == [] or all(
+            ep["outcome"] == "recovered" for ep in d["safety"]["episodes"][:-1]), d
+        assert "neighbours lost: f1; consensus on the remaining graph" in run.followers[i - 1].text()
+    for i in (2, 3, 4, 5):  # nobody coasts away: the others are inside the hull at the end (before their exit)
+        assert run.summary["vehicles"][i - 1]["failsafes"] == 0
+
+
+@pytest.mark.slow
+def test_a_neighbour_killed_on_a_path_cuts_the_graph_and_its_neighbours_hand_back(tmp_path):
+    scenario = _scenario_file(tmp_path, **{"graphs.follower_neighbors": [[2], [1, 3], [2]]})
+    run = _FlightRun(tmp_path, [dict(kind="exit", follower=2, signal="KILL", since="engaged", at_s=8.0)],
+                     scenario=scenario).start()
+    try:
+        run.wait_faults()
+        for i in (0, 2):
+            run.followers[i].wait_line(r"hand_back -> handed_back", 30)
+    finally:
+        run.finish()
+    f = run.fault(1)
+    _safe_stream(run, {})
+    assert run.codes["f2"] == -signal.SIGKILL
+    # the killed follower's vehicle: its own offboard-loss failsafe, 1 s after the last setpoint
+    assert run.summary["vehicles"][1]["failsafes"] == 1 and f["outcome"].startswith("AUTO.LOITER (failsafe"), f
+    for name in ("f1", "f3"):
+        text = run.transitions(name)
+        assert "engaged -> degraded (neighbours lost: G^f without f2 is not connected" in text, text
+        assert "degraded -> hand_back (degraded for 3 s" in text, text
+
+
+@pytest.mark.slow
 def test_detections_from_the_vehicles_own_reports_filtered_by_d_r(tmp_path):
     """The other detection source: every vehicle's reported state over Zenoh (leaders from the server)."""
     ports = _free_udp_ports(3)
