@@ -697,6 +697,9 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--engage", action="store_true",
                     help="arm and take the vehicle (PX4 OFFBOARD / ArduCopter GUIDED + take-off); "
                          "without it the follower only streams and reports")
+    ap.add_argument("--reengage", action="store_true",
+                    help="the operator allows re-engagement after a hand-back once its fault cleared "
+                         "(vehicles.reengage; never after an alarm)")
     ap.add_argument("--signing-key-file", default=None, metavar="FILE",
                     help="MAVLink 2 signing with the 32-byte key in FILE (mode 600; overrides the table)")
     ap.add_argument("--detections", choices=("sim", "vehicles"), default=None,
@@ -726,6 +729,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         sc = load_scenario(args.scenario)
         vehicles = load_vehicles(sc, args.vehicles)
+        if args.reengage:
+            vehicles = vehicles.model_copy(update={"reengage": True})
         i = parse_follower_name(args.follower)
         if i >= sc.team.followers:
             raise ValueError(f"--follower {args.follower}: the scenario has {sc.team.followers} followers")

@@ -170,6 +170,8 @@ class Injected:
     modes: list | None = None
     outcome: str = ""
     """The vehicle's mode at the end of the fault's window, and why it is in it."""
+    team_outside_hull_end_m: list | None = None
+    """Every vehicle's distance outside the hull at the end of the fault's window [m]."""
 
     def active(self, t: float) -> bool:
         return self.applied_at is not None and (self.ended_at is None or t < self.ended_at)
@@ -180,7 +182,8 @@ class Injected:
                 "applied_at_s": self.applied_at, "ended_at_s": self.ended_at, "note": self.note,
                 "max_excursion_m": round(self.excursion_m, 3), "outside_hull_max_m": round(self.outside_hull_m, 3),
                 "outside_hull_end_m": round(self.outside_hull_end_m, 3), "back_in_hull_s": self.back_in_hull_s,
-                "modes_after": self.modes or [], "outcome": self.outcome}
+                "modes_after": self.modes or [], "outcome": self.outcome,
+                "team_outside_hull_end_m": self.team_outside_hull_end_m}
 
 
 class SimVehicle:
@@ -535,6 +538,7 @@ class MavlinkServer:
         self.overruns = 0
         self.all_offboard_at: float | None = None
         self.all_engaged_wall: float | None = None
+        self.last_sample: tuple | None = None
 
     @staticmethod
     def _direction(seed: int, k: int, fault) -> np.ndarray:
@@ -542,6 +546,13 @@ class MavlinkServer:
         rng = np.random.default_rng([fault.seed] if fault.seed is not None else [seed, k])
         d = rng.normal(size=3)
         return d / np.linalg.norm(d)
+
+    def outside_hull_end(self) -> list[float] | None:
+        """Every vehicle's distance outside the leaders' hull at the last sample [m]."""
+        if self.last_sample is None:
+            return None
+        pos, leaders = self.last_sample
+        return [round(hull_distance(p, leaders), 3) for p in pos]
 
     def _measure(self, t: float, positions: np.ndarray, leaders: np.ndarray) -> None:
         """Each fault's effect: excursion from where it began, distance outside the hull, modes after."""
@@ -552,6 +563,7 @@ class MavlinkServer:
             if f.start is None:
                 f.start = p.copy()
             out = hull_distance(p, leaders)
+            f.team_outside_hull_end_m = [round(hull_distance(q, leaders), 3) for q in positions]
             # while it lasts (an instant one, an exit: for _SETTLE_S); after it, control moves it with the team
             if f.active(t) or (f.ended_at == f.applied_at and t - f.applied_at <= _SETTLE_S):
                 f.excursion_m = max(f.excursion_m, float(np.linalg.norm(p - f.start)))
@@ -624,6 +636,7 @@ class MavlinkServer:
                 self.all_offboard_at, self.all_engaged_wall = t, wall
             leaders = world.leader_positions_true()
             self._measure(wall, pos, leaders)
+            self.last_sample = (pos, leaders)
             on_sample(k, t, pos, leaders, u)
             if k < steps:
                 world.step_plant(u)

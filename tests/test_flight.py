@@ -22,6 +22,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -381,6 +382,71 @@ def test_faults_are_validated_data(tmp_path):
             load_faults(sc, f)
         assert expected in str(err.value), (expected, str(err.value))
     assert load_faults(sc) == []
+
+
+class _FakeLink:
+    """What FlightFollower needs of a MavlinkLink, recording what it sends."""
+
+    def __init__(self):
+        self.inbox, self.setpoints, self.commands = [], [], []
+        self.rejected, self.sent, self.received = Counter(), Counter(), Counter()
+
+    def poll(self):
+        out, self.inbox = self.inbox, []
+        return out
+
+    def send_heartbeat(self):
+        pass
+
+    def request_message_interval(self, system, component, message_id, rate_hz):
+        self.commands.append((511, (message_id, int(round(1e6 / rate_hz)))))
+
+    def command_long(self, system, component, command, params=()):
+        self.commands.append((command, tuple(params)))
+
+    def send_setpoint(self, *, target_system, t, accel_world):
+        self.setpoints.append(tuple(accel_world))
+
+
+def _from(system, component, build):
+    """A message as the link's parser gives it, sent by (system, component)."""
+    from pymavlink.dialects.v20 import common as mav2
+
+    m = mav2.MAVLink(None, srcSystem=system, srcComponent=component)
+    return mav2.MAVLink(None).parse_buffer(build(m).pack(m))[0]
+
+
+def test_the_follower_hears_only_its_vehicles_ids_matches_acks_to_its_commands_and_alarms_on_a_new_autopilot():
+    from agents.flight import FlightFollower
+    from protocol.keys import RunKeys
+
+    sc = load_scenario("flight")
+    link, lines = _FakeLink(), []
+    f = FlightFollower(sc, sc.vehicles, follower=0, link=link, session=None, keys=RunKeys("x"), engage=True,
+                       detections="sim", out=lines.append)
+    px4 = lambda m: m.heartbeat_encode(2, 12, 1, PX4_HOLD, 3)  # noqa: E731 - a PX4 quadrotor, hold, disarmed
+    ack = lambda command, ts, tc: lambda m: m.command_ack_encode(command, 0, 0, 0, ts, tc)  # noqa: E731
+    link.inbox = [_from(1, 100, px4), _from(2, 1, px4)]  # a camera of the vehicle, another vehicle
+    f.service_link(0.0)
+    f._command(0.0, None, [])
+    assert f.identity is None and f.counts["other_component"] == 1 and f.counts["other_system"] == 1
+    assert link.setpoints == [] and link.commands == []  # nothing at all before the vehicle is identified
+    link.inbox = [_from(1, 1, px4)]
+    f.service_link(0.1)
+    assert f.identity == (12, 2) and f.autopilot == "px4" and link.commands[0][0] == 511
+    link.inbox = [_from(1, 1, ack(511, 255, 230)),  # MAVProxy's own
+                  _from(1, 1, ack(400, 1, 191)),  # a command we never sent
+                  _from(1, 1, ack(511, 1, 191))]  # ours
+    f.service_link(0.2)
+    assert f.counts["foreign_ack"] == 2
+    before = f.engagement.state
+    link.inbox = [_from(1, 1, lambda m: m.heartbeat_encode(2, 3, 1, 0, 3))]  # ArduPilot, from the vehicle's ids
+    f.service_link(0.3)
+    assert f.alarms == ["the vehicle's heartbeat changed to autopilot 3, type 2 (was 12, 2)"]
+    assert f.engagement.state == before  # never fed to engagement
+    f._command(0.32, None, [])
+    assert f.safety.state == "hand_back" and (176, (1, 4, 3)) in link.commands
+    assert link.setpoints and all(np.linalg.norm(u) <= LIMIT for u in link.setpoints)
 
 
 # ---- processes -------------------------------------------------------------------------------
@@ -838,7 +904,8 @@ def test_silence_reboot_and_a_foreign_heartbeat_on_an_unsigned_link_hand_back(tm
     faults = [dict(kind="silence", follower=1, duration_s=4.0, **at),
               dict(kind="reboot", follower=2, duration_s=2.0, **at),
               dict(kind="foreign_heartbeat", follower=3, autopilot="ardupilot", duration_s=3.0, **at)]
-    run = _FlightRun(tmp_path, faults).start()
+    # the operator allows re-engagement: f1 takes its vehicle back once the silence is over; the alarms never
+    run = _FlightRun(tmp_path, faults, scenario=_scenario_file(tmp_path, **{"vehicles.reengage": True})).start()
     try:
         run.wait_faults()
     finally:
@@ -849,9 +916,13 @@ def test_silence_reboot_and_a_foreign_heartbeat_on_an_unsigned_link_hand_back(tm
     for k, name in ((1, "f1"), (2, "f2"), (3, "f3")):
         f, text = run.fault(k), run.transitions(name)
         assert f["max_excursion_m"] <= FAULT_BOX_M, f  # braked, then held by the autopilot where it was
-        assert f["outcome"].startswith("AUTO.LOITER") and f["outcome"].endswith("(commanded)"), f
         assert "-> handed_back (the autopilot's hold mode confirmed" in text, text
-    assert "degraded -> hand_back (degraded for 3 s" in run.transitions("f1")
+        if k > 1:
+            assert f["outcome"].startswith("AUTO.LOITER") and f["outcome"].endswith("(commanded)"), f
+    text = run.transitions("f1")
+    assert re.search(r"degraded -> hand_back \(degraded for 3 s.*\n.*handed_back.*\n.*handed_back -> starting "
+                     r"\(the fault cleared and the operator allows re-engagement\)\n.*starting -> recovered", text), text
+    assert run.fault(1)["outcome"] == "OFFBOARD (commanded)", run.fault(1)  # taken back after the silence
     assert run.done["f2"]["alarms"] == ["the vehicle rebooted (its clock went back)"]
     assert run.done["f3"]["alarms"][0].startswith("the vehicle's heartbeat changed to autopilot 3")
     assert "engaged -> hand_back (the vehicle's heartbeat changed" in run.transitions("f3")
@@ -896,23 +967,26 @@ def test_a_neighbour_exits_on_the_papers_graph_and_the_others_go_on_without_it(t
     run = _FlightRun(tmp_path, [dict(kind="exit", follower=1, signal="TERM", since="engaged", at_s=8.0)], n=5,
                      scenario=_five_on_the_papers_graph(tmp_path)).start()
     try:
-        run.wait_faults()
+        run.wait_server_time(run.wait_faults() + 10.0)  # the four go on for 15 s after the exit
     finally:
         run.finish()
     f = run.fault(1)
-    numbers = {"fault": f, "episodes": {n: d["safety"]["episodes"] for n, d in run.done.items()}}
+    numbers = {"fault": f, "outside_hull_end_m": run.summary["outside_hull_end_m"],
+               "episodes": {n: d["safety"]["episodes"] for n, d in run.done.items()}}
     _safe_stream(run, numbers)
     print("exit numbers:", json.dumps(numbers))
     assert f["note"].startswith("SIGTERM sent to pid") and run.codes["f1"] == 0
     _handed_back_on_exit(run, "f1")
-    assert f["max_excursion_m"] <= FAULT_BOX_M and f["outside_hull_end_m"] <= 2.0, f
-    for i in (2, 3, 5):  # f1's neighbours: the rest of G^f is connected, so they go on without it
+    assert f["max_excursion_m"] <= FAULT_BOX_M, f  # the exiting vehicle: braked, held where it was
+    assert max(f["team_outside_hull_end_m"]) <= 2.0, f  # 5 s after the exit nobody is 2 m from the hull
+    assert max(run.summary["outside_hull_end_m"][1:]) <= 2.0, run.summary["outside_hull_end_m"]  # 15 s after
+    for i in (2, 3, 4, 5):  # the rest of G^f is connected: everyone goes on, nobody brakes or hands back
         d = run.done[f"f{i}"]
-        assert d["lost_neighbours"] == ["f1"] and d["safety"]["episodes"] == [] or all(
-            ep["outcome"] == "recovered" for ep in d["safety"]["episodes"][:-1]), d
-        assert "neighbours lost: f1; consensus on the remaining graph" in run.followers[i - 1].text()
-    for i in (2, 3, 4, 5):  # nobody coasts away: the others are inside the hull at the end (before their exit)
+        assert [ep["what"] for ep in d["safety"]["episodes"]] == ["exit"], d["safety"]  # only the test's own end
         assert run.summary["vehicles"][i - 1]["failsafes"] == 0
+    for i in (2, 3, 5):  # f1's neighbours say so
+        assert run.done[f"f{i}"]["lost_neighbours"] == ["f1"]
+        assert "neighbours lost: f1; consensus on the remaining graph" in run.followers[i - 1].text()
 
 
 @pytest.mark.slow

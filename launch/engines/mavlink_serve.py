@@ -147,6 +147,7 @@ def main(argv: list[str] | None = None) -> int:
         "server_overruns": server.overruns,
         "vehicles": [v.report(configured) for v in server.vehicles],
         "faults": [f.report() for f in server.injected],
+        "outside_hull_end_m": server.outside_hull_end(),
         "stopped_by": stopping["why"],
     }
     summary = rec.summary(wall_s=wall, counters={}, status="failed" if error else "ok", error=error, extra=extra)
