@@ -404,7 +404,7 @@ class FlightFollower:
 
     # -- one period -------------------------------------------------------------------
     def _observation(self, t: float):
-        """(FollowerObservation or None, hold reasons)."""
+        """(FollowerObservation or None, the bounded faults now: stale inputs)."""
         from protocol.messages import FollowerObservation
 
         vs = self.vehicles

@@ -107,16 +107,22 @@ def hull_distance(point, vertices) -> float:
     return best
 
 
-def stream_windows(times) -> int | None:
+def stream_windows(times, ends=()) -> int | None:
     """The fewest setpoints in any 1 s window of a stream, after each stream's first second.
 
-    A stream ends at a gap of ``_STREAM_BREAK_S`` (a deliberate stop: the vehicle's failsafe owns it
-    then); shorter gaps are pauses, and count. None if no stream lasted 2 s.
+    A stream ends at a gap of ``_STREAM_BREAK_S`` (the vehicle's failsafe owns it then) and where the
+    vehicle was commanded out of OFFBOARD (``ends``: a hand-back); shorter gaps are pauses, and count.
+    None if no stream lasted 2 s.
     """
     ts = np.asarray(times, dtype=np.float64)
     if ts.size < 2:
         return None
-    cuts = np.flatnonzero(np.diff(ts) >= _STREAM_BREAK_S) + 1
+    cut = np.diff(ts) >= _STREAM_BREAK_S
+    for t in ends:
+        k = int(np.searchsorted(ts, t))
+        if 0 < k < ts.size:
+            cut[k - 1] = True
+    cuts = np.flatnonzero(cut) + 1
     worst = None
     for seg in np.split(ts, cuts):
         starts = seg[(seg >= seg[0] + 1.0) & (seg + 1.0 <= seg[-1])]
@@ -470,7 +476,8 @@ class SimVehicle:
             self._next_position = max(self._next_position + step, t + 0.5 * step)
 
     def report(self, configured_hz: float) -> dict:
-        fewest = stream_windows(self.setpoint_times)
+        fewest = stream_windows(self.setpoint_times, [t for t, mode, why in self.modes
+                                                      if why == "commanded" and mode != _OFFBOARD_MODE])
         ts = np.array(self.setpoint_times)
         rate = float((ts.size - 1) / (ts[-1] - ts[0])) if ts.size > 1 and ts[-1] > ts[0] else 0.0
         gaps = np.diff(ts) if ts.size > 1 else np.zeros(0)

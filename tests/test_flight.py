@@ -588,6 +588,23 @@ def _mavproxy() -> str | None:
     return exe if Path(exe).exists() else None
 
 
+def test_stream_windows_and_hull_distance():
+    from sim_server.mavlink_vehicles import hull_distance, stream_windows
+
+    steady = np.arange(0.0, 5.0, 0.02)
+    assert stream_windows(steady) == 50
+    paused = np.concatenate([steady, np.arange(5.3, 9.0, 0.02)])  # a 0.3 s pause: a window of 35
+    assert stream_windows(paused) == 35
+    assert stream_windows(paused, ends=[5.0]) == 50  # unless the vehicle was commanded out of OFFBOARD there
+    assert stream_windows(np.concatenate([steady, np.arange(6.2, 9.0, 0.02)])) == 50  # 1.2 s: a stop
+    assert stream_windows([0.0, 0.5]) is None
+    v = np.array([[0.0, 0.0, 0.0], [2.0, 0.0, 0.0], [0.0, 2.0, 0.0], [0.0, 0.0, 2.0]])
+    assert hull_distance([0.3, 0.3, 0.3], v) == 0.0
+    assert abs(hull_distance([-1.0, 0.5, 0.5], v) - 1.0) < 1e-12  # through a face
+    assert abs(hull_distance([3.0, 0.0, 0.0], v) - 1.0) < 1e-12  # to a vertex
+    assert abs(hull_distance([-1.0, -1.0, 0.5], v) - np.sqrt(2.0)) < 1e-12  # to an edge
+
+
 # ---- the simulated vehicle's rules --------------------------------------------------------------
 def test_sim_vehicle_refuses_offboard_before_the_stream_accepts_after_and_fails_safe(tmp_path):
     from pymavlink.dialects.v20 import common as mav2
