@@ -228,8 +228,8 @@ class FlightFollower:
     def _warm_up(self) -> None:
         """Run every step once on made-up inputs, so nothing compiles or loads after the first setpoint.
 
-        (Numba's kernels, numpy's and pymavlink's first calls: measured 0.4-1.7 s of stream pause
-        just after start-up when left to the first periods.)"""
+        (Numba's kernels from their cache, numpy's and pymavlink's first calls: left to the first
+        periods, they paused the stream 0.4-1.7 s just after start-up, as issue 16 reported.)"""
         from protocol import wire
         from protocol.messages import ConsensusMessage, FollowerObservation
 

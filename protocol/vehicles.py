@@ -115,8 +115,9 @@ class Vehicles(_Section):
     """No vehicle HEARTBEAT for this long: the link is lost (reported; engagement starts over) [s]."""
     takeoff_altitude_m: PosFloat = 2.0
     """ArduCopter: MAV_CMD_NAV_TAKEOFF to this altitude before any acceleration setpoint counts [m]."""
-    brake_time_constant_s: PosFloat = 0.5
-    """Degraded: the brake u = -v / tau, clamped to accel_limit_mps2, damps the velocity to zero [s]."""
+    brake_time_constant_s: PosFloat = 0.25
+    """Degraded: the brake u = -v / tau, clamped to accel_limit_mps2, damps the velocity to zero; it stops
+    a vehicle at v within about v tau (0.25 m from 1 m/s), well inside d_r of flight.toml [s]."""
     degraded_max_s: PosFloat = 3.0
     """A bounded input fault (stale or rejected inputs) that lasts longer than this hands the vehicle back [s]."""
     recover_s: PosFloat = 0.2

@@ -166,6 +166,7 @@ class Injected:
     applied_at: float | None = None
     ended_at: float | None = None
     samples_left: int = 0
+    sent: int = 0
     closed: bool = False
     note: str = ""
     start: np.ndarray | None = None
@@ -390,6 +391,8 @@ class SimVehicle:
             for f in self.faults:
                 if f.spec.kind == "foreign_heartbeat" and f.active(t):
                     self._foreign_heartbeat(f.spec)
+                    f.sent += 1
+                    f.note = f"{f.sent} sent"
                     self._next_foreign = t + _FOREIGN_PERIOD_S
 
     def _describe(self, f: Injected) -> str:

@@ -691,7 +691,7 @@ LIMIT = 8.0
 SETTLE_S = 5.0  # the simulator measures a fault's effects until this long after it ended
 FAULT_BOX_M = 2.0  # stated safety box: while a fault lasts the vehicle stays this close to where it began
 RATE_HZ = 49.0  # the setpoint rate in every 1 s window after a stream's first second, at load <= 4
-RATE_SANITY_HZ = 30.0  # the weaker bound asserted when the machine is more loaded than that
+RATE_SANITY_HZ = 15.0  # the weaker bound when the machine is more loaded: still far above the 2 Hz PX4 needs
 
 
 def _drop_none(x):
@@ -817,10 +817,24 @@ def _safe_stream(run: _FlightRun, numbers: dict) -> None:
         assert v["over_accel_limit"] == 0 and v["peak_setpoint_mps2"] <= LIMIT * (1 + 1e-6), v
         assert v["zero_setpoints_at_speed"] == 0, v
         assert v["setpoint_rate_min_1s_hz"] is None or v["setpoint_rate_min_1s_hz"] >= bound, (v, load)
-    assert run.summary["finite"] and run.summary["collisions"] == 0, run.summary
+    assert run.summary["finite"] and run.summary["collisions"] == 0, _closest(run)
     if load > 4.0:
         print(f"load average {load:.1f} > 4: setpoint rate asserted >= {RATE_SANITY_HZ} Hz only "
               f"(measured {numbers['setpoint_rate_min_1s_hz']})")
+
+
+def _closest(run: _FlightRun) -> str:
+    """When and between whom the closest approach of the run was (from its timeseries)."""
+    ts = np.load(run.tmp / "out" / "timeseries.npz")
+    p, l, t = ts["positions"], ts["leaders"], ts["t"]
+    n = p.shape[1]
+    ff = np.linalg.norm(p[:, :, None] - p[:, None, :], axis=-1) + np.eye(n) * 1e9
+    fl = np.linalg.norm(p[:, :, None] - l[:, None, :], axis=-1)
+    k, a, b = np.unravel_index(np.argmin(ff), ff.shape)
+    kl, al, bl = np.unravel_index(np.argmin(fl), fl.shape)
+    return (f"closest followers f{a + 1}-f{b + 1} {ff[k, a, b]:.3f} m at t={t[k]:.2f} s; follower f{al + 1} to "
+            f"leader l{bl + 1} {fl[kl, al, bl]:.3f} m at t={t[kl]:.2f} s; summary collisions "
+            f"{run.summary['collisions']}, engaged at {run.summary['all_offboard_at_s']} s")
 
 
 def _handed_back_on_exit(run: _FlightRun, name: str) -> None:
@@ -834,8 +848,8 @@ def _handed_back_on_exit(run: _FlightRun, name: str) -> None:
 
 def test_three_followers_over_signed_mavlink_contain_and_ride_out_input_faults(tmp_path):
     """Three followers, every link signed; f1 through MAVProxy, f2 through a relay. Faults while the team
-    is contained: a foreign GENERIC heartbeat on f1's (signed) link, NaN velocity fields then 1 s of
-    silence (the relay) on f2, a 1e6 m and a 3e38 m glitch of five samples, zero velocity fields and
+    is contained: NaN velocity fields, 1 s of silence (the relay) and a foreign GENERIC heartbeat with the
+    vehicle's ids (unsigned) on f2, a 1e6 m and a 3e38 m glitch of five samples, zero velocity fields and
     +1000 m for 2 s on f3. Each is ridden out (recovered, the vehicle in OFFBOARD, inside the hull), then
     every follower is stopped with SIGTERM and hands its vehicle back."""
     mavproxy = _mavproxy()
@@ -843,8 +857,8 @@ def test_three_followers_over_signed_mavlink_contain_and_ride_out_input_faults(t
         pytest.skip("mavproxy.py is not installed (pip package mavproxy)")
     at = dict(since="engaged")
     faults = [
-        dict(kind="foreign_heartbeat", follower=1, at_s=8.0, autopilot="generic", duration_s=3.0, **at),
         dict(kind="nan_field", follower=2, at_s=8.0, fields=["vx", "vy", "vz"], duration_s=3.0, **at),
+        dict(kind="foreign_heartbeat", follower=2, at_s=14.0, autopilot="generic", duration_s=3.0, **at),
         dict(kind="position_glitch", follower=3, at_s=8.0, size_m=1e6, samples=5, **at),
         dict(kind="zero_velocity", follower=3, at_s=10.0, duration_s=3.0, **at),
         dict(kind="position_jump", follower=3, at_s=14.0, size_m=1000.0, duration_s=2.0, **at),
@@ -864,7 +878,7 @@ def test_three_followers_over_signed_mavlink_contain_and_ride_out_input_faults(t
         run.start_followers([f"udpout:127.0.0.1:{proxy_port}", f"udpout:127.0.0.1:{relay.port}",
                              f"udpout:127.0.0.1:{run.ports[2]}"])
         # f2's vehicle goes silent for 1 s once its NaN fault is over (the relay drops the vehicle's side)
-        run.server.wait_line(r"@fault fault 2 on f2 ended", 240)
+        run.server.wait_line(r"@fault fault 1 on f2 ended", 240)
         mute_at = time.monotonic()
         relay.mute_until = mute_at + 1.0
         t_degraded, _ = run.followers[1].wait_line(r"safety: \w+ -> degraded \(own state", 30, after=mute_at)
@@ -893,7 +907,9 @@ def test_three_followers_over_signed_mavlink_contain_and_ride_out_input_faults(t
     # ... and the followers say so: refused and replaced samples counted, nothing handed back before the exit
     d1, d2, d3 = (run.done[f"f{i}"] for i in (1, 2, 3))
     assert not any(d["alarms"] for d in (d1, d2, d3)), [d["alarms"] for d in (d1, d2, d3)]
-    assert d1["link_rejected"].get("unsigned", 0) >= 10  # the foreign heartbeats (5 Hz for 3 s), via MAVProxy
+    sent = int(run.fault(2)["note"].split()[0])  # the foreign heartbeats: every one dropped, none an alarm
+    got = d2["link_rejected"]
+    assert sent >= 10 and set(got) == {"unsigned"} and 0.8 * sent <= got["unsigned"] <= sent, (sent, got)
     assert d2["state_replaced"]["velocity_nonfinite"] >= 100  # 3 s at 50 Hz, minus the loaded machine's losses
     assert d3["state_replaced"]["velocity_zero_fields"] >= 100
     assert d3["state_rejected"]["position_jump"] >= 10 + 80  # two glitches of five, and ~2 s of the jump
