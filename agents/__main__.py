@@ -76,6 +76,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.parent_pid is not None:
         die_with_parent(args.parent_pid)
     from protocol.keys import RunKeys, parse_follower_name
+    from protocol.reports import ProcessReport
     from protocol.scenario import ScenarioError, load_scenario
 
     try:
@@ -84,6 +85,7 @@ def main(argv: list[str] | None = None) -> int:
         if i >= sc.team.followers:
             raise ValueError(f"--follower {args.follower}: the scenario has {sc.team.followers} followers")
         keys = RunKeys(args.run_id)
+        ProcessReport.check_path(args.report)
     except (ScenarioError, ValueError) as err:
         print(f"refused: {err}", file=sys.stderr)
         return 2

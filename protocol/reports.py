@@ -56,6 +56,12 @@ class ProcessReport(BaseModel):
     def write(self, path: str | Path) -> None:
         Path(path).write_text(self.model_dump_json() + "\n")
 
+    @staticmethod
+    def check_path(path: str | Path | None) -> None:
+        """Refuse (ValueError naming the flag) a ``--report`` path that could not be written at the end."""
+        if path is not None and not Path(path).parent.is_dir():
+            raise ValueError(f"--report {path}: no such folder")
+
     @classmethod
     def read(cls, path: str | Path) -> "ProcessReport":
         """The report in ``path``; ReportError if it is missing or malformed."""

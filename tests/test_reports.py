@@ -53,3 +53,15 @@ def test_the_launcher_counts_a_bad_or_missing_report_and_keeps_the_others(tmp_pa
     assert sorted(got) == ["f1", "server"] and got["f1"].steps == 1001
     assert sorted(errors) == ["f2", "f3"]
     assert "Invalid JSON" in errors["f2"] and "no report" in errors["f3"]
+
+
+@pytest.mark.parametrize("module, extra", [("agents", ["--follower", "f1"]),
+                                           ("launch.engines.serve", ["--out", "unused"])])
+def test_a_report_path_that_cannot_be_written_is_refused_before_the_run(tmp_path, module, extra):
+    import subprocess
+    import sys
+
+    bad = tmp_path / "missing" / "f1.json"
+    p = subprocess.run([sys.executable, "-m", module, "--run-id", "r", "--report", str(bad), *extra],
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2 and p.stderr.strip().splitlines() == [f"refused: --report {bad}: no such folder"]

@@ -151,12 +151,14 @@ def main(argv: list[str] | None = None) -> int:
     if args.parent_pid is not None:
         die_with_parent(args.parent_pid)
     from protocol.keys import RunKeys
+    from protocol.reports import ProcessReport
     from protocol.scenario import ScenarioError, load_scenario
     from protocol.transport import zenoh_config
 
     try:
         sc = load_scenario(args.scenario, duration_s=args.duration)
         RunKeys(args.run_id)
+        ProcessReport.check_path(args.report)
     except (ScenarioError, ValueError) as err:
         print(f"refused: {err}", file=sys.stderr)
         return 2
