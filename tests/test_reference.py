@@ -206,7 +206,7 @@ def test_breach_events_are_located_and_recovered(noise_free_sc, noise_free_2s):
 
 @pytest.mark.slow
 def test_inprocess_engine_against_the_reference():
-    """The sampled engine (1 kHz, consensus_substeps = 1) against the continuous-time loop, eq. (2) as printed.
+    """The sampled engine (1 kHz, one consensus exchange per step) against the continuous-time loop, eq. (2) as printed.
 
     paper-tuned without leader noise or filter, 2 s, seed 1. Measured: estimates agree to 0.016 m
     (the sampled edge solve where h k / rho^2 is large on the tightest edges), follower positions to

@@ -108,3 +108,14 @@ def test_missing_section_and_bad_file(tmp_path, paper):
         load_scenario(bad)
     with pytest.raises(ScenarioError, match="neither a file nor a bundled scenario"):
         load_scenario("no-such-scenario")
+
+
+def test_a_removed_setting_is_refused_naming_it(paper):
+    """numerics.consensus_substeps left the schema (one consensus exchange per control step): a scenario that still
+    sets it is refused with one line that names it and says what to do instead."""
+    data = paper.model_dump(by_alias=True)
+    data["numerics"]["consensus_substeps"] = 4
+    with pytest.raises(ScenarioError) as err:
+        parse_scenario(data)
+    assert str(err.value) == ("numerics.consensus_substeps: no longer a setting: one consensus exchange per control "
+                              "step (raise run.control_rate_hz for more)")
