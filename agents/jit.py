@@ -15,10 +15,36 @@ typing one costs a call from Python ~0.2 us, a typing.NamedTuple ~2 us (measured
 
 from __future__ import annotations
 
+import hashlib
+import os
+import shutil
+from pathlib import Path
+
 import numba
 import numpy as np
 
-__all__ = ["kernel", "record", "records"]
+__all__ = ["kernel", "record", "records", "kernel_sources_key"]
+
+
+def kernel_sources_key(folder: Path) -> str:
+    """A digest of the kernel modules in ``folder`` (those with an ``@kernel``), names and contents."""
+    h = hashlib.sha256()
+    for path in sorted(folder.glob("*.py")):
+        text = path.read_bytes()
+        if b"@kernel" in text:
+            h.update(path.name.encode() + b"\0" + text)
+    return h.hexdigest()[:16]
+
+
+# numba's cache checks the stamp of the file a kernel is in, not of the kernels it calls (the step
+# kernels inline agents/tracking.py's and funnels.py's equations): kept in a folder named for all the
+# kernel sources together, editing one equation recompiles every kernel that uses it.
+if not os.environ.get("NUMBA_CACHE_DIR"):
+    _CACHE = Path(__file__).parent / "__pycache__" / f"kernels-{kernel_sources_key(Path(__file__).parent)}"
+    for _old in _CACHE.parent.glob("kernels-*"):
+        if _old != _CACHE:
+            shutil.rmtree(_old, ignore_errors=True)  # an older version's
+    numba.config.CACHE_DIR = str(_CACHE)
 
 
 def kernel(fn):

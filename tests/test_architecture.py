@@ -117,6 +117,28 @@ def test_no_positional_gain_arrays_in_agents():
     assert not hits, hits
 
 
+def test_the_kernel_cache_is_keyed_by_every_kernel_source(tmp_path):
+    """numba checks only a kernel's own file, but the step kernels inline the equations of other files: the
+    cache folder is named for every kernel module together, so editing one equation recompiles its users."""
+    import os
+    import shutil
+
+    import numba
+
+    from agents.jit import kernel_sources_key
+    for f in (ROOT / "agents").glob("*.py"):
+        shutil.copy(f, tmp_path)
+    key = kernel_sources_key(tmp_path)
+    assert key == kernel_sources_key(ROOT / "agents")
+    if not os.environ.get("NUMBA_CACHE_DIR"):
+        assert numba.config.CACHE_DIR.endswith(f"kernels-{key}")
+    (tmp_path / "runtime.py").write_text("# no kernel in it\n")
+    assert kernel_sources_key(tmp_path) == key
+    tracking = tmp_path / "tracking.py"
+    tracking.write_text(tracking.read_text().replace("_HOLD_TOL = 1e-12", "_HOLD_TOL = 1e-11"))
+    assert kernel_sources_key(tmp_path) != key
+
+
 def test_the_graph_sees_the_modules_it_checks():
     graph = _graph()
     assert "launch.engines.inprocess" in graph and "agents.follower" in graph
