@@ -28,22 +28,17 @@ __all__ = ["kernel", "record", "records", "kernel_sources_key"]
 
 def kernel_sources_key(folder: Path) -> str:
     """A digest of the kernel modules in ``folder`` (those with an ``@kernel``), names and contents."""
-    h = hashlib.sha256()
-    for path in sorted(folder.glob("*.py")):
-        text = path.read_bytes()
-        if b"@kernel" in text:
-            h.update(path.name.encode() + b"\0" + text)
-    return h.hexdigest()[:16]
+    texts = [(p.name.encode(), p.read_bytes()) for p in sorted(folder.glob("*.py"))]
+    return hashlib.sha256(b"\0".join(n + b"\0" + t for n, t in texts if b"@kernel" in t)).hexdigest()[:16]
 
 
-# numba's cache checks the stamp of the file a kernel is in, not of the kernels it calls (the step
-# kernels inline agents/tracking.py's and funnels.py's equations): kept in a folder named for all the
-# kernel sources together, editing one equation recompiles every kernel that uses it.
+# numba's cache checks the stamp of the file a kernel is in, not of the kernels it calls (the step kernels
+# inline the equations of agents/tracking.py, funnels.py, ...): in a folder named for all the kernel sources
+# together, editing one equation recompiles every kernel that uses it (an older version's folder is removed).
+_CACHE = Path(__file__).parent / "__pycache__" / f"kernels-{kernel_sources_key(Path(__file__).parent)}"
 if not os.environ.get("NUMBA_CACHE_DIR"):
-    _CACHE = Path(__file__).parent / "__pycache__" / f"kernels-{kernel_sources_key(Path(__file__).parent)}"
-    for _old in _CACHE.parent.glob("kernels-*"):
-        if _old != _CACHE:
-            shutil.rmtree(_old, ignore_errors=True)  # an older version's
+    for _old in set(_CACHE.parent.glob("kernels-*")) - {_CACHE}:
+        shutil.rmtree(_old, ignore_errors=True)
     numba.config.CACHE_DIR = str(_CACHE)
 
 

@@ -103,8 +103,6 @@ class LeaderFilter:
 
     x1: np.ndarray | None = None
     x2: np.ndarray | None = None
-    gains: np.ndarray
-    _step_average = None
 
     def reset(self, y, v) -> tuple:
         """Start from the samples y (L, 3) [m] and velocities v (L, 3) [m/s], or zero velocities if v is

@@ -98,7 +98,6 @@ class _Eval:
 
     dy: np.ndarray
     p: np.ndarray
-    v: np.ndarray
     pd: np.ndarray
     rho_d: np.ndarray
     leaders: np.ndarray
@@ -309,8 +308,8 @@ class ReferenceModel:
         if not full:
             return self._dy.copy()
         o = self._out
-        return _Eval(dy=self._dy.copy(), p=y[:3 * n].reshape(n, 3).copy(), v=y[3 * n:6 * n].reshape(n, 3).copy(),
-                     pd=y[6 * n:9 * n].reshape(n, 3).copy(), rho_d=y[9 * n:].copy(), leaders=lp.copy(), z=z,
+        return _Eval(dy=self._dy.copy(), p=y[:3 * n].reshape(n, 3).copy(), pd=y[6 * n:9 * n].reshape(n, 3).copy(),
+                     rho_d=y[9 * n:].copy(), leaders=lp.copy(), z=z,
                      xi=self._xi.copy(), r_d=o["r_d"].copy(), r_v=o["r_v"].copy(), e_d=o["e_d"].copy(),
                      e_v=o["e_v"].copy(), rho_v=o["rho_v"].copy(), u=o["u"].copy(), v_col=o["v_col"].copy(),
                      contacts=int(o["contacts"].sum()))
