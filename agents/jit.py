@@ -15,10 +15,31 @@ typing one costs a call from Python ~0.2 us, a typing.NamedTuple ~2 us (measured
 
 from __future__ import annotations
 
+import hashlib
+import os
+import shutil
+from pathlib import Path
+
 import numba
 import numpy as np
 
-__all__ = ["kernel", "record", "records"]
+__all__ = ["kernel", "record", "records", "kernel_sources_key"]
+
+
+def kernel_sources_key(folder: Path) -> str:
+    """A digest of the kernel modules in ``folder`` (those with an ``@kernel``), names and contents."""
+    texts = [(p.name.encode(), p.read_bytes()) for p in sorted(folder.glob("*.py"))]
+    return hashlib.sha256(b"\0".join(n + b"\0" + t for n, t in texts if b"@kernel" in t)).hexdigest()[:16]
+
+
+# numba's cache checks the stamp of the file a kernel is in, not of the kernels it calls (the step kernels
+# inline the equations of agents/tracking.py, funnels.py, ...): in a folder named for all the kernel sources
+# together, editing one equation recompiles every kernel that uses it (an older version's folder is removed).
+_CACHE = Path(__file__).parent / "__pycache__" / f"kernels-{kernel_sources_key(Path(__file__).parent)}"
+if not os.environ.get("NUMBA_CACHE_DIR"):
+    for _old in set(_CACHE.parent.glob("kernels-*")) - {_CACHE}:
+        shutil.rmtree(_old, ignore_errors=True)
+    numba.config.CACHE_DIR = str(_CACHE)
 
 
 def kernel(fn):
