@@ -51,14 +51,10 @@ def _parser() -> argparse.ArgumentParser:
 
 def _follower_log_step(log, controller):
     """The logger's step, with the per-edge consensus errors and funnels on the steps it keeps."""
-    est = getattr(controller, "estimator", None)
+    from protocol.plumbing.rerun_log import edge_consensus
 
     def on_step(k, t, obs, status, counters):
-        cons = None
-        if est is not None and est.initialised and k % log.every == 0:
-            rho = est.funnel(t)
-            cons = (est.last_ratio * rho, rho)
-        log.step(k, t, obs, status, counters, consensus=cons)
+        log.step(k, t, obs, status, counters, consensus=edge_consensus(controller, t) if k % log.every == 0 else None)
 
     return on_step
 

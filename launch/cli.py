@@ -74,7 +74,7 @@ def _parser() -> argparse.ArgumentParser:
 
 
 # subcommands whose module owns its own argument parser: ``corral NAME ...`` -> module.main(rest)
-_DELEGATED = {"report": "launch.analysis.report", "compare": "launch.analysis.compare", "sim-server": "launch.engines.serve",
+_DELEGATED = {"report": "launch.analysis.report", "compare": "launch.analysis.compare", "view": "launch.analysis.view", "sim-server": "launch.engines.serve",
               "agent": "agents.__main__", "router": "launch.engines.router"}
 
 

@@ -38,6 +38,8 @@ class Paths:
     """LineStrips3D: the leaders' convex hull (the tetrahedron's edges)."""
     FOLLOWERS = "/world/followers"
     """Points3D (N): follower centres, radius R, labelled f1..fN."""
+    DETECTION_RADIUS = "/world/detection_radius"
+    """Ellipsoids3D (N): a sphere of radius d_r around each follower (it detects what is inside)."""
     TRAILS = "/world/trails"
     """LineStrips3D (N): each follower's last few seconds."""
     CENTRE = "/world/centre"
@@ -63,7 +65,8 @@ class Paths:
     def follower(i: int, leaf: str = "") -> str:
         """Follower i's (0-based) entity, e.g. follower(0, "distance") == "/followers/f1/distance".
 
-        Leaves: estimate (Points3D p^d), detections (Points3D (K)), distance (Scalars [e^d, rho^d]),
+        Leaves: estimate (Points3D p^d), funnel (Ellipsoids3D: the sphere of radius rho^d around p^d,
+        inside which p_i must stay: e^d < rho^d), detections (Points3D (K)), distance (Scalars [e^d, rho^d]),
         velocity (Scalars [e^v, rho^v]), command (Scalars u, 3 axes), repulsion (Scalars v_col,
         3 axes), consensus_ratio (Scalars), events (TextLog: funnel breaches and recoveries);
         per G^f edge, ``consensus/f<j>`` (Scalars [|e_ij,x|, |e_ij,y|, |e_ij,z|, rho_ij,x, rho_ij,y,
@@ -73,7 +76,7 @@ class Paths:
         return f"{base}/{leaf}" if leaf else base
 
 
-FOLLOWER_LEAVES = ("estimate", "detections", "distance", "velocity", "command", "repulsion",
+FOLLOWER_LEAVES = ("estimate", "funnel", "detections", "distance", "velocity", "command", "repulsion",
                    "consensus_ratio", "events")
 
 

@@ -15,7 +15,7 @@ from pathlib import Path
 
 from launch.analysis.figures import RunFilesError, load_run, make_figures, run_constants
 
-__all__ = ["main", "format_summary", "write_recording"]
+__all__ = ["main", "format_summary", "write_recording", "scenario_of", "run_scenario"]
 
 
 def _num(v, fmt: str = ".4g", unit: str = "") -> str:
@@ -68,21 +68,29 @@ def format_summary(out: Path, summary: dict, consts: dict, figures: list[Path] |
     return lines
 
 
+def scenario_of(out: Path, summary: dict):
+    """The scenario a run folder's summary names (``scenario_file``, then ``scenario``), at the run's duration."""
+    from protocol.scenario import ScenarioError, load_scenario
+
+    for key in ("scenario_file", "scenario"):
+        try:
+            if summary.get(key):
+                return load_scenario(summary[key], duration_s=summary.get("duration_s"))
+        except ScenarioError:
+            continue
+    raise RunFilesError(f"{out / 'summary.json'}: names no loadable scenario (the recording needs R and the rates)")
+
+
+def run_scenario(out: Path):
+    """:func:`scenario_of` a run folder, read from its summary.json."""
+    return scenario_of(out, load_run(out)[1])
+
+
 def write_recording(out: Path, ts: dict, summary: dict) -> Path:
     """OUT/recording.rrd from the run's time series (any engine): ``rerun OUT/recording.rrd``."""
     from protocol.plumbing.rerun_log import close_recording, log_timeseries, merge_recordings, open_recording
-    from protocol.scenario import ScenarioError, load_scenario
 
-    sc = None
-    for key in ("scenario_file", "scenario"):
-        try:
-            sc = load_scenario(summary[key]) if summary.get(key) else None
-        except ScenarioError:
-            sc = None
-        if sc is not None:
-            break
-    if sc is None:
-        raise RunFilesError(f"{out / 'summary.json'}: names no loadable scenario (the recording needs R and the rates)")
+    sc = scenario_of(out, summary)
     run_id = f"{summary.get('scenario', 'run')}-{summary.get('engine', 'x')}-s{summary.get('seed', 0)}-{Path(out).name}"
     part = Path(out) / "rerun" / "timeseries.rrd"
     rec = open_recording(run_id, "timeseries", part)

@@ -61,7 +61,8 @@ def run_inprocess(scenario, *, seed: int, progress=None, logger=None) -> tuple[R
             if progress is not None:
                 progress(k, world.t, statuses)
             if logger is not None:
-                logger.step(k, world.t, world.positions, leaders, obs, statuses, [f.report() for f in followers])
+                logger.step(k, world.t, world.positions, leaders, obs, statuses, [f.report() for f in followers],
+                            controllers=followers)
             if k < steps:
                 world.step_plant(u)
     except Exception as exc:  # noqa: BLE001 - the run's partial outputs must survive any failure

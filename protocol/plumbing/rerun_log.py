@@ -31,7 +31,8 @@ import rerun.blueprint as rrb
 from protocol.recording import (APP_ID, BLACK, BLUE, FOLLOWER_LEAVES, GREY, RED, SIM_TIME, STEP, Paths, follower_colour,
                                 part_path)
 
-__all__ = ["open_recording", "close_recording", "merge_recordings", "rerun_binary", "blueprint", "WorldLogger", "FollowerLogger", "RunLogger", "log_timeseries", "DEFAULT_BATCH"]
+__all__ = ["open_recording", "close_recording", "merge_recordings", "recording_stats", "rerun_binary", "blueprint",
+           "tab_names", "world_contents", "edge_consensus", "WorldLogger", "FollowerLogger", "RunLogger", "log_timeseries", "DEFAULT_BATCH"]
 
 DEFAULT_BATCH = 100
 """Kept samples per ``send_columns`` batch (1 s of simulated time at the default 100 Hz)."""
@@ -86,10 +87,12 @@ def rerun_binary() -> Path:
 
 
 def merge_recordings(parts: list[Path], out: Path) -> Path:
-    """``rerun rrd merge parts... -o out``: one .rrd holding every part's entities.
+    """``rerun rrd optimize parts... -o out``: one .rrd holding every part's entities, compacted.
 
-    Parts with the same recording id become one recording. The CLI runs with ``CI=1``, under
-    which it neither sends nor writes usage analytics (checked with rerun 0.41).
+    Parts with the same recording id become one recording; Rerun's own compaction then joins
+    each entity's many small batches (one per ``send_columns``) into few large chunks, so the file
+    sits at the lower bound ``rerun rrd stats`` reports instead of ~20x above it. The CLI runs with
+    ``CI=1``, under which it neither sends nor writes usage analytics (checked with rerun 0.41).
     """
     parts = [Path(p) for p in parts]
     missing = [str(p) for p in parts if not p.is_file()]
@@ -97,46 +100,107 @@ def merge_recordings(parts: list[Path], out: Path) -> Path:
         raise FileNotFoundError(f"merge_recordings: missing part files: {', '.join(missing) or '(none given)'}")
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    env = {**os.environ, "CI": "1"}
-    cmd = [str(rerun_binary()), "rrd", "merge", *map(str, parts), "-o", str(out)]
-    res = subprocess.run(cmd, env=env, capture_output=True, text=True, check=False)
+    res = _rerun_cli("rrd", "optimize", *map(str, parts), "-o", str(out))
     if res.returncode != 0 or not out.is_file():
-        raise RuntimeError(f"rerun rrd merge failed ({res.returncode}): {res.stderr.strip()[-2000:]}")
+        raise RuntimeError(f"rerun rrd optimize failed ({res.returncode}): {res.stderr.strip()[-2000:]}")
     return out
 
 
+def _rerun_cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([str(rerun_binary()), *args], env={**os.environ, "CI": "1"}, capture_output=True,
+                          text=True, check=False)
+
+
+def recording_stats(path: Path) -> str:
+    """``rerun rrd stats path``: what the file holds, and its chunk count against the lower bound."""
+    res = _rerun_cli("rrd", "stats", str(path))
+    if res.returncode != 0:
+        raise RuntimeError(f"rerun rrd stats failed ({res.returncode}): {res.stderr.strip()[-2000:]}")
+    return res.stdout
+
+
 # ---- blueprint ---------------------------------------------------------------------------
-def blueprint(n_followers: int) -> rrb.Blueprint:
-    """The 3D world beside time-series tabs grouped like the paper's Figs. 5-8."""
-    fs = range(n_followers)
+EVENT_ROWS = 12
+"""Rows the Events view is sized for (the main job logs 9 near misses)."""
+
+
+def _whole_run(duration_s: float) -> dict:
+    """A time-series view's range over the whole run: it queries every sample of either timeline,
+    and its x axis opens on [0, duration] of sim_time (the viewer's default is a window of ~1,000
+    samples around the cursor)."""
+    everything = [rrb.VisibleTimeRange(name, start=rrb.TimeRangeBoundary.infinite(),
+                                       end=rrb.TimeRangeBoundary.infinite()) for name in (SIM_TIME, STEP)]
+    axis = rrb.TimeAxis(view_range=rrb.TimeRange(start=rrb.TimeRangeBoundary.absolute(seconds=0.0),
+                                                 end=rrb.TimeRangeBoundary.absolute(seconds=duration_s)))
+    return {"time_ranges": everything, "axis_x": axis}
+
+
+def _eye(scenario) -> rrb.EyeControls3D:
+    """The 3D eye follows the hull's centre (the formation moves over the whole leader path), from
+    above one side at a distance of about two hull edges: close enough to read the followers' labels."""
+    edge = scenario.leaders.edge_m
+    return rrb.EyeControls3D(tracking_entity=Paths.CENTRE, look_target=[0.0, 0.0, 0.0],
+                             position=[1.1 * edge, -1.1 * edge, 0.8 * edge])
+
+
+def world_contents(n_followers: int) -> list[str]:
+    """The 3D view's entities, one by one (a ``*`` inside a path is no wildcard in a blueprint)."""
+    world = [Paths.LEADERS, Paths.HULL, Paths.FOLLOWERS, Paths.DETECTION_RADIUS, Paths.TRAILS, Paths.CENTRE,
+             Paths.CENTRE_TRAJECTORY]
+    return world + [Paths.follower(i, leaf) for i in range(n_followers) for leaf in ("estimate", "funnel", "detections")]
+
+
+def blueprint(scenario, *, active_tab: int | None = None) -> rrb.Blueprint:
+    """The 3D world and the events beside time-series tabs grouped like the paper's Figs. 5-8.
+
+    Every time-series view spans the run (:func:`_whole_run`), ``sim_time`` is the active
+    timeline, and per-follower plots are titled ``f1`` .. ``fN`` under a tab naming the signal.
+    ``active_tab``: the tab shown first (index into :func:`tab_names`; default the first).
+    """
+    n = scenario.team.followers
+    events = rrb.TextLogView(
+        name="Events", origin="/", contents=[Paths.EVENTS] + [Paths.follower(i, "events") for i in range(n)],
+        columns=rrb.TextLogColumns(timeline_columns=[rrb.encodings.TimelineColumn(SIM_TIME),
+                                                     rrb.encodings.TimelineColumn(STEP, visible=False)],
+                                   text_log_columns=["LogLevel", "Body"]))
+    world = rrb.Vertical(
+        rrb.Spatial3DView(name="World (Fig. 4): hull, followers in d_r, estimates in their funnels", origin="/",
+                          contents=world_contents(n),
+                          eye_controls=_eye(scenario)),
+        events, row_shares=[5, 2])
+    return rrb.Blueprint(
+        rrb.Horizontal(world, rrb.Tabs(*_tabs(scenario), active_tab=active_tab), column_shares=[3, 2]),
+        rrb.TimePanel(timeline=SIM_TIME, state="collapsed"),
+        rrb.BlueprintPanel(state="collapsed"), rrb.SelectionPanel(state="collapsed"))
+
+
+def _tabs(scenario) -> list:
+    n, span = scenario.team.followers, _whole_run(scenario.run.duration_s)
+
+    def series(name: str, **kw) -> rrb.TimeSeriesView:
+        return rrb.TimeSeriesView(name=name, **kw, **span)
 
     def per_follower(leaf: str, title: str) -> rrb.Grid:
-        return rrb.Grid(*[rrb.TimeSeriesView(name=f"f{i + 1} {title}", origin=Paths.follower(i, leaf)) for i in fs],
-                        name=title)
+        return rrb.Grid(*[series(f"f{i + 1}", origin=Paths.follower(i, leaf)) for i in range(n)], name=title)
 
-    world = rrb.Vertical(
-        rrb.Spatial3DView(name="World (Fig. 4)", origin="/",
-                          contents=["/world/**", "/followers/*/estimate", "/followers/*/detections"]),
-        rrb.TextLogView(name="Events", origin="/", contents=[Paths.EVENTS, "/followers/*/events"]),
-        row_shares=[4, 1],
-    )
-    plots = rrb.Tabs(
-        rrb.Vertical(
-            rrb.TimeSeriesView(name="Fig. 5: max distance from the hull's centre",
-                               contents=[Paths.MAX_CENTRE_DISTANCE, Paths.INRADIUS]),
-            rrb.TimeSeriesView(name="Fig. 7: minimum inter-agent distance",
-                               contents=[Paths.MIN_DISTANCE, Paths.TWO_R]),
-            name="Figs. 5, 7",
-        ),
+    return [
+        rrb.Vertical(series("Fig. 5: max_i |p_i - c| and the hull's inradius",
+                            contents=[Paths.MAX_CENTRE_DISTANCE, Paths.INRADIUS]),
+                     series("Fig. 7: minimum inter-agent distance and 2R", contents=[Paths.MIN_DISTANCE, Paths.TWO_R]),
+                     name="Figs. 5, 7"),
         per_follower("distance", "Fig. 6: e^d in rho^d"),
-        rrb.TimeSeriesView(name="Fig. 8: |p^d - c|", contents=[Paths.ESTIMATE_DISTANCE, Paths.INRADIUS]),
+        series("Fig. 8: |p_i^d - c|", contents=[Paths.ESTIMATE_DISTANCE, Paths.INRADIUS]),
         per_follower("velocity", "e^v in rho^v"),
-        rrb.TimeSeriesView(name="consensus ratio", contents=["/followers/*/consensus_ratio"]),
-        per_follower("consensus", "consensus errors in rho_ij"),
+        series("consensus ratio", contents=[Paths.follower(i, "consensus_ratio") for i in range(n)]),
+        per_follower("consensus", "|e_ij| in rho_ij"),
         per_follower("command", "u"),
         per_follower("repulsion", "v_col"),
-    )
-    return rrb.Blueprint(rrb.Horizontal(world, plots, column_shares=[3, 2]), collapse_panels=False)
+    ]
+
+
+def tab_names(scenario) -> list[str]:
+    """The blueprint's tabs in order (what ``active_tab`` indexes)."""
+    return [str(t.name) for t in _tabs(scenario)]
 
 
 # ---- column senders (one send_columns per entity and batch) -------------------------------
@@ -213,6 +277,7 @@ class WorldLogger:
         self.m = scenario.team.leaders
         self.radius = scenario.team.radius_m
         self.two_r = 2.0 * self.radius
+        self.d_r = scenario.sensing.detection_radius_m
         self.near = self.two_r + (self.radius if near_miss_gap_m is None else near_miss_gap_m)
         self.inradius = scenario.leaders.edge_m / (2.0 * math.sqrt(6.0))  # regular tetrahedron
         self.every = _every(scenario, log_rate_hz)
@@ -233,7 +298,7 @@ class WorldLogger:
         self._has_path = centre_path is not None
         self._static(centre_path)
         if send_blueprint:
-            rec.send_blueprint(blueprint(self.n))
+            rec.send_blueprint(blueprint(scenario))
 
     def _static(self, centre_path) -> None:
         rec, n, m = self.rec, self.n, self.m
@@ -244,6 +309,9 @@ class WorldLogger:
                                                          colors=[follower_colour(i) for i in range(n)],
                                                          labels=[f"f{i + 1}" for i in range(n)]), static=True)
         rec.log(Paths.HULL, rr.LineStrips3D.from_fields(colors=[BLACK], radii=[0.01]), static=True)
+        rec.log(Paths.DETECTION_RADIUS, rr.Ellipsoids3D.from_fields(
+            half_sizes=[[self.d_r] * 3] * n, colors=[(*follower_colour(i), 40) for i in range(n)],
+            fill_mode="MajorWireframe", line_radii=[0.002] * n), static=True)
         rec.log(Paths.TRAILS, rr.LineStrips3D.from_fields(colors=[follower_colour(i) for i in range(n)],
                                                           radii=[0.015]), static=True)
         rec.log(Paths.CENTRE, rr.Points3D.from_fields(colors=[BLUE], radii=[0.06]), static=True)
@@ -305,6 +373,8 @@ class WorldLogger:
         C = L.astype(np.float64).mean(axis=1)  # the hull's centre (sim_server.world.hull_centre)
         _send_points(rec, Paths.LEADERS, idx, L)
         _send_points(rec, Paths.FOLLOWERS, idx, P)
+        rec.send_columns(Paths.DETECTION_RADIUS, indexes=idx,
+                         columns=rr.Ellipsoids3D.columns(centers=P.reshape(-1, 3)).partition([self.n] * T))
         _send_points(rec, Paths.CENTRE, idx, C[:, None, :])
         hull = L[:, self._edge_index].reshape(-1, 2, 3)  # (T E, 2, 3)
         _send_strips(rec, Paths.HULL, idx, hull, [len(self.edges)] * T)
@@ -391,8 +461,10 @@ class FollowerLogger:
         self._events: list = []
         self._reset()
         c = follower_colour(i)
-        rec.log(self.paths["estimate"], rr.Points3D.from_fields(colors=[c], radii=[0.05], labels=[f"p{i + 1}^d"]),
+        rec.log(self.paths["estimate"], rr.Points3D.from_fields(colors=[c], radii=[0.05], labels=[f"p{i + 1}^d"], show_labels=False),
                 static=True)
+        rec.log(self.paths["funnel"], rr.Ellipsoids3D.from_fields(colors=[(*c, 60)], fill_mode="MajorWireframe",
+                                                                  line_radii=[0.003]), static=True)
         rec.log(self.paths["detections"], rr.Points3D.from_fields(colors=[c], radii=[0.03]), static=True)
         _series_style(rec, self.paths["distance"], ["e^d", "rho^d"], [BLUE, RED])
         _series_style(rec, self.paths["velocity"], ["e^v", "rho^v"], [BLUE, RED])
@@ -470,6 +542,10 @@ class FollowerLogger:
                 _send_scalars(rec, p[leaf], idx, vals)
         if est is not None:
             _send_points(rec, p["estimate"], idx, np.asarray(est, np.float32).reshape(-1, 1, 3))
+            if dist is not None:  # the sphere e^d < rho^d around p^d that p_i must stay inside
+                rho = np.asarray(dist, np.float32).reshape(-1, 2)[:, 1]
+                rec.send_columns(p["funnel"], indexes=idx, columns=rr.Ellipsoids3D.columns(
+                    centers=np.asarray(est, np.float32).reshape(-1, 3), half_sizes=np.repeat(rho[:, None], 3, axis=1)))
 
     def _check_breaches(self, k, t, counters) -> None:
         for key, funnel in _BREACHES:
@@ -491,9 +567,21 @@ class FollowerLogger:
 
 
 # ---- every role in one stream (the in-process engine) ---------------------------------------
+def edge_consensus(controller, t: float):
+    """Follower i's G^f edges at time t: (|e_ij|-signed errors, funnels rho_ij), each (|N_i^f|, 3), in
+    ``scenario.neighbors[i]`` order (eq. 2); None for a controller without eq. (2)'s estimator or
+    before its funnels are sized. Reads the estimator (``estimator.last_ratio`` and ``funnel(t)``),
+    changes nothing."""
+    est = getattr(controller, "estimator", None)
+    if est is None or not est.initialised:
+        return None
+    rho = est.funnel(t)
+    return est.last_ratio * rho, rho
+
+
 class RunLogger:
     """World and every follower into one stream: ``step(k, t, positions, leaders, observations,
-    statuses, counters=None)`` per control step, ``close()`` at the end."""
+    statuses, counters=None, controllers=None)`` per control step, ``close()`` at the end."""
 
     def __init__(self, rec: rr.RecordingStream, scenario, *, log_rate_hz: float | None = None,
                  batch: int = DEFAULT_BATCH, **world_options):
@@ -502,17 +590,21 @@ class RunLogger:
                           for i in range(scenario.team.followers)]
         self.every = self.world.every
 
-    def step(self, k, t, positions, leaders, observations=None, statuses=None, counters=None) -> bool:
-        """``counters``: one ``report()`` dict per follower, or None."""
+    def step(self, k, t, positions, leaders, observations=None, statuses=None, counters=None,
+             controllers=None) -> bool:
+        """``counters``: one ``report()`` dict per follower, or None; ``controllers``: the followers'
+        controllers, read on kept steps for their per-edge consensus errors (:func:`edge_consensus`)."""
         if k % self.every and counters is None:
             return False
         kept = self.world.step(k, t, positions, leaders,
                                estimates=None if statuses is None else [s.estimate for s in statuses])
         if statuses is not None:
-            obs = observations if observations is not None else [None] * len(statuses)
-            cs = counters if counters is not None else [None] * len(statuses)
-            for f, o, s, c in zip(self.followers, obs, statuses, cs):
-                f.step(k, t, o, s, c)
+            n = len(statuses)
+            obs = observations if observations is not None else [None] * n
+            cs = counters if counters is not None else [None] * n
+            edges = [edge_consensus(c, t) for c in controllers] if kept and controllers is not None else [None] * n
+            for f, o, s, c, e in zip(self.followers, obs, statuses, cs, edges):
+                f.step(k, t, o, s, c, consensus=e)
         return kept
 
     def close(self) -> None:
