@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -14,8 +15,9 @@ from rerun.chunk import RrdReader
 
 from launch.engines.inprocess import run_inprocess
 from protocol.messages import FollowerObservation, FollowerStatus
-from protocol.recording import FOLLOWER_LEAVES, Paths, part_path
-from protocol.plumbing.rerun_log import FollowerLogger, RunLogger, WorldLogger, close_recording, log_timeseries, merge_recordings, open_recording, rerun_binary
+from protocol.plumbing.rerun_log import (FollowerLogger, RunLogger, WorldLogger, close_recording, log_timeseries,
+                                         merge_recordings, open_recording, recording_stats, rerun_binary, world_contents)
+from protocol.recording import FOLLOWER_LEAVES, SIM_TIME, STEP, Paths, part_path
 from protocol.scenario import load_scenario
 from sim_server.world import tetrahedron_offsets
 
@@ -196,6 +198,133 @@ def test_skipped_steps_cost_nothing(tmp_path):
     world = WorldLogger(rec, sc, send_blueprint=False)
     assert world.step(3, 0.003, None, None) is False  # not a kept step: inputs are not even read
     close_recording(rec)
+
+
+# ---- the blueprint, read back from real runs -------------------------------------------------
+RUN_S = 1.0
+
+
+@pytest.fixture(scope="module")
+def engine_runs(tmp_path_factory):
+    """A processes run (1 + N OS processes, parts merged) and an in-process run, both recorded."""
+    from launch.run import execute
+
+    base = tmp_path_factory.mktemp("engines")
+    os.environ.setdefault("CI", "1")
+    made = {}
+    for engine in ("processes", "inprocess"):
+        code, out, summary = execute(command="run", scenario="paper-tuned", engine=engine, seed=1, duration=RUN_S,
+                                     out=base / engine, quiet=True, rerun="save")
+        assert code == 0, summary.get("error")
+        made[engine] = out / "recording.rrd"
+    return made
+
+
+def _union(arr, i):
+    """(kind, value) of row i of a Rerun TimeRangeBoundary (a dense union: CursorRelative, Absolute, Infinite)."""
+    kind = arr.type[arr.type_codes[i].as_py()].name
+    child = arr.field(arr.type_codes[i].as_py())
+    return kind, child[arr.offsets[i].as_py()].as_py() if kind in ("CursorRelative", "Absolute") else None
+
+
+def _blueprint(path: Path) -> dict:
+    """Every blueprint entity's components (their last row, as an array of instances): /view/<id>, ..."""
+    r = RrdReader(path)
+    (store,) = r.blueprints()
+    parts: dict[str, dict] = {}
+    for ch in r.stream(store=store):
+        b = ch.to_record_batch()
+        for name in b.schema.names:
+            if ":" in name:
+                parts.setdefault(ch.entity_path, {})[name.split(":", 1)[1]] = b.column(name)[b.num_rows - 1].values
+    return parts
+
+
+def _matches(query: list[str], origin: str, entity: str) -> bool:
+    """Rerun's entity path filter: ``[+|-] /path`` exact or ``/path/**`` (it and every descendant); the
+    last rule that matches decides; ``$origin`` stands for the view's origin. No other wildcard."""
+    hit = False
+    for rule in query:
+        rule = rule.strip().replace("$origin", origin.rstrip("/") or "")
+        sign, path = (rule[0], rule[1:].strip()) if rule[:1] in "+-" else ("+", rule)
+        path = "/" + path.strip("/") if path not in ("/**", "**") else "/**"
+        if path == "/**":
+            ok = True
+        elif path.endswith("/**"):
+            root = path[:-3]
+            ok = entity == root or entity.startswith(root + "/")
+        else:
+            ok = entity == path
+        if ok:
+            hit = sign == "+"
+    return hit
+
+
+def _logged(path: Path) -> dict[str, tuple[int, int]]:
+    """Entities with data over time: (first, last) sim_time [ns]."""
+    span: dict[str, tuple[int, int]] = {}
+    for ch in RrdReader(path).stream():
+        if ch.is_static:
+            continue
+        t = ch.to_record_batch().column(SIM_TIME).cast(pa.int64()).to_numpy()
+        lo, hi = span.get(ch.entity_path, (t.min(), t.max()))
+        span[ch.entity_path] = (min(lo, t.min()), max(hi, t.max()))
+    return span
+
+
+@pytest.mark.parametrize("engine", ["processes", "inprocess"])
+def test_every_view_shows_logged_entities_and_every_plot_spans_the_run(engine_runs, engine):
+    path = engine_runs[engine]
+    bp, logged = _blueprint(path), _logged(path)
+    end_ns = int(RUN_S * 1e9)
+    views = {e: c for e, c in bp.items() if e.count("/") == 2 and e.startswith("/view/")}
+    kinds = {c["class_identifier"][0].as_py() for c in views.values()}
+    assert {"3D", "TimeSeries", "TextLog"} <= kinds and len(views) >= 30
+    assert bp["/time_panel"]["timeline"][0].as_py() == SIM_TIME
+    sc = _scenario()
+    for view, c in views.items():
+        name, origin = c["display_name"][0].as_py(), c["space_origin"][0].as_py()
+        query = bp[f"{view}/ViewContents"]["query"].to_pylist()
+        shown = [e for e in logged if _matches(query, origin, e)]
+        assert shown, f"{engine}: view {name!r} ({query}, origin {origin}) shows no logged entity"
+        kind = c["class_identifier"][0].as_py()
+        if kind == "3D":
+            want = set(world_contents(sc.team.followers))
+            assert set(shown) == want, f"{engine}: 3D view misses {sorted(want - set(shown))}"
+        if kind != "TimeSeries":
+            continue
+        axis = bp[f"{view}/TimeAxis"]["view_range"]  # the x axis opens on the whole run
+        assert _union(axis.field("start"), 0) == ("Absolute", 0), name
+        assert _union(axis.field("end"), 0) == ("Absolute", end_ns), name
+        ranges = bp[f"{view}/VisibleTimeRanges"]["ranges"]
+        timelines = ranges.field("timeline").to_pylist()
+        for timeline in (SIM_TIME, STEP):  # and queries every sample, whichever timeline is active
+            rng, j = ranges.field("range"), timelines.index(timeline)
+            assert _union(rng.field("start"), j)[0] == _union(rng.field("end"), j)[0] == "Infinite", (name, timeline)
+        for e in shown:  # the data behind it spans the run too
+            assert logged[e] == (0, end_ns), f"{engine}: {e} in {name!r} covers {logged[e]} ns"
+
+
+def test_every_engine_logs_the_same_entity_tree(engine_runs):
+    trees = {engine: set(_logged(path)) for engine, path in engine_runs.items()}
+    assert trees["processes"] == trees["inprocess"], trees["processes"] ^ trees["inprocess"]
+    sc = _scenario()
+    edges = {Paths.follower(i, f"consensus/f{j + 1}") for i in range(sc.team.followers) for j in sc.neighbors[i]}
+    assert edges <= trees["inprocess"]  # the per-edge consensus errors, in-process too
+
+
+def test_the_merged_recording_is_compacted(engine_runs):
+    text = recording_stats(engine_runs["processes"])
+    bound = int(re.search(r"theoretical lower bound:\s*([\d\s]+?) chunks", text)[1].replace(" ", ""))
+    effective = int(re.search(r"effective:\s*([\d\s]+?) chunks", text)[1].replace(" ", ""))
+    assert 0 < bound <= effective <= 2 * bound, text[-600:]
+
+
+def test_the_blueprint_filter_is_rerun_s():
+    assert _matches(["/world/**"], "/", "/world/hull") and _matches(["/world/**"], "/", "/world")
+    assert not _matches(["/followers/*/estimate"], "/", "/followers/f1/estimate")  # what issue 19 found
+    assert _matches(["$origin/**"], "/followers/f1/consensus", "/followers/f1/consensus/f2")
+    assert not _matches(["/world/**", "- /world/trails"], "/", "/world/trails")
 
 
 if __name__ == "__main__":  # the follower "process" of the merged fixture
