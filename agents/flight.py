@@ -51,6 +51,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from protocol.plumbing.resources import peak_rss_mib
+from protocol.plumbing.status_relay import publish_status
 from protocol.transport import undeclare_all
 
 __all__ = ["main", "routes_here", "without_zenoh_link", "FlightFollower", "aged_message", "clamp_accel"]
@@ -423,6 +424,7 @@ class FlightFollower:
             ctrl.exchange(received)
             u_ctrl, status = ctrl.command()
             self.last_status = status
+            publish_status(self.session, self.keys, self.sc, self.i, self.k, status)
             self.k += 1
             if self.engage and not (eng is not None and eng.engaged):
                 reasons.append(f"not engaged ({eng.state if eng is not None else 'no vehicle'})")

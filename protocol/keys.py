@@ -92,6 +92,7 @@ class RunKeys:
 # ---- real-time flight (agents/flight.py, sim_server/mavlink_vehicles.py) -------------------------
 #   corral/<run>/f<i>/state      follower i's vehicle as it reports itself (world frame; wire.encode_state)
 #   corral/<run>/l<j>/state      leader j, the same (the MAVLink sim server publishes the simulated leaders)
+#   corral/<run>/f<i>/status     follower i's internals, decimated, for whoever records (wire.encode_status)
 _LEADER = re.compile(r"^l([1-9][0-9]*)$")
 
 
@@ -112,6 +113,16 @@ def leader_state_key(keys: RunKeys, j: int) -> str:
     return f"{keys.root}/{leader_name(j)}/state"
 
 
+def status_key(keys: RunKeys, i: int) -> str:
+    """Where flight follower i publishes its decimated status (p^d, the funnels, ...) for the recorder."""
+    return f"{keys.root}/{follower_name(i)}/status"
+
+
+def all_status_key(keys: RunKeys) -> str:
+    """Every flight follower's status key (what the recorder subscribes to)."""
+    return f"{keys.root}/*/status"
+
+
 def all_states_key(keys: RunKeys) -> str:
     """Every follower's and leader's state key."""
     return f"{keys.root}/*/state"
@@ -129,4 +140,5 @@ def agent_of_state_key(keys: RunKeys, key: str) -> tuple[str, int]:
     return "f", parse_follower_name(name)
 
 
-__all__ += ["leader_name", "vehicle_state_key", "leader_state_key", "all_states_key", "agent_of_state_key"]
+__all__ += ["leader_name", "vehicle_state_key", "leader_state_key", "all_states_key", "agent_of_state_key", "status_key",
+            "all_status_key"]

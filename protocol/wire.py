@@ -34,7 +34,7 @@ __all__ = [
     "vehicle_system_id",
     "encode_sensors", "decode_sensors", "encode_estimate", "decode_estimate", "encode_hello", "decode_hello",
     "peek_kind", "WAKE", "format_progress", "parse_progress",
-    "encode_status", "encode_status_values", "decode_status", "COUNTER_FIELDS", "RATIO_FIELDS",
+    "encode_status", "encode_status_values", "decode_status", "decode_status_sample", "COUNTER_FIELDS", "RATIO_FIELDS",
     "read_sensors", "read_estimate", "estimate_message",
     "encode_setpoint", "decode_setpoint",
     "encode_sensors_team", "read_setpoint", "check_status", "decode_team_status",
@@ -516,6 +516,22 @@ def decode_status(buf: bytes) -> tuple[Header, FollowerStatus, dict]:
     counters = dict(zip(COUNTER_FIELDS, f[_STATUS_FLOATS:_STATUS_FLOATS + nc]))
     counters.update(zip(RATIO_FIELDS, f[_STATUS_FLOATS + nc:]))
     return h, status, counters
+
+
+def decode_status_sample(buf: bytes, *, follower: int) -> tuple[int, FollowerStatus]:
+    """A flight follower's decimated STATUS (keys.status_key): (its step, its status).
+
+    WireError for decode_status's reasons, then ``wrong_follower`` (not the key's follower) and
+    ``not_finite`` (a NaN or inf field, or a funnel that is not positive)."""
+    h, status, _ = decode_status(buf)
+    if h.follower != follower:
+        raise WireError("wrong_follower", f"status of f{h.follower + 1} on f{follower + 1}'s key")
+    values = np.concatenate([status.estimate, status.command, status.repulsive_velocity,
+                             [status.distance_error, status.distance_funnel, status.velocity_error,
+                              status.velocity_funnel, status.consensus_ratio]])
+    if not np.isfinite(values).all() or status.distance_funnel <= 0.0 or status.velocity_funnel <= 0.0:
+        raise WireError("not_finite", f"status of f{follower + 1}: a field is not finite or a funnel not positive")
+    return h.step, status
 
 
 # ---- sim server -> launcher (its stdout) -----------------------------------------------

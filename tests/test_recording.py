@@ -6,6 +6,7 @@ import os
 import re
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -325,6 +326,55 @@ def test_the_blueprint_filter_is_rerun_s():
     assert not _matches(["/followers/*/estimate"], "/", "/followers/f1/estimate")  # what issue 19 found
     assert _matches(["$origin/**"], "/followers/f1/consensus", "/followers/f1/consensus/f2")
     assert not _matches(["/world/**", "- /world/trails"], "/", "/world/trails")
+
+
+# ---- flight: the followers' internals reach whoever records ---------------------------------
+def _status(i: int, funnel: float = 1.5) -> FollowerStatus:
+    return FollowerStatus(estimate=np.array([1.0, 2.0, 3.0]) + i, leader_average=np.zeros(3), distance_error=0.3,
+                          distance_funnel=funnel, velocity_error=0.1, velocity_funnel=1.0, command=np.ones(3),
+                          repulsive_velocity=np.zeros(3), consensus_ratio=0.5)
+
+
+def test_flight_followers_send_their_estimates_and_funnels_decimated_to_the_recorder():
+    import zenoh
+
+    from protocol import wire
+    from protocol.keys import RunKeys, all_status_key, status_key
+    from protocol.plumbing.ports import free_loopback_endpoint
+    from protocol.plumbing.status_relay import StatusBoard, publish_status
+    from protocol.transport import zenoh_config
+
+    sc = load_scenario("paper-tuned").replace(**{"run.duration_s": 1.0})  # 1 kHz control, 100 Hz record
+    keys, ep = RunKeys("relay-test"), free_loopback_endpoint()
+    board, steps = StatusBoard(keys, sc.team.followers), []
+
+    def drain(sub) -> None:
+        while (got := sub.try_recv()) is not None:
+            key, buf = str(got.key_expr), got.payload.to_bytes()
+            if board.take(key, buf) and key == status_key(keys, 1):
+                steps.append(wire.decode_status_sample(buf, follower=1)[0])
+
+    with zenoh.open(zenoh_config(listen=[ep])) as rec_s, zenoh.open(zenoh_config(connect=[ep])) as pub_s:
+        sub = rec_s.declare_subscriber(all_status_key(keys))
+        deadline = time.monotonic() + 30
+        while not steps and time.monotonic() < deadline:  # until the link is up: step 0 again
+            publish_status(pub_s, keys, sc, 1, 0, _status(1))
+            time.sleep(0.05)
+            drain(sub)
+        assert steps, "no status arrived over loopback in 30 s"
+        for k in range(1, 31):  # 30 control steps at 1 kHz: only k = 10, 20, 30 go out (100 Hz)
+            publish_status(pub_s, keys, sc, 1, k, _status(1, funnel=1.0 + k))
+        pub_s.put(status_key(keys, 2), wire.encode_status(follower=3, step=0, status=_status(3), counters={}))
+        pub_s.put(status_key(keys, 2), wire.encode_status(follower=2, step=0, status=_status(2, funnel=np.nan),
+                                                          counters={}))
+        pub_s.put(status_key(keys, 2), b"garbage")
+        while (sum(board.rejected.values()) < 3 or steps[-1] != 30) and time.monotonic() < deadline:
+            drain(sub)
+            time.sleep(0.01)
+    assert [k for k in steps if k] == [10, 20, 30]  # decimated to the record rate, in order
+    assert board.team.distance_funnel[1] == 31.0 and board.team.estimate[1].tolist() == [2.0, 3.0, 4.0]
+    assert np.isnan(board.team.distance_funnel[[0, 2, 3, 4]]).all()  # never heard, or only refused
+    assert board.rejected == {"wrong_follower": 1, "not_finite": 1, "truncated": 1}
 
 
 if __name__ == "__main__":  # the follower "process" of the merged fixture

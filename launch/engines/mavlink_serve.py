@@ -104,6 +104,11 @@ def main(argv: list[str] | None = None) -> int:
     error = None
     wall = 0.0
     with zenoh.open(cfg) as session:
+        from protocol.keys import all_status_key
+        from protocol.plumbing.status_relay import StatusBoard
+
+        board = StatusBoard(run_keys, sc.team.followers)  # the flight followers' decimated p^d and funnels
+        statuses = session.declare_subscriber(all_status_key(run_keys))
         try:
             server = MavlinkServer(sc, vehicles, seed=seed, ports=ports, host=args.host,
                                    keys_by_follower=keys_by_follower, session=session, run_keys=run_keys)
@@ -117,7 +122,9 @@ def main(argv: list[str] | None = None) -> int:
                   f"{' (signed)' if any(keys_by_follower) else ''}, serving {duration:g} s", flush=True)
 
             def on_sample(k, t, positions, leaders, u):
-                rec.record(k, t, positions, leaders, accel=u)
+                while (got := statuses.try_recv()) is not None:
+                    board.take(str(got.key_expr), got.payload.to_bytes())
+                rec.record(k, t, positions, leaders, estimates=board.team.estimate, statuses=board.team, accel=u)
                 if k % int(round(1.0 / sc.dt)) == 0:
                     modes = " ".join(f"f{v.i + 1}:{'OFFBOARD' if v.offboard else 'hold'}{'/armed' if v.armed else ''}"
                                      f"/{v.accepted}" for v in server.vehicles)
@@ -143,6 +150,8 @@ def main(argv: list[str] | None = None) -> int:
         "server_overruns": server.overruns,
         "vehicles": [v.report(configured) for v in server.vehicles],
         "stopped_by": stopping["why"],
+        "status_samples": board.heard.tolist(),
+        "status_rejected": dict(board.rejected),
     }
     summary = rec.summary(wall_s=wall, counters={}, status="failed" if error else "ok", error=error, extra=extra)
     write_outputs(args.out, summary, rec.timeseries())
