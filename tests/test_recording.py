@@ -296,7 +296,8 @@ def test_every_view_shows_logged_entities_and_every_plot_spans_the_run(engine_ru
             continue
         axis = bp[f"{view}/TimeAxis"]["view_range"]  # the x axis opens on the whole run
         assert _union(axis.field("start"), 0) == ("Absolute", 0), name
-        assert _union(axis.field("end"), 0) == ("Absolute", end_ns), name
+        kind, end = _union(axis.field("end"), 0)
+        assert kind == "Absolute" and end_ns <= end <= 1.05 * end_ns, (name, kind, end)
         ranges = bp[f"{view}/VisibleTimeRanges"]["ranges"]
         timelines = ranges.field("timeline").to_pylist()
         for timeline in (SIM_TIME, STEP):  # and queries every sample, whichever timeline is active

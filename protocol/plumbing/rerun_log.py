@@ -124,14 +124,19 @@ EVENT_ROWS = 12
 """Rows the Events view is sized for (the main job logs 9 near misses)."""
 
 
+AXIS_MARGIN = 0.03
+"""Past the run's end on a plot's time axis, as a fraction of the run: the last tick's label is not clipped."""
+
+
 def _whole_run(duration_s: float) -> dict:
     """A time-series view's range over the whole run: it queries every sample of either timeline,
-    and its x axis opens on [0, duration] of sim_time (the viewer's default is a window of ~1,000
-    samples around the cursor)."""
+    and its x axis opens on [0, duration (1 + AXIS_MARGIN)] of sim_time (the viewer's default is a
+    window of ~1,000 samples around the cursor)."""
     everything = [rrb.VisibleTimeRange(name, start=rrb.TimeRangeBoundary.infinite(),
                                        end=rrb.TimeRangeBoundary.infinite()) for name in (SIM_TIME, STEP)]
-    axis = rrb.TimeAxis(view_range=rrb.TimeRange(start=rrb.TimeRangeBoundary.absolute(seconds=0.0),
-                                                 end=rrb.TimeRangeBoundary.absolute(seconds=duration_s)))
+    axis = rrb.TimeAxis(view_range=rrb.TimeRange(
+        start=rrb.TimeRangeBoundary.absolute(seconds=0.0),
+        end=rrb.TimeRangeBoundary.absolute(seconds=duration_s * (1.0 + AXIS_MARGIN))))
     return {"time_ranges": everything, "axis_x": axis}
 
 
@@ -461,7 +466,7 @@ class FollowerLogger:
         self._events: list = []
         self._reset()
         c = follower_colour(i)
-        rec.log(self.paths["estimate"], rr.Points3D.from_fields(colors=[c], radii=[0.05], labels=[f"p{i + 1}^d"], show_labels=False),
+        rec.log(self.paths["estimate"], rr.Points3D.from_fields(colors=[c], radii=[0.07], labels=[f"p{i + 1}^d"], show_labels=False),
                 static=True)
         rec.log(self.paths["funnel"], rr.Ellipsoids3D.from_fields(colors=[(*c, 60)], fill_mode="MajorWireframe",
                                                                   line_radii=[0.003]), static=True)
