@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import re
+import shutil
 import subprocess
 import sys
 import time
@@ -376,6 +377,32 @@ def test_flight_followers_send_their_estimates_and_funnels_decimated_to_the_reco
     assert board.team.distance_funnel[1] == 31.0 and board.team.estimate[1].tolist() == [2.0, 3.0, 4.0]
     assert np.isnan(board.team.distance_funnel[[0, 2, 3, 4]]).all()  # never heard, or only refused
     assert board.rejected == {"wrong_follower": 1, "not_finite": 1, "truncated": 1}
+
+
+# ---- corral view ---------------------------------------------------------------------------
+def test_view_refuses_a_missing_recording_or_a_bad_size_in_one_line(tmp_path, capsys):
+    from launch.cli import main
+
+    assert main(["view", str(tmp_path / "nope")]) == 2
+    assert main(["view", str(tmp_path), "--screenshot", str(tmp_path / "shots"), "--size", "big"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 2 and "recording.rrd" in err[0] and "--size" in err[1]
+    assert "Traceback" not in "".join(err)
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(shutil.which("chromium") is None, reason="needs Debian's chromium (apt-get install -y chromium)")
+def test_view_screenshots_the_loaded_recording_in_headless_chromium(engine_runs, tmp_path):
+    from launch.analysis.view import screenshots
+
+    out = engine_runs["inprocess"].parent
+    (png,) = screenshots(out, tmp_path, width=1200, height=800, timeout_s=900, tabs=False)
+    from matplotlib.image import imread
+
+    img = imread(png)[..., :3]
+    assert img.shape[:2] == (800, 1200)
+    # loaded: the viewer's light panels fill most of the page (its loading screen is near-black)
+    assert float(img.mean()) > 0.5 and float(img.std()) > 0.05
 
 
 if __name__ == "__main__":  # the follower "process" of the merged fixture

@@ -35,7 +35,7 @@ __all__ = ["main", "screenshots", "serve", "Chromium", "CHROMIUM_FLAGS"]
 
 CHROMIUM_FLAGS = ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
                   "--disable-background-networking", "--disable-component-update", "--disable-sync",
-                  "--use-angle=swiftshader", "--enable-unsafe-swiftshader")
+                  "--disable-breakpad", "--use-angle=swiftshader", "--enable-unsafe-swiftshader")
 """Headless on a machine with no GPU and no outside network: the viewer renders with WebGL on
 SwiftShader; without the networking flags Chromium's own connections are refused many at a time."""
 
@@ -73,8 +73,10 @@ def serve(files: list[Path], *, log=None, timeout_s: float = 30.0) -> tuple[subp
     web, grpc = _free_port(), _free_port()
     cmd = [str(rerun_binary()), "--serve-web", "--bind", "127.0.0.1", "--web-viewer-port", str(web),
            "--port", str(grpc), *map(str, files)]
+    from protocol.plumbing.lifetime import die_with_parent
+
     proc = subprocess.Popen(cmd, env={**os.environ, "CI": "1"}, stdout=log or subprocess.DEVNULL,
-                            stderr=subprocess.STDOUT if log else subprocess.DEVNULL)
+                            stderr=subprocess.STDOUT if log else subprocess.DEVNULL, preexec_fn=die_with_parent)
     try:
         _wait_listening(web, proc, timeout_s)
     except ViewError:
@@ -101,6 +103,8 @@ class Chromium:
     Messages are JSON objects ended by a NUL byte; one page target, attached flat."""
 
     def __init__(self, *, width: int, height: int, executable: str = "chromium"):
+        from protocol.plumbing.lifetime import die_with_parent
+
         exe = shutil.which(executable)
         if exe is None:
             raise FileNotFoundError(f"{executable} not found: install Debian's package (apt-get install -y chromium)")
@@ -112,6 +116,7 @@ class Chromium:
             a, b = os.dup(child_in), os.dup(child_out)
             os.dup2(a, 3)
             os.dup2(b, 4)
+            die_with_parent()
 
         self.proc = subprocess.Popen(
             [exe, *CHROMIUM_FLAGS, f"--user-data-dir={self.profile}", "--remote-debugging-pipe",
@@ -207,8 +212,8 @@ def _show_blueprint(grpc_url: str, recording_id: str, bp) -> None:
 
 
 def screenshots(out: Path, shots: Path, *, width: int = 1600, height: int = 1000, timeout_s: float = 300.0,
-                progress=print) -> list[Path]:
-    """PNGs of OUT/recording.rrd in the web viewer: the default layout, then every tab of the blueprint.
+                tabs: bool = True, progress=print) -> list[Path]:
+    """PNGs of OUT/recording.rrd in the web viewer: the default layout, then (``tabs``) every tab of the blueprint.
 
     The recording is loaded once; each tab is then shown by sending the viewer the recording's
     blueprint with that tab active (over the same gRPC proxy a live run streams to)."""
@@ -224,7 +229,7 @@ def screenshots(out: Path, shots: Path, *, width: int = 1600, height: int = 1000
     recording_id = RrdReader(recording).recordings()[0].recording_id
     shots = Path(shots)
     shots.mkdir(parents=True, exist_ok=True)
-    plan = [("default", None)] + [(f"tab{k}-{_slug(name)}", k) for k, name in enumerate(tab_names(sc))]
+    plan = [("default", None)] + [(f"tab{k}-{_slug(name)}", k) for k, name in enumerate(tab_names(sc)) if tabs]
     written = []
     with open(shots / "viewer.log", "wb") as log:
         viewer, url, grpc_url = serve([recording], log=log)
