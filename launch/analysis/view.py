@@ -31,6 +31,16 @@ import time
 from pathlib import Path
 from urllib.parse import quote
 
+import rerun as rr
+from rerun.chunk import RrdReader
+
+from launch.analysis.figures import RunFilesError
+from launch.analysis.report import run_scenario
+from protocol.plumbing.lifetime import die_with_parent
+from protocol.plumbing.ports import free_loopback_endpoint
+from protocol.plumbing.rerun_log import blueprint, rerun_binary, tab_names
+from protocol.recording import APP_ID
+
 __all__ = ["main", "screenshots", "serve", "Chromium", "CHROMIUM_FLAGS"]
 
 CHROMIUM_FLAGS = ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
@@ -46,8 +56,6 @@ class ViewError(RuntimeError):
 
 # ---- the viewer ------------------------------------------------------------------------
 def _free_port() -> int:
-    from protocol.plumbing.ports import free_loopback_endpoint
-
     return int(free_loopback_endpoint().rsplit(":", 1)[1])
 
 
@@ -68,13 +76,9 @@ def serve(files: list[Path], *, log=None, timeout_s: float = 30.0) -> tuple[subp
     """Start ``rerun --serve-web`` on ``files``, bound to 127.0.0.1.
 
     Returns (the process, the viewer's page URL, its gRPC proxy URL). The caller ends the process."""
-    from protocol.plumbing.rerun_log import rerun_binary
-
     web, grpc = _free_port(), _free_port()
     cmd = [str(rerun_binary()), "--serve-web", "--bind", "127.0.0.1", "--web-viewer-port", str(web),
            "--port", str(grpc), *map(str, files)]
-    from protocol.plumbing.lifetime import die_with_parent
-
     proc = subprocess.Popen(cmd, env={**os.environ, "CI": "1"}, stdout=log or subprocess.DEVNULL,
                             stderr=subprocess.STDOUT if log else subprocess.DEVNULL, preexec_fn=die_with_parent)
     try:
@@ -103,8 +107,6 @@ class Chromium:
     Messages are JSON objects ended by a NUL byte; one page target, attached flat."""
 
     def __init__(self, *, width: int, height: int, executable: str = "chromium"):
-        from protocol.plumbing.lifetime import die_with_parent
-
         exe = shutil.which(executable)
         if exe is None:
             raise FileNotFoundError(f"{executable} not found: install Debian's package (apt-get install -y chromium)")
@@ -200,10 +202,6 @@ def _slug(name: str) -> str:
 
 def _show_blueprint(grpc_url: str, recording_id: str, bp) -> None:
     """Make ``bp`` the viewer's active blueprint for the recording, as a live SDK would."""
-    import rerun as rr
-
-    from protocol.recording import APP_ID
-
     rec = rr.RecordingStream(APP_ID, recording_id=recording_id, send_properties=False)
     rec.connect_grpc(grpc_url)
     rec.send_blueprint(bp, make_active=True, make_default=False)
@@ -217,11 +215,6 @@ def screenshots(out: Path, shots: Path, *, width: int = 1600, height: int = 1000
 
     The recording is loaded once; each tab is then shown by sending the viewer the recording's
     blueprint with that tab active (over the same gRPC proxy a live run streams to)."""
-    from rerun.chunk import RrdReader
-
-    from launch.analysis.report import run_scenario
-    from protocol.plumbing.rerun_log import blueprint, tab_names
-
     recording = Path(out) / "recording.rrd"
     if not recording.is_file():
         raise FileNotFoundError(f"{recording}: no recording (corral run --rerun save writes it)")
@@ -261,8 +254,6 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--size", default="1600x1000", metavar="WxH", help="the browser window for screenshots [px]")
     ap.add_argument("--timeout", type=float, default=180.0, help="per screenshot: give up after this long [s]")
     args = ap.parse_args(sys.argv[1:] if argv is None else argv)
-    from launch.analysis.figures import RunFilesError
-
     size = re.fullmatch(r"(\d{2,5})x(\d{2,5})", args.size)
     if size is None:
         print(f"corral view: --size {args.size!r}: expected WIDTHxHEIGHT in pixels, e.g. 1600x1000", file=sys.stderr)
