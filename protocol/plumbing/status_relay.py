@@ -20,8 +20,7 @@ __all__ = ["publish_status", "StatusBoard"]
 
 def publish_status(session, keys: RunKeys, scenario, follower: int, step: int, status) -> None:
     """Put follower ``follower``'s status of controller step ``step`` on its status key, at the record rate."""
-    every = max(1, int(round(scenario.run.control_rate_hz / scenario.run.record_rate_hz)))
-    if step % every == 0:
+    if step % scenario.run.decimation() == 0:
         session.put(status_key(keys, follower), wire.encode_status(follower=follower, step=step, status=status,
                                                                    counters={}))
 
