@@ -62,6 +62,7 @@ import numpy as np
 
 from agents import safety
 from protocol.plumbing.resources import peak_rss_mib
+from protocol.plumbing.status_relay import publish_status
 from protocol.transport import undeclare_all
 
 __all__ = ["main", "routes_here", "without_zenoh_link", "FlightFollower", "aged_message", "clamp_accel"]
@@ -559,6 +560,7 @@ class FlightFollower:
 
     def publish_setpoint(self, step: int, t: float, u, controller) -> None:
         self.last_status = controller.status()  # the vehicle's setpoint is the tick's (engagement, hold, clamp)
+        publish_status(self.session, self.keys, self.sc, self.i, step, self.last_status)
 
     def _command(self, t: float, u_ctrl, faults: list[str]) -> None:
         """The safety policy's period: what is sent to the vehicle (or not), and the hand-back commands."""
