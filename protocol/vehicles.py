@@ -29,6 +29,16 @@ __all__ = ["VehicleLink", "Vehicles", "VehiclesError", "parse_vehicles", "load_v
 
 _VEHICLES_DIR = Path(__file__).resolve().parent.parent / "scenarios" / "vehicles"
 
+
+def _read_toml(p: Path, what: str) -> dict:
+    """The TOML file ``p`` as data; VehiclesError naming ``what`` if it is missing or not TOML."""
+    try:
+        return tomllib.loads(p.read_text())
+    except FileNotFoundError:
+        raise VehiclesError(f"{what}: no file {p}") from None
+    except tomllib.TOMLDecodeError as err:
+        raise VehiclesError(f"{what} {p}: not valid TOML: {err}") from None
+
 PosFloat = Annotated[float, Field(gt=0, allow_inf_nan=False)]
 NonNegFloat = Annotated[float, Field(ge=0, allow_inf_nan=False)]
 Finite = Annotated[float, Field(allow_inf_nan=False)]
@@ -234,12 +244,7 @@ def load_faults(scenario, path: str | Path | None = None) -> list[Fault]:
         faults = list(getattr(scenario, "faults", []))
     else:
         p = Path(path)
-        try:
-            data = tomllib.loads(p.read_text())
-        except FileNotFoundError:
-            raise VehiclesError(f"faults: no file {p}") from None
-        except tomllib.TOMLDecodeError as err:
-            raise VehiclesError(f"faults {p}: not valid TOML: {err}") from None
+        data = _read_toml(p, "faults")
         if set(data) - {"faults"} or not isinstance(data.get("faults", []), list):
             raise VehiclesError(f"faults {p}: expected [[faults]] entries only, got {sorted(data)}")
         faults = []
@@ -313,12 +318,7 @@ def load_vehicles(scenario, path: str | Path | None = None) -> Vehicles:
             return Vehicles().check_team(scenario.team.followers)
     else:
         p = Path(path)
-    try:
-        data = tomllib.loads(p.read_text())
-    except FileNotFoundError:
-        raise VehiclesError(f"vehicles: no file {p}") from None
-    except tomllib.TOMLDecodeError as err:
-        raise VehiclesError(f"vehicles {p}: not valid TOML: {err}") from None
+    data = _read_toml(p, "vehicles")
     if set(data) != {"vehicles"}:
         raise VehiclesError(f"vehicles {p}: expected one [vehicles] table, got {sorted(data) or 'nothing'}")
     return parse_vehicles(data["vehicles"]).check_team(scenario.team.followers)
