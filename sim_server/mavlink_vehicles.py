@@ -179,6 +179,8 @@ class Injected:
     """The vehicle's mode at the end of the fault's window, and why it is in it."""
     team_outside_hull_end_m: list | None = None
     """Every vehicle's distance outside the hull at the end of the fault's window [m]."""
+    window_cut_by: int | None = None
+    """The later fault on the same vehicle that began inside this one's window (1-based), else None."""
 
     def active(self, t: float) -> bool:
         return self.applied_at is not None and (self.ended_at is None or t < self.ended_at)
@@ -190,7 +192,7 @@ class Injected:
                 "max_excursion_m": round(self.excursion_m, 3), "outside_hull_max_m": round(self.outside_hull_m, 3),
                 "outside_hull_end_m": round(self.outside_hull_end_m, 3), "back_in_hull_s": self.back_in_hull_s,
                 "modes_after": self.modes or [], "outcome": self.outcome,
-                "team_outside_hull_end_m": self.team_outside_hull_end_m}
+                "team_outside_hull_end_m": self.team_outside_hull_end_m, "window_cut_by": self.window_cut_by}
 
 
 class SimVehicle:
@@ -564,11 +566,22 @@ class MavlinkServer:
         pos, leaders = self.last_sample
         return [round(hull_distance(p, leaders), 3) for p in pos]
 
+    def _next_on_same_vehicle(self, f: Injected, t: float) -> Injected | None:
+        """The first fault on ``f``'s vehicle applied after ``f`` and by ``t`` (it closes ``f``'s window)."""
+        later = [g for g in self.injected if g is not f and g.spec.follower == f.spec.follower
+                 and g.applied_at is not None and g.applied_at <= t
+                 and (g.applied_at > f.applied_at or (g.applied_at == f.applied_at and g.index > f.index))]
+        if later and f.window_cut_by is None:
+            f.window_cut_by = min(later, key=lambda g: (g.applied_at, g.index)).index + 1
+        return later[0] if later else None
+
     def _measure(self, t: float, positions: np.ndarray, leaders: np.ndarray) -> None:
         """Each fault's effect: excursion from where it began, distance outside the hull, modes after."""
         for f in self.injected:
             if f.applied_at is None or t - (f.ended_at if f.ended_at is not None else t) > _SETTLE_S:
                 continue
+            if self._next_on_same_vehicle(f, t) is not None:
+                continue  # a later fault on this vehicle began: from then on its effects are that fault's
             p = positions[f.spec.follower - 1]
             if f.start is None:
                 f.start = p.copy()

@@ -583,6 +583,30 @@ def _follower(tmp_path, i, run_id, ep, url, *extra, scenario="flight") -> _Proc:
                            *extra], tmp_path / f"f{i}.log")
 
 
+def test_a_fault_window_closes_when_the_next_fault_on_that_vehicle_begins():
+    """A vehicle outside the hull during fault 2 is fault 2's, not fault 1's (whose 5 s window it overlaps)."""
+    from types import SimpleNamespace
+
+    from protocol.vehicles import Fault
+    from sim_server.mavlink_vehicles import Injected, MavlinkServer
+
+    leaders = np.array([[0.0, 0.0, 0.0], [4.0, 0.0, 0.0], [0.0, 4.0, 0.0], [0.0, 0.0, 4.0]])
+    first = Injected(0, Fault(kind="nan_field", follower=1, at_s=1.0, fields=["vx"], duration_s=1.0), np.zeros(3))
+    second = Injected(1, Fault(kind="foreign_heartbeat", follower=1, at_s=3.0, autopilot="generic", duration_s=1.0), np.zeros(3))
+    other = Injected(2, Fault(kind="zero_velocity", follower=2, at_s=3.0, duration_s=1.0), np.zeros(3))
+    first.applied_at, first.ended_at = 1.0, 2.0
+    vehicle = SimpleNamespace(modes=[], custom_mode=0, armed=True)
+    server = SimpleNamespace(injected=[first, second, other], vehicles=[vehicle, vehicle])
+    server._next_on_same_vehicle = MavlinkServer._next_on_same_vehicle.__get__(server)
+    inside, outside = np.array([[1.0, 1.0, 1.0]] * 2), np.array([[-1.0, 1.0, 1.0]] * 2)
+    MavlinkServer._measure(server, 2.5, inside, leaders)  # after fault 1, back inside
+    second.applied_at, second.ended_at = 3.0, 4.0
+    other.applied_at, other.ended_at = 3.0, 4.0
+    MavlinkServer._measure(server, 3.5, outside, leaders)  # during fault 2 (and fault 3 on the other vehicle)
+    assert first.outside_hull_end_m == 0.0 and first.window_cut_by == 2
+    assert second.outside_hull_end_m == 1.0 and second.window_cut_by is None
+
+
 def _mavproxy() -> str | None:
     exe = shutil.which("mavproxy.py") or str(Path(PY).parent / "mavproxy.py")
     return exe if Path(exe).exists() else None
