@@ -36,6 +36,10 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
                     help="client mode: a Zenoh router's endpoint (repeatable)")
     ap.add_argument("--zenoh-config", default=None, metavar="FILE", help="a full Zenoh configuration (JSON5)")
+    ap.add_argument("--secure", default=None, metavar="DIR",
+                    help="authenticate as this follower with DIR's identity and enforce the run's access rules "
+                         "(docs/security.md); without it the links are open")
+    ap.add_argument("--auth", choices=("tls", "usrpwd"), default="tls", help="with --secure: mTLS or user/password")
     ap.add_argument("--scheduling", choices=SCHEDULING, default="normal",
                     help="batch: this process under SCHED_BATCH (its wake-ups never preempt); pinned: that, on one "
                          "CPU (protocol.plumbing.scheduling.SCHEDULING)")
@@ -83,6 +87,12 @@ def main(argv: list[str] | None = None) -> int:
         if i >= sc.team.followers:
             raise ValueError(f"--follower {args.follower}: the scenario has {sc.team.followers} followers")
         keys = RunKeys(args.run_id)
+        trust = None
+        if args.secure:
+            from protocol.trust import Trust
+
+            trust = Trust.for_role(args.secure, args.follower, keys=keys, neighbors=sc.neighbors,
+                                   mechanism=args.auth)
     except (ScenarioError, ValueError) as err:
         print(f"refused: {err}", file=sys.stderr)
         return 2
@@ -95,9 +105,13 @@ def main(argv: list[str] | None = None) -> int:
 
     for what in schedule_follower(args.scheduling, i):  # before zenoh.open: Zenoh's threads inherit it
         print(f"scheduling: {what} refused here, {args.follower} keeps the kernel's default", flush=True)
-    cfg = zenoh_config(listen=[args.listen or "tcp/127.0.0.1:0"],
-                       connect=args.connect or (args.server + args.peer),
-                       client=bool(args.connect), config_file=args.zenoh_config, gossip=not args.no_gossip)
+    try:
+        cfg = zenoh_config(listen=[args.listen or "tcp/127.0.0.1:0"], connect=args.connect or (args.server + args.peer),
+                           client=bool(args.connect), config_file=args.zenoh_config, gossip=not args.no_gossip,
+                           trust=trust)
+    except ValueError as err:
+        print(f"refused: {err}", file=sys.stderr)
+        return 2
     with zenoh.open(cfg) as session:
         proc = FollowerProcess(sc, follower=i, session=session, keys=keys, timeout_s=args.timeout,
                                hello_period_s=args.hello_period)
@@ -125,6 +139,9 @@ def main(argv: list[str] | None = None) -> int:
             print(f"stopped: {err}", file=sys.stderr, flush=True)
             return 3
         finally:
+            from protocol.wire import format_refusals
+
+            print(format_refusals(proc.refused), flush=True)
             proc.close()
             if log is not None:
                 from protocol.plumbing.rerun_log import close_recording

@@ -30,9 +30,10 @@ import zenoh
 
 from agents.controllers import make_controller
 from protocol import wire
+from protocol.limits import WireLimits
 from protocol.messages import FollowerObservation
 from protocol.keys import SERVER_ROLE, RunKeys, follower_name
-from protocol.transport import undeclare_all
+from protocol.transport import undeclare_all, subscriber_channel
 
 __all__ = ["FollowerProcess", "FollowerStopped"]
 
@@ -56,7 +57,11 @@ class FollowerProcess:
         self.neighbors = list(scenario.neighbors[follower])
         self.controller = make_controller(scenario=scenario, follower=follower)
         self.ep = wire.MavlinkEndpoint(system=wire.vehicle_system_id(follower), component=wire.ONBOARD_COMPONENT)
-        self.rejected: dict[str, int] = {}
+        self.limits = WireLimits.from_scenario(scenario)
+        self.refused: dict[tuple[str, str, str], int] = {}
+        """Refused messages by (sender, kind, reason): the sender is whose key it came on."""
+        self._held: dict[int, tuple[int, tuple]] = {}  # each neighbour's last accepted (degree, numbers)
+        self._next_sensors = 0  # the step whose sensors are due
         self._declared: list = []
         self._heard: set[int] = set()
         self._named_me: set[int] = set()
@@ -77,8 +82,8 @@ class FollowerProcess:
         self._pub_est = s.declare_publisher(k.estimate(self.i), **opts)
         self._pub_sp = s.declare_publisher(k.setpoint(self.i), **opts)
         self._declared += [self._pub_est, self._pub_sp]
-        self._sub_sensors = s.declare_subscriber(k.sensors(self.i))
-        self._sub_nb = {j: s.declare_subscriber(k.estimate(j)) for j in self.neighbors}
+        self._sub_sensors = s.declare_subscriber(k.sensors(self.i), subscriber_channel())
+        self._sub_nb = {j: s.declare_subscriber(k.estimate(j), subscriber_channel()) for j in self.neighbors}
         self.subscriptions = [k.sensors(self.i)] + [k.estimate(j) for j in self.neighbors]
         self._declared += [self._sub_sensors, *self._sub_nb.values()]
         self._wakers = [s.declare_publisher(key, allowed_destination=zenoh.Locality.SESSION_LOCAL)
@@ -117,8 +122,23 @@ class FollowerProcess:
                 self._wake(f"{self.name}: nothing from the network for {self.timeout_s:g} s")
                 return
 
-    def _reject(self, reason: str) -> None:
-        self.rejected[reason] = self.rejected.get(reason, 0) + 1
+    def _reject(self, reason: str, sender: str = SERVER_ROLE, kind: str = "sensors") -> None:
+        key = (sender, kind, reason)
+        self.refused[key] = self.refused.get(key, 0) + 1
+
+    @property
+    def rejected(self) -> dict[str, int]:
+        """Refusals by reason alone."""
+        out: dict[str, int] = {}
+        for (_, _, reason), n in self.refused.items():
+            out[reason] = out.get(reason, 0) + n
+        return out
+
+    def _sensors_due(self, step: int) -> None:
+        """Sensors of ``step`` decoded: WireError unless it is the step the lockstep is at (a replayed
+        or rewritten one is refused, and the follower waits for the real one)."""
+        wire.check_step(step, self._next_sensors, "sensors")
+        self._next_sensors = step + 1
 
     def _recv(self, sub) -> bytes:
         buf = sub.recv().payload.to_bytes()
@@ -128,12 +148,9 @@ class FollowerProcess:
 
     def _on_hello(self, j: int, buf: bytes) -> None:
         try:
-            sender, heard = wire.decode_hello(buf)
+            _, heard = wire.decode_hello(buf, limits=self.limits, sender=j)
         except wire.WireError as err:
-            self._reject(err.reason)
-            return
-        if sender != j:
-            self._reject("wrong_follower")
+            self._reject(err.reason, follower_name(j), "hello")
             return
         self._heard.add(j)
         if self.i in heard:
@@ -188,25 +205,34 @@ class FollowerProcess:
     def _neighbour_fields(self, j: int, step: int, exchange: int) -> tuple[int, tuple]:
         """Neighbour j's estimate message of this step and exchange: (its degree, its six numbers).
 
-        HELLOs still arriving are taken as such; anything else is rejected and counted."""
+        HELLOs still arriving are taken as such; anything else is refused and counted, and the wait
+        goes on. One exception: the message of this very step and exchange whose numbers are not
+        possible (non-finite, outside the arena) is j's answer, and a bad one; j's last accepted
+        numbers stand in for it (held, as a lost message would be), so the run goes on, degraded,
+        with j named in its refusals. Before j said anything valid, the follower stops."""
         sub = self._sub_nb[j]
         early = self._early[j]
+        name = follower_name(j)
         while True:
             buf = early.pop(0) if early else self._recv(sub)
             if wire.peek_kind(buf) == wire.Kind.HELLO:
                 self._on_hello(j, buf)
                 continue
+            k = ex = None
             try:
-                sender, k, ex, deg, f = wire.read_estimate(buf)
+                _, k, ex, deg, f = wire.read_estimate(buf, sender=j)
+                wire.check_step(k * self.limits.substeps + ex, step * self.limits.substeps + exchange, "estimate")
+                wire.check_estimate_values(self.limits, j, k, ex, deg, f)
             except wire.WireError as err:
-                self._reject(err.reason)
+                self._reject(err.reason, name, "estimate")
+                if err.reason in ("nonfinite", "out_of_bounds") and k == step and ex == exchange:
+                    if j not in self._held:
+                        raise FollowerStopped(f"{self.name}: {name}'s estimate of step {step} refused ({err}); "
+                                              f"it said nothing valid before") from None
+                    return self._held[j]
                 continue
-            if sender != j:
-                self._reject("wrong_follower")
-            elif k == step and ex == exchange:
-                return deg, f
-            else:
-                self._reject("out_of_turn")
+            self._held[j] = deg, f
+            return deg, f
 
     def _neighbour_message(self, j: int, step: int, exchange: int):
         return wire.estimate_message(j, step, *self._neighbour_fields(j, step, exchange))
@@ -235,7 +261,8 @@ class FollowerProcess:
         while True:
             self._deadline = time.monotonic() + timeout
             try:
-                obs = wire.decode_sensors(buf, self.ep)
+                obs = wire.decode_sensors(buf, self.ep, limits=self.limits, follower=self.i)
+                self._sensors_due(obs.step)
             except wire.WireError as err:
                 self._reject(err.reason)
                 buf = self._recv(self._sub_sensors)
@@ -281,14 +308,15 @@ class FollowerProcess:
         answered = 0
         nbs = list(enumerate(self.neighbors))
         timeout = self.timeout_s
-        ep, me = self.ep, self.i
+        ep, me, limits = self.ep, self.i, self.limits
         pub_sp, pub_est, sub_sensors = self._pub_sp, self._pub_est, self._sub_sensors
         read_sensors, encode_estimate = wire.read_sensors, wire.encode_estimate
         prepared = -1
         while True:
             self._deadline = time.monotonic() + timeout
             try:
-                _, k, t, pos, vel, det, lp, lv, ahead = read_sensors(buf, ep)
+                _, k, t, pos, vel, det, lp, lv, ahead = read_sensors(buf, ep, limits=limits, follower=me)
+                self._sensors_due(k)
             except wire.WireError as err:
                 self._reject(err.reason)
                 buf = self._recv(sub_sensors)

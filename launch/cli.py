@@ -4,6 +4,7 @@
     corral sim-server ...            (launch/engines/serve.py: the lockstep server process)
     corral agent ...                 (agents/__main__.py: one follower process)
     corral router --listen EP ...    (launch/engines/router.py: a Zenoh router, for runs across machines)
+    corral secure init DIR           (launch/secure.py: a CA and every role's identity, for runs across machines)
     corral reference [same flags]
     corral bench [--duration S]
     corral report OUT                (launch/analysis/report.py)
@@ -56,6 +57,14 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--topology", choices=("graph", "mesh", "router"), default="graph",
                      help="processes on one machine: graph (peers linked along G^f and to the server), "
                           "mesh (every pair of peers linked) or router (every process a client of a local router)")
+    run.add_argument("--insecure", action="store_true",
+                     help="processes: open links and no access rules (the default is secure: every process "
+                          "authenticated with its own identity and confined to its keys; docs/security.md)")
+    run.add_argument("--secure", default=None, metavar="DIR", dest="secure_dir",
+                     help="processes: use DIR's identities (corral secure init) instead of fresh ones per run, "
+                          "e.g. those an external --connect router trusts")
+    run.add_argument("--auth", choices=("tls", "usrpwd"), default="tls",
+                     help="processes, secure: mTLS (default) or user/password (router topologies only)")
     run.add_argument("--run-id", default=None, help="processes: the run's key namespace (default: fresh)")
     run.add_argument("--scheduling", choices=SCHEDULING, default="pinned",
                      help="processes: pinned (the default: batch, and each follower held to one CPU), batch "
@@ -75,7 +84,8 @@ def _parser() -> argparse.ArgumentParser:
 
 # subcommands whose module owns its own argument parser: ``corral NAME ...`` -> module.main(rest)
 _DELEGATED = {"report": "launch.analysis.report", "compare": "launch.analysis.compare", "sim-server": "launch.engines.serve",
-              "agent": "agents.__main__", "router": "launch.engines.router"}
+              "agent": "agents.__main__", "router": "launch.engines.router",
+              "secure": "launch.secure"}
 
 
 def _launch_options(args):
@@ -85,7 +95,8 @@ def _launch_options(args):
 
     return LaunchOptions(stall_timeout_s=args.stall_timeout, connect=args.connect, zenoh_config=args.zenoh_config,
                          listen=args.listen, run_id=args.run_id, topology=args.topology,
-                         scheduling=args.scheduling)
+                         scheduling=args.scheduling, insecure=args.insecure, secure_dir=args.secure_dir,
+                         auth=args.auth)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -111,12 +122,21 @@ def main(argv: list[str] | None = None) -> int:
     except ScenarioError as err:
         print(f"corral: scenario refused: {err}", file=sys.stderr)
         return 2
+    except ValueError as err:
+        from launch.engines.processes import OptionError
+
+        if not isinstance(err, OptionError):
+            raise
+        print(f"corral: refused: {err}", file=sys.stderr)
+        return 2
     if code:
-        print(f"corral: run failed: {summary['error']}", file=sys.stderr)
+        print(f"corral: run {summary.get('status', 'failed')}: {summary['error']}", file=sys.stderr)
     keys = ("engine", "seed", "duration_s", "rtf", "min_distance_m", "collisions", "contained_from_s",
             "estimate_error_tail_m", "theorem1_bound_m", "consensus_breaches", "distance_breaches",
-            "velocity_breaches", "peak_accel_mps2", "finite")
+            "velocity_breaches", "peak_accel_mps2", "finite", "security")
     for k in keys:
+        if k not in summary:
+            continue
         v = summary[k]
         print(f"  {k:24s} {v:.6g}" if isinstance(v, float) else f"  {k:24s} {v}")
     print(f"summary:   {out / 'summary.json'} (time series: {out / 'timeseries.npz'})")

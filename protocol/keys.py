@@ -44,6 +44,13 @@ class RunKeys:
         self.run_id = run_id
         self.root = f"corral/{run_id}"
 
+    @classmethod
+    def every_run(cls) -> "RunKeys":
+        """The key expressions of every run at once (root ``corral/*``): for a router that serves many."""
+        keys = cls.__new__(cls)
+        keys.run_id, keys.root = "*", "corral/*"
+        return keys
+
     def estimate(self, i: int) -> str:
         """Where follower i publishes its consensus estimate (its neighbours subscribe here)."""
         return f"{self.root}/{follower_name(i)}/estimate"

@@ -25,7 +25,19 @@ from __future__ import annotations
 import json
 
 import zenoh
-__all__ = ["zenoh_config", "undeclare_all", "LOCKSTEP_ZENOH_RUNTIME"]
+__all__ = ["zenoh_config", "undeclare_all", "LOCKSTEP_ZENOH_RUNTIME", "subscriber_channel", "CHANNEL_CAPACITY"]
+
+CHANNEL_CAPACITY = 1 << 16
+"""Messages a lockstep subscriber's FIFO channel holds. Zenoh's default (256) blocks Zenoh's receiving
+thread when full, and with it every other key of the process: a flood of 10,000 messages on one key
+then starved the others (measured: a message on another key never arrived), so an innocent process
+looked stalled. A lockstep key has one or two messages in flight; the rest is room for a flood to be
+read and refused in order."""
+
+
+def subscriber_channel():
+    """The FIFO channel of a lockstep data subscriber (:data:`CHANNEL_CAPACITY`)."""
+    return zenoh.handlers.FifoChannel(CHANNEL_CAPACITY)
 
 LOCKSTEP_ZENOH_RUNTIME = ("(rx: (handover: app), tx: (handover: app), acc: (handover: app), "
                           "net: (handover: app), app: (worker_threads: 1))")
@@ -37,31 +49,35 @@ dozen steps (reproduced twice)."""
 
 
 def zenoh_config(*, listen: list[str] | None = None, connect: list[str] | None = None,
-                 client: bool = False, config_file: str | None = None, gossip: bool = True) -> zenoh.Config:
-    """A zenoh.Config: ``config_file`` as is, else peer (or client) mode with the given endpoints.
+                 client: bool = False, config_file: str | None = None, gossip: bool = True,
+                 trust=None, router: bool = False) -> zenoh.Config:
+    """A zenoh.Config: ``config_file`` as is, else peer (or client, or router) mode with the given endpoints.
 
     ``gossip=False`` (topology "graph") links a peer to its ``connect`` endpoints only, over the
     low-latency transport; every peer of such a run must say the same (Zenoh links only peers of
     one transport kind). With gossip (topology "mesh", and processes started by hand) peers keep
     Zenoh's default transport: with the low-latency one, links that gossip opens were lost (2 of
     7 runs, N = 5 and N = 20, never completed the join). Client mode keeps Zenoh's defaults, to
-    match whatever router it is given.
+    match whatever router it is given. ``trust`` (a protocol.trust.Trust) authenticates every link
+    and enforces the run's access rules (docs/security.md); it cannot be combined with a config file.
     """
     if config_file:
+        if trust is not None:
+            raise ValueError("--zenoh-config carries its own security: it cannot be combined with --secure")
         return zenoh.Config.from_file(str(config_file))
-    cfg = zenoh.Config()
-    cfg.insert_json5("mode", json.dumps("client" if client else "peer"))
-    cfg.insert_json5("scouting/multicast/enabled", "false")
-    cfg.insert_json5("listen/endpoints", json.dumps([] if client else list(listen or [])))
-    cfg.insert_json5("connect/endpoints", json.dumps(list(connect or [])))
-    if not client:
+    mode = "router" if router else "client" if client else "peer"
+    cfg: dict = {"mode": mode, "scouting": {"multicast": {"enabled": False}},
+                 "listen": {"endpoints": [] if client else list(listen or [])},
+                 "connect": {"endpoints": list(connect or [])}}
+    if mode == "peer":
         # a neighbour's listener may come up a moment after this peer: retry soon, not after 1 s
-        cfg.insert_json5("connect/retry", json.dumps(_PEER_CONNECT_RETRY))
+        cfg["connect"]["retry"] = dict(_PEER_CONNECT_RETRY)
         if not gossip:
-            cfg.insert_json5("scouting/gossip/enabled", "false")
-            cfg.insert_json5("transport/unicast/lowlatency", "true")
-            cfg.insert_json5("transport/unicast/qos/enabled", "false")
-    return cfg
+            cfg["scouting"]["gossip"] = {"enabled": False}
+            cfg["transport"] = {"unicast": {"lowlatency": True, "qos": {"enabled": False}}}
+    if trust is not None:
+        cfg = trust.apply(cfg, listens=bool(cfg["listen"]["endpoints"]))
+    return zenoh.Config.from_json5(json.dumps(cfg))
 
 
 _PEER_CONNECT_RETRY = {"period_init_ms": 50, "period_max_ms": 500, "period_increase_factor": 2}

@@ -24,6 +24,7 @@ from functools import lru_cache
 import numpy as np
 from pymavlink.dialects.v20 import common as _mav2
 
+from protocol.limits import WireLimits
 from protocol.messages import (ConsensusMessage, FollowerObservation, FollowerStatus, LeaderLookahead, TeamObservation,
                                TeamStatus)
 
@@ -37,7 +38,8 @@ __all__ = [
     "encode_status", "encode_status_values", "decode_status", "COUNTER_FIELDS", "RATIO_FIELDS",
     "read_sensors", "read_estimate", "estimate_message",
     "encode_setpoint", "decode_setpoint",
-    "encode_sensors_team", "read_setpoint", "check_status", "decode_team_status",
+    "encode_sensors_team", "read_setpoint", "check_status", "decode_team_status", "check_step",
+    "check_estimate_values",
 ]
 
 WIRE_VERSION = 3
@@ -240,21 +242,27 @@ def encode_sensors_team(team: TeamObservation, endpoint: MavlinkEndpoint) -> lis
     return out
 
 
-def decode_sensors(buf: bytes, endpoint: MavlinkEndpoint) -> FollowerObservation:
-    f, k, t, pos, vel, det, lp, lv, ahead = read_sensors(buf, endpoint)
+def decode_sensors(buf: bytes, endpoint: MavlinkEndpoint, *, limits: WireLimits | None = None,
+                   follower: int | None = None) -> FollowerObservation:
+    f, k, t, pos, vel, det, lp, lv, ahead = read_sensors(buf, endpoint, limits=limits, follower=follower)
     return FollowerObservation(follower=f, step=k, t=t, position=pos, velocity=vel, detections=det,
                                leader_positions=lp, leader_velocities=lv,
                                ahead=None if ahead is None else LeaderLookahead(*ahead))
 
 
-def read_sensors(buf: bytes, endpoint: MavlinkEndpoint) -> tuple:
+def read_sensors(buf: bytes, endpoint: MavlinkEndpoint, *, limits: WireLimits | None = None,
+                 follower: int | None = None) -> tuple:
     """:func:`decode_sensors`'s fields, checked the same way, without building objects:
     (follower, step, t, position, velocity, detections, leader positions, leader velocities, ahead),
     ahead = (t_{k+1}, leader positions, leader velocities) or None. The arrays are owned and writable.
+
+    With ``limits`` every number is checked too (:func:`_check_sensors`); ``follower`` is the
+    addressee the key names (``wrong_follower`` for another).
     """
     if len(buf) < _SENSORS_HEAD.size:
         _read_header(buf, Kind.SENSORS, "sensors")  # raises, naming what is wrong
         raise WireError("truncated", "sensors: time and frame length missing")
+    follower_expected = follower
     magic, version, kind, follower, step, _, t, flen = _SENSORS_HEAD.unpack_from(buf)
     if magic != _MAGIC or version != WIRE_VERSION or kind != Kind.SENSORS:
         _read_header(buf, Kind.SENSORS, "sensors")
@@ -286,9 +294,45 @@ def read_sensors(buf: bytes, endpoint: MavlinkEndpoint) -> tuple:
         b3 = b2 + n_lp1
         ahead = (t1, rows[b2:b3], rows[b3:])
     x, y, z, vx, vy, vz = ned
+    if limits is not None:
+        _check_sensors(limits, follower_expected, follower, step, t, ned, rows, (n_det, n_lp, n_lv, n_lp1, n_lv1),
+                       t1, has_ahead)
+    elif follower_expected is not None and follower != follower_expected:
+        raise WireError("wrong_follower", f"sensors for follower {follower}, expected {follower_expected}")
     # LOCAL_NED -> world, as ned_to_world
     return (follower, step, t, np.array((y, x, -z), dtype=np.float64), np.array((vy, vx, -vz), dtype=np.float64),
             rows[:n_det], rows[n_det:b1], rows[b1:b2], ahead)
+
+
+def _check_sensors(lim: WireLimits, expected, follower, step, t, ned, rows, counts, t1, has_ahead) -> None:
+    """SENSORS' numbers against the scenario's bounds; WireError naming the first that is not possible."""
+    n_det, n_lp, n_lv, n_lp1, n_lv1 = counts
+    if expected is not None and follower != expected:
+        raise WireError("wrong_follower", f"sensors for follower {follower}, expected {expected}")
+    if step > lim.steps:
+        raise WireError("past_end", f"sensors: step {step} after the run's last step {lim.steps}")
+    if t != lim.time_of(step) or (has_ahead and (step >= lim.steps or t1 != lim.time_of(step + 1))):
+        raise WireError("wrong_time", f"sensors: t = {t!r} (next {t1!r}) at step {step}")
+    if n_det > lim.followers + lim.leaders - 1 or max(n_lp, n_lv, n_lp1, n_lv1) > lim.leaders:
+        raise WireError("malformed", f"sensors: row counts {counts} for {lim.followers} followers, "
+                                     f"{lim.leaders} leaders")
+    box, speed = lim.position_m, lim.speed_mps
+    x, y, z, vx, vy, vz = ned
+    if not (abs(x) <= box and abs(y) <= box and abs(z) <= box):
+        raise _beyond(ned[:3], f"sensors: position ({x}, {y}, {z}) outside the +-{box:g} m arena")
+    if not (abs(vx) <= speed and abs(vy) <= speed and abs(vz) <= speed):
+        raise _beyond(ned[3:], f"sensors: velocity ({vx}, {vy}, {vz}) above {speed:g} m/s")
+    if rows.shape[0]:
+        a = np.abs(rows)  # NaN fails every comparison below: refused with the rest
+        b1 = n_det + n_lp
+        b3 = b1 + n_lv + n_lp1
+        if not (a.max() <= speed and (b1 == 0 or a[:b1].max() <= box) and (n_lp1 == 0 or a[b3 - n_lp1:b3].max() <= box)):
+            raise _beyond(rows.ravel().tolist(), "sensors: a detection or leader row outside the arena or too fast")
+
+
+def _beyond(values, detail: str) -> WireError:
+    """The refusal of numbers past a bound: ``nonfinite`` if any is NaN or infinite, else ``out_of_bounds``."""
+    return WireError("out_of_bounds" if all(map(math.isfinite, values)) else "nonfinite", detail)
 
 
 # ---- follower -> G^f neighbours ----------------------------------------------------
@@ -300,9 +344,10 @@ def encode_estimate(msg: ConsensusMessage, exchange: int = 0) -> bytes:
         msg.degree, float(e[0]), float(e[1]), float(e[2]), float(d[0]), float(d[1]), float(d[2]))
 
 
-def decode_estimate(buf: bytes) -> tuple[ConsensusMessage, int]:
+def decode_estimate(buf: bytes, *, limits: WireLimits | None = None,
+                    sender: int | None = None) -> tuple[ConsensusMessage, int]:
     """(message, exchange index)."""
-    follower, step, exchange, deg, f = read_estimate(buf)
+    follower, step, exchange, deg, f = read_estimate(buf, limits=limits, sender=sender)
     return estimate_message(follower, step, deg, f), exchange
 
 
@@ -312,16 +357,41 @@ def estimate_message(follower: int, step: int, degree: int, numbers) -> Consensu
     return ConsensusMessage(follower=follower, step=step, estimate=both[:3], drift=both[3:], degree=degree)
 
 
-def read_estimate(buf: bytes) -> tuple[int, int, int, int, tuple]:
+def read_estimate(buf: bytes, *, limits: WireLimits | None = None,
+                  sender: int | None = None) -> tuple[int, int, int, int, tuple]:
     """:func:`decode_estimate`'s fields, checked the same way: (follower, step, exchange, degree,
-    (estimate x, y, z, drift x, y, z))."""
+    (estimate x, y, z, drift x, y, z)).
+
+    ``sender``: the follower whose key it came on (``wrong_follower`` for another). With ``limits``:
+    the sender's G^f degree, an exchange of the step, a step of the run, and every number finite and
+    inside the arena (an estimate is a point of the leaders' hull; a drift, a move of it within one step).
+    """
     if len(buf) != _ESTIMATE_MSG.size:  # the header's own checks first, for the reason they give
         _read_header(buf, Kind.ESTIMATE, "estimate")
         raise WireError("truncated", f"estimate: {len(buf)} bytes, expected {_ESTIMATE_MSG.size}")
     magic, version, kind, follower, step, exchange, deg, *f = _ESTIMATE_MSG.unpack(buf)
     if magic != _MAGIC or version != WIRE_VERSION or kind != Kind.ESTIMATE:
         _read_header(buf, Kind.ESTIMATE, "estimate")  # raises, naming what is wrong
+    if sender is not None and follower != sender:
+        raise WireError("wrong_follower", f"estimate of follower {follower} on follower {sender}'s key")
+    if limits is not None:
+        check_estimate_values(limits, follower, step, exchange, deg, f)
     return follower, step, exchange, deg, f
+
+
+def check_estimate_values(lim: WireLimits, follower: int, step: int, exchange: int, degree: int, f) -> None:
+    """An ESTIMATE's fields against the scenario: the sender's G^f degree, an exchange and step of the
+    run, and six finite numbers inside the arena (an estimate is a point of the leaders' hull; a drift,
+    a move of it within one step); WireError otherwise."""
+    if follower >= lim.followers or degree != lim.degrees[follower]:
+        raise WireError("wrong_degree", f"estimate: follower {follower} with degree {degree}")
+    if exchange >= lim.substeps or step > lim.steps:
+        raise WireError("past_end", f"estimate: step {step} exchange {exchange} is not one of the run's")
+    box = lim.position_m
+    e0, e1, e2, d0, d1, d2 = f
+    if not (abs(e0) <= box and abs(e1) <= box and abs(e2) <= box and abs(d0) <= box and abs(d1) <= box
+            and abs(d2) <= box):
+        raise _beyond(f, f"estimate: {f} (arena +-{box:g} m)")
 
 
 def encode_hello(follower: int, heard: list[int]) -> bytes:
@@ -329,8 +399,10 @@ def encode_hello(follower: int, heard: list[int]) -> bytes:
     return _header(Kind.HELLO, follower, 0) + _COUNT.pack(len(heard)) + struct.pack(f"<{len(heard)}H", *heard)
 
 
-def decode_hello(buf: bytes) -> tuple[int, list[int]]:
-    """(follower, the followers it hears)."""
+def decode_hello(buf: bytes, *, limits: WireLimits | None = None,
+                 sender: int | None = None) -> tuple[int, list[int]]:
+    """(follower, the followers it hears); ``sender`` and ``limits`` as for :func:`read_estimate`
+    (a HELLO is of step 0 and names followers of the team, each once)."""
     buf = bytes(buf)
     h = _read_header(buf, Kind.HELLO, "hello")
     if len(buf) < _HEADER.size + 2:
@@ -338,7 +410,13 @@ def decode_hello(buf: bytes) -> tuple[int, list[int]]:
     (k,) = _COUNT.unpack_from(buf, _HEADER.size)
     if len(buf) != _HEADER.size + 2 + 2 * k:
         raise WireError("truncated", f"hello: {k} ids announced in {len(buf)} bytes")
-    return h.follower, list(struct.unpack_from(f"<{k}H", buf, _HEADER.size + 2))
+    heard = list(struct.unpack_from(f"<{k}H", buf, _HEADER.size + 2))
+    if sender is not None and h.follower != sender:
+        raise WireError("wrong_follower", f"hello of follower {h.follower} on follower {sender}'s key")
+    if limits is not None and (h.step or h.exchange or h.follower >= limits.followers
+                               or len(set(heard)) != k or any(j >= limits.followers for j in heard)):
+        raise WireError("malformed", f"hello: follower {h.follower}, step {h.step}, heard {heard[:8]}")
+    return h.follower, heard
 
 
 WAKE = _header(Kind.WAKE, 0, 0)
@@ -424,8 +502,17 @@ _SP_FRAME, _SP_CRC_EXTRA = _frame_reader(_SP)
 _LPN_FRAME, _LPN_CRC_EXTRA = _frame_reader(_LPN)
 
 
-def read_setpoint(buf: bytes, endpoint: MavlinkEndpoint, *, follower: int) -> tuple[float, float, float]:
-    """:func:`decode_setpoint`'s acceleration [m/s^2; world] as a tuple; WireError for the same refusals."""
+def read_setpoint(buf: bytes, endpoint: MavlinkEndpoint, *, follower: int,
+                  limits: WireLimits | None = None) -> tuple[float, float, float]:
+    """:func:`decode_setpoint`'s acceleration [m/s^2; world] as a tuple; WireError for the same refusals,
+    and with ``limits`` ``out_of_bounds`` for an acceleration above the scenario's limit."""
+    u = _read_setpoint(buf, endpoint, follower)
+    if limits is not None and not (u[0] * u[0] + u[1] * u[1] + u[2] * u[2] <= limits.accel_mps2 ** 2):
+        raise WireError("out_of_bounds" if all(map(math.isfinite, u)) else "nonfinite", f"setpoint: acceleration {u} above {limits.accel_mps2:g} m/s^2")
+    return u
+
+
+def _read_setpoint(buf: bytes, endpoint: MavlinkEndpoint, follower: int) -> tuple[float, float, float]:
     f = _whole_frame(buf, _SP, _SP_FRAME, _SP_CRC_EXTRA)
     if f is not None:
         _boot_ms, _x, _y, _z, _vx, _vy, _vz, afx, afy, afz, _yaw, _yaw_rate, type_mask, target_system, \
@@ -451,20 +538,47 @@ _STATUS_ROW = np.dtype([("header", "V12"), ("floats", "<f8", (_STATUS_FLOATS,)),
 assert _STATUS_ROW.itemsize == _STATUS_SIZE
 
 
-def check_status(buf: bytes, *, follower: int, step: int) -> bytes:
+def check_status(buf: bytes, *, follower: int, step: int, limits: WireLimits | None = None) -> bytes:
     """``buf`` when it is a well-formed STATUS of ``follower`` for ``step``; WireError otherwise.
 
     The reasons are decode_status's (truncated, bad_magic, bad_version, wrong_kind), then
-    wrong_follower and wrong_step. Decode the accepted ones of a step with :func:`decode_team_status`.
+    wrong_follower and the step's (:func:`check_step`). With ``limits``, its numbers too
+    (:func:`_check_status_values`). Decode the accepted ones of a step with :func:`decode_team_status`.
     """
     if len(buf) != _STATUS_SIZE or buf[:4] != _STATUS_PREFIX:
         decode_status(buf)  # it raises, naming what is wrong (length, magic, version or kind)
     _magic, _version, _kind, f, k, _exchange = _HEADER.unpack_from(buf)
     if f != follower:
         raise WireError("wrong_follower", f"status of follower {f}, expected {follower}")
-    if k != step:
-        raise WireError("wrong_step", f"status of step {k} while serving step {step}")
+    check_step(k, step, "status")
+    if limits is not None:
+        _check_status_values(limits, _STATUS.unpack_from(buf, _HEADER.size))
     return buf
+
+
+def check_step(step: int, expected: int, what: str) -> None:
+    """A message of lockstep step ``step`` where ``expected`` is due: ``stale_step`` for an older one (a
+    replay, a duplicate), ``future_step`` for a later one; WireError either way."""
+    if step != expected:
+        raise WireError("stale_step" if step < expected else "future_step",
+                        f"{what} of step {step} while step {expected} is due")
+
+
+# the STATUS floats a controller may leave NaN where they mean nothing to it (a baseline has no
+# velocity funnel, no consensus ratio): e_d, rho_d, e_v, rho_v and the consensus ratio
+_STATUS_MAY_BE_NAN = (6, 7, 8, 9, 16)
+
+
+def _check_status_values(lim: WireLimits, f: tuple) -> None:
+    """A STATUS's numbers: estimate and leader average in the arena, the command below the acceleration
+    limit, v_col finite, the scalars finite or NaN (not applicable), the worst ratios >= 0."""
+    box = lim.position_m
+    if not all(abs(x) <= box for x in f[0:6]):
+        raise _beyond(f[0:6], f"status: estimate {f[0:3]} or leader average {f[3:6]} outside the arena")
+    if not (f[10] * f[10] + f[11] * f[11] + f[12] * f[12] <= lim.accel_mps2 ** 2 and all(map(math.isfinite, f[13:16]))):
+        raise _beyond(f[10:16], f"status: command {f[10:13]} or v_col {f[13:16]} not possible")
+    if any(math.isinf(f[i]) for i in _STATUS_MAY_BE_NAN) or not all(r >= 0 for r in f[-len(RATIO_FIELDS):]):
+        raise WireError("nonfinite", "status: an infinite error, funnel or ratio")
 
 
 def decode_team_status(bufs: list[bytes]) -> TeamStatus:
@@ -536,6 +650,41 @@ def parse_progress(line: str) -> tuple[float, float, float, float] | None:
     except ValueError:
         return None
     return t, rtf, wd, wv
+
+
+_REFUSED = "@refused"
+
+
+def format_refusals(refused: dict) -> str:
+    """A process's refused messages for the launcher, ``{(sender, kind, reason): count}`` -> one line
+    ``@refused {"<sender>": {"<kind>": {"<reason>": count}}}`` (JSON)."""
+    import json
+
+    nested: dict = {}
+    for (sender, kind, reason), n in sorted(refused.items()):
+        nested.setdefault(sender, {}).setdefault(kind, {})[reason] = int(n)
+    return f"{_REFUSED} {json.dumps(nested, sort_keys=True)}"
+
+
+def parse_refusals(line: str) -> dict | None:
+    """The nested counts of a :func:`format_refusals` line; None for any other line or a malformed one
+    (only well-formed counts: string keys, non-negative integers)."""
+    import json
+
+    if not line.startswith(_REFUSED + " "):
+        return None
+    try:
+        nested = json.loads(line[len(_REFUSED) + 1:])
+        ok = isinstance(nested, dict) and all(
+            isinstance(kinds, dict) and all(isinstance(reasons, dict) and all(
+                isinstance(r, str) and type(n) is int and n >= 0 for r, n in reasons.items())
+                for reasons in kinds.values()) for kinds in nested.values())
+    except ValueError:
+        return None
+    return nested if ok else None
+
+
+__all__ += ["format_refusals", "parse_refusals"]
 
 
 # ---- real-time flight: an agent's own reported state (protocol/keys.py: vehicle_state_key) ----------

@@ -27,26 +27,41 @@ import zenoh
 
 from protocol import wire
 from protocol.keys import SERVER_ROLE, RunKeys, follower_name, parse_follower_name
+from protocol.limits import WireLimits
 from protocol.messages import TeamStatus, merge_counters
-from protocol.transport import undeclare_all
+from protocol.transport import subscriber_channel, undeclare_all
 from sim_server.world import World
 
-__all__ = ["LockstepServer", "RunStopped", "ServerStats"]
+__all__ = ["LockstepServer", "RunStopped", "ServerStats", "FLOOD_REFUSALS"]
+
+DUPLICATE_QUERY_S = 1.0
+"""How long the server asks the network whether its run id is taken, before declaring its own token [s]."""
+
+FLOOD_REFUSALS = 1000
+"""Refused messages within one step's wait past which a stall is a flood's doing: the stall is then
+reported against the flooded key, never against the follower that was merely late behind it."""
+
 
 class RunStopped(RuntimeError):
-    """The run cannot go on; the message names the follower and the step."""
+    """The run cannot go on; the message names the follower (or the flooded key) and the step."""
 
-    def __init__(self, message: str, *, follower: int | None = None, step: int | None = None):
+    def __init__(self, message: str, *, follower: int | None = None, step: int | None = None,
+                 flood_key: str | None = None, duplicate_run: bool = False):
         super().__init__(message)
         self.follower = follower
         self.step = step
+        self.flood_key = flood_key
+        self.duplicate_run = duplicate_run
 
 
 @dataclass
 class ServerStats:
-    """What the server counted: rejected setpoints by reason, and per-step wait times."""
+    """What the server counted: rejected setpoints by reason, the same by (sender, kind, reason), and
+    per-step wait times."""
 
     rejected: Counter = field(default_factory=Counter)
+    refused: Counter = field(default_factory=Counter)
+    """Refused messages by (sender: the follower whose key it came on, kind: setpoint | status, reason)."""
     step_wall_s: list = field(default_factory=list)
 
 
@@ -63,6 +78,8 @@ class LockstepServer:
         self.stall_timeout_s = stall_timeout_s
         self.startup_timeout_s = startup_timeout_s
         self.stats = ServerStats()
+        self.limits = WireLimits.from_scenario(scenario)
+        self._step_refused: Counter = Counter()  # refusals per key within the current wait
         self._last_status: list[bytes | None] = [None] * self.n  # each follower's last accepted STATUS
         self._setpoint_keys = {keys.setpoint(i): i for i in range(self.n)}
         self._alive: set[str] = set()
@@ -106,10 +123,11 @@ class LockstepServer:
         self._pubs = [s.declare_publisher(k.sensors(i), congestion_control=zenoh.CongestionControl.BLOCK,
                                           priority=zenoh.Priority.REAL_TIME, express=True,
                                           reliability=zenoh.Reliability.RELIABLE) for i in range(self.n)]
-        self._sub = s.declare_subscriber(k.all_setpoints())
+        self._sub = s.declare_subscriber(k.all_setpoints(), subscriber_channel())
         self._waker = s.declare_publisher(k.server_wake(), allowed_destination=zenoh.Locality.SESSION_LOCAL)
         self._declared += [*self._pubs, self._sub, self._waker]
         self._declared.append(s.liveliness().declare_subscriber(k.all_alive(), self._on_alive, history=True))
+        self._refuse_duplicate_run()
         self._declared.append(s.liveliness().declare_token(k.alive(SERVER_ROLE)))
         self._watchdog = threading.Thread(target=self._watch, name="server-watchdog", daemon=True)
         self._watchdog.start()
@@ -118,6 +136,14 @@ class LockstepServer:
         self._closing.set()
         undeclare_all(self._declared)
 
+    def _refuse_duplicate_run(self) -> None:
+        """RunStopped if a sim server of this run id already holds its token on this network: two runs
+        of one id would hear each other's followers (issue 15: they cross-talked)."""
+        key = self.keys.alive(SERVER_ROLE)
+        if any(r.ok is not None for r in self.session.liveliness().get(key, timeout=DUPLICATE_QUERY_S)):
+            raise RunStopped(f"run id {self.keys.run_id!r} is already in use on this network (another sim server "
+                             f"holds {key}): refused at start; choose another --run-id", duplicate_run=True)
+
     def wait_for_followers(self) -> None:
         """Block until every follower holds its token and hears its sensors key; RunStopped on timeout."""
         names = {follower_name(i) for i in range(self.n)}
@@ -125,7 +151,9 @@ class LockstepServer:
         while True:
             while (smp := self._sub.try_recv()) is not None:
                 if smp.payload.to_bytes() != wire.WAKE:
-                    self.stats.rejected["before_start"] += 1
+                    key = str(smp.key_expr)
+                    sender = key.split("/")[-2] if key.count("/") >= 2 else "unknown"
+                    self._refuse(sender, "setpoint", "before_start", key)
             matched = all(p.matching_status.matching for p in self._pubs)
             if names <= self._alive and matched:
                 self._lost.clear()
@@ -149,8 +177,9 @@ class LockstepServer:
         pending = n
         self._deadline = time.monotonic() + self.stall_timeout_s
         recv = self._sub.recv
-        rejected = self.stats.rejected
+        self._step_refused.clear()
         keys = self.keys
+        limits = self.limits
         index = self._setpoint_keys
         read_setpoint, check_status = wire.read_setpoint, wire.check_status
         wake_key = keys.server_wake()
@@ -165,27 +194,27 @@ class LockstepServer:
                     raise RunStopped(f"follower {role} died: its liveliness token vanished at step {k}",
                                      follower=_follower_index(role), step=k)
                 if time.monotonic() > self._deadline:
-                    late = [follower_name(i) for i in range(n) if us[i] is None]
-                    raise RunStopped(f"follower(s) {', '.join(late)} stalled: no setpoint for step {k} within "
-                                     f"{self.stall_timeout_s:g} s", follower=_follower_index(late[0]), step=k)
+                    raise self._stall(k, [follower_name(i) for i in range(n) if us[i] is None])
                 continue
             att = smp.attachment
+            i = index.get(key)
+            kind = "setpoint"
             try:
-                i = index.get(key)
                 if i is None:  # not a follower's setpoint key: parse it for the reason
                     i = keys.follower_of(key)
                     if i >= n:
                         raise wire.WireError("unknown_follower", f"{key}: no such follower")
-                u = read_setpoint(payload, self._ep, follower=i)
-                status = check_status(att.to_bytes() if att is not None else b"", follower=i, step=k)
+                u = read_setpoint(payload, self._ep, follower=i, limits=limits)
+                kind = "status"
+                status = check_status(att.to_bytes() if att is not None else b"", follower=i, step=k, limits=limits)
             except wire.WireError as err:
-                rejected[err.reason] += 1
+                self._refuse(follower_name(i) if i is not None else "unknown", kind, err.reason, key)
                 continue
             except ValueError:
-                rejected["bad_key"] += 1
+                self._refuse("unknown", kind, "bad_key", key)
                 continue
             if us[i] is not None:
-                rejected["duplicate"] += 1
+                self._refuse(follower_name(i), "setpoint", "duplicate", key)
                 continue
             us[i] = u
             statuses[i] = status
@@ -193,6 +222,21 @@ class LockstepServer:
             pending -= 1
         self._deadline = None
         return np.array(us), wire.decode_team_status(statuses)
+
+    def _refuse(self, sender: str, kind: str, reason: str, key: str) -> None:
+        self.stats.rejected[reason] += 1
+        self.stats.refused[(sender, kind, reason)] += 1
+        self._step_refused[key] += 1
+
+    def _stall(self, k: int, late: list[str]) -> RunStopped:
+        """The stall of step k, against the flooded key if this step's wait refused a flood."""
+        flood = self._step_refused.most_common(1)
+        if flood and flood[0][1] >= FLOOD_REFUSALS:
+            key, count = flood[0]
+            return RunStopped(f"flood on {key}: {count} messages refused while waiting for step {k} (not a stall of "
+                              f"{', '.join(late)}: their setpoints were queued behind it)", step=k, flood_key=key)
+        return RunStopped(f"follower(s) {', '.join(late)} stalled: no setpoint for step {k} within "
+                          f"{self.stall_timeout_s:g} s", follower=_follower_index(late[0]), step=k)
 
     def run(self, on_sample) -> None:
         """Serve every step; ``on_sample(k, t, positions, leaders, statuses, u)`` before each plant step.

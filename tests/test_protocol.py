@@ -256,7 +256,7 @@ def test_the_servers_setpoint_and_status_readers_agree_with_the_decoders_and_ref
     for reason, buf, follower, step in [
             ("truncated", bufs[0][:-1], 0, 9), ("truncated", b"", 0, 9), ("bad_magic", b"XX" + bufs[0][2:], 0, 9),
             ("bad_version", bufs[0][:2] + bytes([9]) + bufs[0][3:], 0, 9), ("wrong_kind", est, 0, 9),
-            ("wrong_follower", bufs[1], 0, 9), ("wrong_step", bufs[0], 0, 10)]:
+            ("wrong_follower", bufs[1], 0, 9), ("stale_step", bufs[0], 0, 10), ("future_step", bufs[0], 0, 8)]:
         with pytest.raises(wire.WireError) as err:
             wire.check_status(buf, follower=follower, step=step)
         assert err.value.reason == reason

@@ -31,7 +31,7 @@ from protocol.transport import LOCKSTEP_ZENOH_RUNTIME
 from protocol.plumbing.scheduling import SCHEDULING
 from protocol.plumbing.ports import free_loopback_endpoint
 
-__all__ = ["run_processes", "LaunchOptions", "new_run_id", "TOPOLOGIES", "graph_endpoints", "child_env"]
+__all__ = ["run_processes", "LaunchOptions", "OptionError", "new_run_id", "TOPOLOGIES", "graph_endpoints", "child_env"]
 
 
 def new_run_id(scenario_name: str) -> str:
@@ -86,6 +86,53 @@ class LaunchOptions:
     """Every process streams its part to the Rerun viewer at this URL."""
     scheduling: str = "pinned"
     """One of protocol.plumbing.scheduling.SCHEDULING: how the server and the followers ask to be scheduled."""
+    insecure: bool = False
+    """Open links, no access rules: the explicit way out of the secure default (docs/security.md)."""
+    secure_dir: str | None = None
+    """Identities to use (``corral secure init``), e.g. those an external router trusts; default: fresh ones per run."""
+    auth: str = "tls"
+    """How a secure run authenticates its links (protocol.trust.MECHANISMS)."""
+
+
+class OptionError(ValueError):
+    """A combination of launch options that cannot run; the message names the flag."""
+
+
+def _trust(opt: LaunchOptions, sc, out: Path) -> tuple[list[str], Path | None, str]:
+    """The secure run's part of every child's command line (``--secure DIR --auth A``), the folder of
+    per-run identities to delete when the run ends (None when there is none), and what summary.json
+    says of the run's security.
+
+    Per run: a fresh CA and one identity per role in OUT/identities (0700; keys 0600), the CA's key
+    never written. Only paths go on the command line, never a key.
+    """
+    if opt.insecure:
+        return [], None, "insecure (--insecure: open links, no access rules)"
+    if opt.zenoh_config:
+        return [], None, "as the --zenoh-config file says"
+    if opt.auth == "usrpwd" and opt.topology != "router" and not opt.connect:
+        raise OptionError("--auth usrpwd needs --topology router or --connect: on a peer link only the listener "
+                         "checks a password, so the connecting side could not tell who it hears (docs/security.md)")
+    if opt.secure_dir:
+        folder, made = Path(opt.secure_dir), None
+    elif opt.connect:
+        raise OptionError("--connect: an external router trusts the identities it was given; pass them with "
+                         "--secure DIR (corral secure init), or run --insecure")
+    else:
+        from launch.secure import issue_identities
+        from protocol.trust import identity_roles
+
+        folder = made = issue_identities(out / "identities", identity_roles(sc.team.followers), label=out.name)
+    what = "mTLS (certificates per role)" if opt.auth == "tls" else "usrpwd (one user per role)"
+    return ["--secure", str(folder), "--auth", opt.auth], made, f"{what} + access rules per role"
+
+
+def _forget_identities(folder: Path | None) -> None:
+    """Delete a run's private keys and passwords once every child is gone (the certificates may stay)."""
+    if folder is None:
+        return
+    for path in list(folder.glob("*.key")) + list(folder.glob("*.password")) + [folder / "users.txt"]:
+        path.unlink(missing_ok=True)
 
 
 class _Lines:
@@ -120,6 +167,8 @@ class _Child:
         self.first_line = _Lines()
         self.peak_rss_mib: float | None = None
         self.cpu_s: float | None = None
+        self.refused: dict | None = None
+        """What this process refused, {sender: {kind: {reason: n}}}, from its ``@refused`` line."""
         self._thread = threading.Thread(target=self._pump, args=(log, lock, progress), daemon=True)
         self._thread.start()
 
@@ -134,6 +183,12 @@ class _Child:
                         log.write(f"[{self.role}] {line}\n")
                         log.flush()
                     continue
+            refused = wire.parse_refusals(line)
+            if refused is not None:
+                self.refused = refused
+                with lock:
+                    log.write(f"[{self.role}] {line}\n")
+                continue
             self.first_line.add(line)
             if line.startswith("done:"):
                 m, c = _RSS.search(line), _CPU.search(line)
@@ -157,6 +212,23 @@ class _Child:
                 os.killpg(self.pid, sig)
             except ProcessLookupError:
                 pass
+
+
+def _refusals_and_tampering(summary: dict, children: list) -> None:
+    """Every process's refusals into summary.json (launch.analysis.tampering's two views), and the
+    status they imply: a tampered run says so (issue 15; issue 17's verdict folds this in)."""
+    from launch.analysis.tampering import merge_refusals, tampering_status
+
+    by_receiver = {c.role: c.refused for c in children if c.refused}
+    if summary.get("server_refused"):
+        by_receiver[SERVER_ROLE] = summary["server_refused"]
+    summary["refused"], summary["refused_from"] = merge_refusals(by_receiver)
+    status, cause, followers = tampering_status(summary)
+    if status != summary.get("status"):
+        summary["status"] = status
+        summary["error"] = summary.get("error") or cause
+    if cause:
+        summary["tampering"] = {"cause": cause, "followers": followers}
 
 
 def _wait_all(children: list[_Child], deadline: float) -> None:
@@ -190,6 +262,8 @@ def run_processes(sc, *, scenario_arg: str, seed: int, duration: float | None, o
     if opt.scheduling not in SCHEDULING:
         raise ValueError(f"scheduling: {opt.scheduling!r} is not one of {', '.join(SCHEDULING)}")
     common += ["--scheduling", opt.scheduling]
+    trust_args, identities, security = _trust(opt, sc, out)
+    common += trust_args
     per_follower: list[list[str]] = [[] for _ in range(n)]
     if opt.zenoh_config:
         net_server = net_follower = ["--zenoh-config", opt.zenoh_config]
@@ -197,7 +271,8 @@ def run_processes(sc, *, scenario_arg: str, seed: int, duration: float | None, o
         net_server = net_follower = [a for ep in opt.connect for a in ("--connect", ep)]
     elif opt.topology == "router":
         endpoint = opt.listen or free_loopback_endpoint()
-        router_cmd = [py, "-m", "launch.engines.router", "--listen", endpoint, "--parent-pid", str(os.getpid())]
+        router_cmd = [py, "-m", "launch.engines.router", "--listen", endpoint, "--parent-pid", str(os.getpid()),
+                      *trust_args, "--scenario", scenario_arg, "--run-id", run_id]
         net_server = net_follower = ["--connect", endpoint]
     else:
         endpoint = opt.listen or free_loopback_endpoint()
@@ -270,6 +345,7 @@ def run_processes(sc, *, scenario_arg: str, seed: int, duration: float | None, o
                 c.proc.wait()
                 c.join_output(1.0)
             progress.close()
+            _forget_identities(identities)
     wall = time.perf_counter() - t_start
     codes = {c.role: c.proc.returncode for c in children if c.role != "router"}
     summary_path = out / "summary.json"
@@ -294,10 +370,12 @@ def run_processes(sc, *, scenario_arg: str, seed: int, duration: float | None, o
     summary["topology"] = "config" if opt.zenoh_config else "router (external)" if opt.connect else opt.topology
     summary["launcher_wall_s"] = wall
     summary["run_id"] = run_id
+    summary["security"] = security
     bad = {r: c for r, c in codes.items() if c != 0}
     if bad and summary.get("status") == "ok":
         summary["status"] = "failed"
         summary["error"] = "process(es) failed: " + ", ".join(f"{r} exit {c}" for r, c in bad.items())
+    _refusals_and_tampering(summary, children)
     summary_path.write_text(json.dumps(summary, indent=2) + "\n")
     code = 0 if not bad and not interrupted and summary.get("status") == "ok" else (codes.get(SERVER_ROLE) or 1)
     return code, summary

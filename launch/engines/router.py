@@ -1,6 +1,7 @@
 """``corral router``: a Zenoh router in a Python process (there is no zenohd on PyPI).
 
     corral router --listen tcp/127.0.0.1:7447 [--listen tcp/10.0.0.1:7447 ...]
+    corral router --listen tcp/10.0.0.1:7447 --secure DIR [--scenario S] [--run-id ID]   (mTLS + the access rules)
 
 Processes started with ``--connect ENDPOINT`` join through it as clients.
 Runs until SIGTERM or Ctrl-C; prints ``ready`` once it listens.
@@ -9,7 +10,6 @@ Runs until SIGTERM or Ctrl-C; prints ``ready`` once it listens.
 from __future__ import annotations
 
 import argparse
-import json
 import signal
 import sys
 import threading
@@ -22,6 +22,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--listen", action="append", required=True, metavar="ENDPOINT",
                     help="an endpoint to listen on (repeatable); name interfaces explicitly, never 0.0.0.0 by accident")
     ap.add_argument("--zenoh-config", default=None, metavar="FILE", help="a full Zenoh configuration instead")
+    ap.add_argument("--secure", default=None, metavar="DIR",
+                    help="authenticate as the router with DIR's identity and enforce the access rules of --scenario's "
+                         "team on every run (or only --run-id) it routes (docs/security.md)")
+    ap.add_argument("--auth", choices=("tls", "usrpwd"), default="tls", help="with --secure: mTLS or user/password")
+    ap.add_argument("--scenario", default="paper-tuned", help="with --secure: the team whose access rules apply")
+    ap.add_argument("--run-id", default=None, help="with --secure: confine the rules to this run (default: any run)")
     ap.add_argument("--parent-pid", type=int, default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.parent_pid is not None:
@@ -30,13 +36,21 @@ def main(argv: list[str] | None = None) -> int:
         die_with_parent(args.parent_pid)
     import zenoh
 
-    if args.zenoh_config:
-        cfg = zenoh.Config.from_file(args.zenoh_config)
-    else:
-        cfg = zenoh.Config()
-        cfg.insert_json5("mode", '"router"')
-        cfg.insert_json5("scouting/multicast/enabled", "false")
-        cfg.insert_json5("listen/endpoints", json.dumps(args.listen))
+    from protocol.keys import RunKeys
+    from protocol.scenario import ScenarioError, load_scenario
+    from protocol.transport import zenoh_config
+    from protocol.trust import ROUTER_ROLE, Trust
+
+    try:
+        trust = None
+        if args.secure:
+            keys = RunKeys(args.run_id) if args.run_id else RunKeys.every_run()
+            trust = Trust.for_role(args.secure, ROUTER_ROLE, keys=keys,
+                                   neighbors=load_scenario(args.scenario).neighbors, mechanism=args.auth)
+        cfg = zenoh_config(listen=args.listen, config_file=args.zenoh_config, trust=trust, router=True)
+    except (ScenarioError, ValueError) as err:
+        print(f"refused: {err}", file=sys.stderr)
+        return 2
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())

@@ -32,6 +32,10 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--no-gossip", action="store_true",
                     help="peer mode: no gossip scouting (the followers link to their G^f neighbours themselves)")
     ap.add_argument("--zenoh-config", default=None, metavar="FILE")
+    ap.add_argument("--secure", default=None, metavar="DIR",
+                    help="authenticate as the server with DIR's identity and enforce the run's access rules "
+                         "(docs/security.md); without it the links are open")
+    ap.add_argument("--auth", choices=("tls", "usrpwd"), default="tls", help="with --secure: mTLS or user/password")
     ap.add_argument("--scheduling", choices=SCHEDULING, default="normal",
                     help="batch or pinned: Zenoh's threads under SCHED_BATCH, the serving thread not "
                          "(protocol.plumbing.scheduling.SCHEDULING)")
@@ -91,8 +95,9 @@ def serve(sc, *, seed: int, run_id: str, out: Path, zenoh_cfg, stall_timeout_s: 
         restore_serving_thread(scheduling, refused)
         server = LockstepServer(sc, seed=seed, session=session, keys=keys, stall_timeout_s=stall_timeout_s,
                                 startup_timeout_s=startup_timeout_s)
-        server.open()
+        stopped = None
         try:
+            server.open()
             server.wait_for_followers()
             print(f"all {sc.team.followers} followers joined; serving {sc.steps} steps", flush=True)
             if progress is not None:
@@ -105,6 +110,7 @@ def serve(sc, *, seed: int, run_id: str, out: Path, zenoh_cfg, stall_timeout_s: 
                 wall = time.perf_counter() - t0
         except RunStopped as err:
             error = str(err)
+            stopped = err
         except KeyboardInterrupt:
             error = "interrupted (SIGINT): the run was stopped before its end"
         except Exception as err:  # noqa: BLE001 - whatever happens, the partial run is saved
@@ -123,6 +129,9 @@ def serve(sc, *, seed: int, run_id: str, out: Path, zenoh_cfg, stall_timeout_s: 
         "scenario_file": scenario_file,
         "run_id": run_id,
         "rejected_setpoints": dict(server.stats.rejected),
+        "server_refused": wire.parse_refusals(wire.format_refusals(server.stats.refused)),
+        "duplicate_run_id": bool(stopped is not None and stopped.duplicate_run),
+        "flood_key": stopped.flood_key if stopped is not None else None,
         "step_latency_us": ({"p50": float(np.percentile(lat, 50)), "p90": float(np.percentile(lat, 90)),
                              "p99": float(np.percentile(lat, 99)), "max": float(lat.max())} if lat.size else None),
         "server_pid": os.getpid(),
@@ -153,13 +162,19 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         sc = load_scenario(args.scenario, duration_s=args.duration)
-        RunKeys(args.run_id)
+        keys = RunKeys(args.run_id)
+        trust = None
+        if args.secure:
+            from protocol.keys import SERVER_ROLE
+            from protocol.trust import Trust
+
+            trust = Trust.for_role(args.secure, SERVER_ROLE, keys=keys, neighbors=sc.neighbors, mechanism=args.auth)
+        cfg = zenoh_config(listen=args.listen, connect=args.connect, client=bool(args.connect),
+                           config_file=args.zenoh_config, gossip=not args.no_gossip, trust=trust)
     except (ScenarioError, ValueError) as err:
         print(f"refused: {err}", file=sys.stderr)
         return 2
     seed = sc.seed if args.seed is None else args.seed
-    cfg = zenoh_config(listen=args.listen, connect=args.connect, client=bool(args.connect),
-                       config_file=args.zenoh_config, gossip=not args.no_gossip)
     print(f"up: pid {os.getpid()}, run {args.run_id}, seed {seed}", flush=True)
     code, summary = serve(sc, seed=seed, run_id=args.run_id, out=args.out, zenoh_cfg=cfg,
                           stall_timeout_s=args.stall_timeout, startup_timeout_s=args.startup_timeout,
