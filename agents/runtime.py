@@ -38,6 +38,36 @@ from protocol.transport import undeclare_all, subscriber_channel
 __all__ = ["FollowerProcess", "FollowerStopped"]
 
 
+TEST_FAULT_ENV = "CORRAL_TEST_FAULT"
+"""Test-only fault hook, ``f<i>:nan_estimate@<step>``: that follower publishes its estimate of that step
+with NaN numbers (its own state stays sound). Only tests set it (tests/test_trust.py)."""
+
+
+def _test_fault(name: str) -> int | None:
+    import os
+
+    who, _, what = os.environ.get(TEST_FAULT_ENV, "").partition(":")
+    kind, _, step = what.partition("@")
+    return int(step) if who == name and kind == "nan_estimate" and step.isdigit() else None
+
+
+class _NanEstimateAt:
+    """The estimate publisher of a follower under the test fault: step ``step``'s estimates go out as NaN."""
+
+    def __init__(self, pub, step: int):
+        self._pub, self._step = pub, step
+
+    def put(self, buf: bytes, **kw) -> None:
+        if wire.peek_kind(buf) == wire.Kind.ESTIMATE:
+            f, k, ex, deg, _ = wire.read_estimate(buf)
+            if k == self._step:
+                buf = wire.encode_estimate(wire.estimate_message(f, k, deg, [float("nan")] * 6), ex)
+        self._pub.put(buf, **kw)
+
+    def undeclare(self) -> None:
+        self._pub.undeclare()
+
+
 class FollowerStopped(RuntimeError):
     """This follower cannot go on (the server vanished or went silent)."""
 
@@ -82,6 +112,9 @@ class FollowerProcess:
         self._pub_est = s.declare_publisher(k.estimate(self.i), **opts)
         self._pub_sp = s.declare_publisher(k.setpoint(self.i), **opts)
         self._declared += [self._pub_est, self._pub_sp]
+        fault = _test_fault(self.name)
+        if fault is not None:
+            self._pub_est = _NanEstimateAt(self._pub_est, fault)
         self._sub_sensors = s.declare_subscriber(k.sensors(self.i), subscriber_channel())
         self._sub_nb = {j: s.declare_subscriber(k.estimate(j), subscriber_channel()) for j in self.neighbors}
         self.subscriptions = [k.sensors(self.i)] + [k.estimate(j) for j in self.neighbors]
@@ -172,6 +205,7 @@ class FollowerProcess:
                 next_hello = now + self.hello_period_s
             if token is None and self._heard >= want and self._named_me >= want \
                     and self._pub_sp.matching_status.matching:
+                self._refuse_duplicate_run()
                 token = self.session.liveliness().declare_token(self.keys.alive(self.name))
                 self._declared.append(token)
             if self._stop_reason is not None or now >= deadline:
@@ -202,6 +236,14 @@ class FollowerProcess:
             if not got:
                 time.sleep(poll)
 
+    def _refuse_duplicate_run(self) -> None:
+        """FollowerStopped if another process already holds this follower's token: a second run of
+        the same id on this network, whose server will hear it (issue 15: two such runs cross-talked)."""
+        key = self.keys.alive(self.name)
+        if any(r.ok is not None for r in self.session.liveliness().get(key, timeout=1.0)):
+            raise FollowerStopped(f"{self.name}: run id {self.keys.run_id!r} is already in use on this network "
+                                  f"(another {self.name} holds {key}): refused at start")
+
     def _neighbour_fields(self, j: int, step: int, exchange: int) -> tuple[int, tuple]:
         """Neighbour j's estimate message of this step and exchange: (its degree, its six numbers).
 
@@ -221,7 +263,8 @@ class FollowerProcess:
             k = ex = None
             try:
                 _, k, ex, deg, f = wire.read_estimate(buf, sender=j)
-                wire.check_step(k * self.limits.substeps + ex, step * self.limits.substeps + exchange, "estimate")
+                per = self.limits.substeps
+                wire.check_step(k * per + ex, step * per + exchange, "estimate", self.limits.steps * per + per - 1)
                 wire.check_estimate_values(self.limits, j, k, ex, deg, f)
             except wire.WireError as err:
                 self._reject(err.reason, name, "estimate")

@@ -550,15 +550,18 @@ def check_status(buf: bytes, *, follower: int, step: int, limits: WireLimits | N
     _magic, _version, _kind, f, k, _exchange = _HEADER.unpack_from(buf)
     if f != follower:
         raise WireError("wrong_follower", f"status of follower {f}, expected {follower}")
-    check_step(k, step, "status")
+    check_step(k, step, "status", None if limits is None else limits.steps)
     if limits is not None:
         _check_status_values(limits, _STATUS.unpack_from(buf, _HEADER.size))
     return buf
 
 
-def check_step(step: int, expected: int, what: str) -> None:
+def check_step(step: int, expected: int, what: str, last: int | None = None) -> None:
     """A message of lockstep step ``step`` where ``expected`` is due: ``stale_step`` for an older one (a
-    replay, a duplicate), ``future_step`` for a later one; WireError either way."""
+    replay, a duplicate), ``past_end`` for one after the run's ``last`` step, ``future_step`` for any
+    other later one; WireError in each case."""
+    if last is not None and step > last:
+        raise WireError("past_end", f"{what} of step {step}, after the run's last step {last}")
     if step != expected:
         raise WireError("stale_step" if step < expected else "future_step",
                         f"{what} of step {step} while step {expected} is due")
