@@ -8,7 +8,7 @@ usrpwd user name. Zenoh's access control then lets each role do only what the pr
 - ``server``: put ``f<i>/sensors`` for every i; subscribe to the setpoint keys; its liveliness token;
 - ``f<i>``: put ``f<i>/estimate`` and ``f<i>/setpoint``; subscribe to ``f<i>/sensors`` and the
   estimate keys of its G^f neighbours N_i^f; its liveliness token; watch the server's;
-- ``router``: forwards what the others may say, and says nothing of its own.
+- ``router``: forwards what the others may say (their puts and tokens), and is trusted to.
 
 Anything else is denied (``default_permission: deny``). The identity folder's layout:
 ``ca.pem``, ``<role>.pem``, ``<role>.key`` (0600), ``<role>.password`` (0600) and the listeners'
@@ -83,9 +83,9 @@ def role_permissions(keys: RunKeys, neighbors: list[list[int]], role: str) -> Pe
     if role == SERVER_ROLE:
         return Permissions(put=tuple(keys.sensors(i) for i in range(n)), subscribe=(keys.all_setpoints(),),
                            token=(keys.alive(SERVER_ROLE),), watch=(keys.all_alive(),))
-    if role == ROUTER_ROLE:  # trusted to forward: everything of the run, nothing of its own to say
+    if role == ROUTER_ROLE:  # trusted to forward everything of the run (the others' tokens included)
         every = (f"{keys.root}/**",)
-        return Permissions(put=every, subscribe=every, token=(), watch=every)
+        return Permissions(put=every, subscribe=every, token=every, watch=every)
     i = keys.follower_of(f"{keys.root}/{role}")
     return Permissions(put=(keys.estimate(i), keys.setpoint(i)),
                        subscribe=(keys.sensors(i), *(keys.estimate(j) for j in neighbors[i])),

@@ -128,7 +128,6 @@ class LockstepServer:
         self._declared += [*self._pubs, self._sub, self._waker]
         self._declared.append(s.liveliness().declare_subscriber(k.all_alive(), self._on_alive, history=True))
         self._refuse_duplicate_run()
-        self._declared.append(s.liveliness().declare_token(k.alive(SERVER_ROLE)))
         self._watchdog = threading.Thread(target=self._watch, name="server-watchdog", daemon=True)
         self._watchdog.start()
 
@@ -138,7 +137,9 @@ class LockstepServer:
 
     def _refuse_duplicate_run(self) -> None:
         """RunStopped if a sim server of this run id already holds its token on this network: two runs
-        of one id would hear each other's followers (issue 15: they cross-talked)."""
+        of one id would hear each other's followers (issue 15: they cross-talked). Asked at open (a
+        client that just connected may not know its router's tokens yet) and again once the followers'
+        tokens are in, just before this server declares its own."""
         key = self.keys.alive(SERVER_ROLE)
         if any(r.ok is not None for r in self.session.liveliness().get(key, timeout=DUPLICATE_QUERY_S)):
             raise RunStopped(f"run id {self.keys.run_id!r} is already in use on this network (another sim server "
@@ -148,7 +149,11 @@ class LockstepServer:
         """Block until every follower holds its token and hears its sensors key; RunStopped on timeout."""
         names = {follower_name(i) for i in range(self.n)}
         deadline = time.monotonic() + self.startup_timeout_s
+        next_query = time.monotonic() + DUPLICATE_QUERY_S
         while True:
+            if time.monotonic() > next_query:  # another server may have become known only now
+                self._refuse_duplicate_run()
+                next_query = time.monotonic() + DUPLICATE_QUERY_S
             while (smp := self._sub.try_recv()) is not None:
                 if smp.payload.to_bytes() != wire.WAKE:
                     key = str(smp.key_expr)
@@ -156,6 +161,8 @@ class LockstepServer:
                     self._refuse(sender, "setpoint", "before_start", key)
             matched = all(p.matching_status.matching for p in self._pubs)
             if names <= self._alive and matched:
+                self._refuse_duplicate_run()
+                self._declared.append(self.session.liveliness().declare_token(self.keys.alive(SERVER_ROLE)))
                 self._lost.clear()
                 return
             if time.monotonic() > deadline:

@@ -278,8 +278,10 @@ def test_a_flood_on_every_key_of_a_follower_never_blames_an_innocent(tmp_path, c
     else:
         assert s["status"] == "degraded" and s["trajectory_digest"] == clean_digest
         assert s["tampering"]["followers"] == ["f1"]
-        assert s["refused_from"]["f1"]["estimate"]["bad_magic"] >= 1
-        assert s["refused_from"]["f1"]["setpoint"]["undecodable"] >= 1
+        flood = s["refused_from"]["f1"]
+        # every flooded message reached both of f1's G^f neighbours (estimate) and the server (setpoint)
+        assert flood["estimate"] == {"truncated": count * len(SC.neighbors[0])}, flood
+        assert flood["setpoint"] == {"undecodable": count}, flood
         assert "sensors" not in s["refused_from"].get("server", {})  # denied by the ACL: never delivered
     assert set(s["refused_from"]) == {"f1"} and code != 0
 
