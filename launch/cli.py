@@ -76,7 +76,7 @@ def _parser() -> argparse.ArgumentParser:
     bench.add_argument("--duration", type=float, default=2.0, help="simulated seconds per measurement")
     bench.add_argument("--repeats", type=int, default=3)
     bench.add_argument("--only", action="append", default=None, metavar="SECTION",
-                       help="inprocess, processes, floor, scale, rerun (repeatable; default: all)")
+                       help="inprocess, processes, floor, scale, rerun, security (repeatable; default: all)")
     bench.add_argument("--scale-duration", type=float, default=5.0, help="simulated seconds of the N = 20/50 runs")
     bench.add_argument("--keep", type=Path, default=None, help="keep the runs' outputs in this folder")
     return ap

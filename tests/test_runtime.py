@@ -178,12 +178,16 @@ def test_a_stopped_follower_is_detected_within_the_stall_timeout(tmp_path):
 _INJECT = r"""
 import sys, time, zenoh
 from protocol.keys import RunKeys
+from protocol.scenario import load_scenario
 from protocol.transport import zenoh_config
+from protocol.trust import Trust
 from tests.mavlink_samples import bad_setpoints
 keys = RunKeys(sys.argv[1])
 samples = bad_setpoints(system=2)
 valid = samples.pop("valid")
-with zenoh.open(zenoh_config(listen=["tcp/127.0.0.1:0"], connect=[sys.argv[2]])) as s:
+# f2's own identity (the run's, as a stolen key would be): the only one allowed to put on f2's setpoint key
+trust = Trust.for_role(sys.argv[3], "f2", keys=keys, neighbors=load_scenario("paper-tuned").neighbors)
+with zenoh.open(zenoh_config(connect=[sys.argv[2]], gossip=False, trust=trust)) as s:
     pub = s.declare_publisher(keys.setpoint(1))
     deadline = time.monotonic() + 10
     while not pub.matching_status.matching and time.monotonic() < deadline:
@@ -202,12 +206,14 @@ def test_malformed_setpoints_are_rejected_and_counted(tmp_path):
     ep = free_loopback_endpoint()
     proc = _launch(out, duration=3.0, run_id="inject", extra=("--listen", ep))
     _wait_for(lambda: _joined(out), 120, "the followers to join")
-    inj = subprocess.run([PY, "-c", _INJECT, "inject", ep], cwd=ROOT, env=_env(), capture_output=True, text=True,
-                         timeout=60)
+    inj = subprocess.run([PY, "-c", _INJECT, "inject", ep, str(out / "identities")], cwd=ROOT, env=_env(),
+                         capture_output=True, text=True, timeout=60)
     assert "injected" in inj.stdout, inj.stderr[-2000:]
     code, _, stderr = _finish(proc, 240)
-    assert code == 0, stderr[-3000:]
     s = json.loads((out / "summary.json").read_text())
+    # a tampered run says so: degraded, naming whose key the refused messages came on, exit non-zero
+    assert code != 0 and s["status"] == "degraded" and s["tampering"]["followers"] == ["f2"], s.get("error")
+    assert set(s["refused_from"]) == {"f2"} and set(s["refused"]) == {"server"}
     rejected = s["rejected_setpoints"]
     for reason in ("wrong_message", "wrong_type_mask", "wrong_frame", "nonfinite", "wrong_target", "undecodable",
                    "bad_magic"):

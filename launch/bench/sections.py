@@ -13,7 +13,10 @@ Sections (``--only`` picks some):
   scale      N = 20 and N = 50 followers (generated connected G^f, leaders as in the paper) at 100 Hz:
              RTF, latency and peak RSS per process (N = 20 graph ``repeats`` times, as above);
   rerun      RTF with the Rerun recording saved and off, both engines, back to back (target: the
-             recording costs at most 25 % of RTF at 1 kHz).
+             recording costs at most 25 % of RTF at 1 kHz);
+  security   the processes engine on paper-tuned at 1 kHz, graph, secure (mTLS + access rules, the
+             default) against --insecure, runs alternated: RTF, step latency and CPU per step (target:
+             security costs at most 10 % of RTF; docs/performance.md).
 Ratios that matter are measured in one run of this command, side by side.
 """
 
@@ -33,7 +36,7 @@ from protocol.scenario import load_scenario
 
 __all__ = ["run_bench", "SECTIONS"]
 
-SECTIONS = ("inprocess", "processes", "floor", "scale", "rerun")
+SECTIONS = ("inprocess", "processes", "floor", "scale", "rerun", "security")
 
 
 def _machine() -> str:
@@ -64,14 +67,14 @@ def _inprocess(duration: float, repeats: int) -> None:
 
 
 def _processes_run(scenario_arg: str, *, duration: float, topology: str, seed: int, out: Path,
-                   scheduling: str = "pinned") -> dict:
+                   scheduling: str = "pinned", insecure: bool = False) -> dict:
     from launch.engines.processes import LaunchOptions, run_processes
 
     sc = load_scenario(scenario_arg, duration_s=duration)
     code, summary = run_processes(sc, scenario_arg=scenario_arg, seed=seed, duration=duration, out=out, quiet=True,
                                   options=LaunchOptions(topology=topology, startup_timeout_s=300.0,
                                                         follower_timeout_s=300.0, stall_timeout_s=30.0,
-                                                        scheduling=scheduling))
+                                                        scheduling=scheduling, insecure=insecure))
     summary["_code"] = code
     return summary
 
@@ -214,6 +217,29 @@ def _rerun(duration: float, repeats: int, root: Path) -> None:
               f"logging costs {100 * (1 - on / off):.0f} % of RTF (target <= 25 %)")
 
 
+def _security(duration: float, repeats: int, root: Path) -> None:
+    """Secure (the default) and --insecure, alternated ``repeats`` times: medians and their ratio."""
+    sc = load_scenario("paper-tuned", duration_s=duration)
+    runs: dict[str, list[dict]] = {"secure": [], "insecure": []}
+    for r in range(repeats):
+        for mode in runs:
+            s = _processes_run("paper-tuned", duration=duration, topology="graph", seed=sc.seed,
+                               out=root / f"security-{mode}-{r}", insecure=mode == "insecure")
+            if s.get("status") != "ok":
+                print(f"security   {mode}: run failed ({s.get('error')})")
+                return
+            runs[mode].append(s)
+    med = {m: statistics.median(s["rtf"] for s in v) for m, v in runs.items()}
+    for mode, v in runs.items():
+        lat = statistics.median(s["step_latency_us"]["p50"] for s in v)
+        print(f"security   paper-tuned N=5 1 kHz graph {mode:8s}: RTF {med[mode]:.2f} "
+              f"({min(s['rtf'] for s in v):.2f}-{max(s['rtf'] for s in v):.2f}), step latency p50 {lat:.0f} us, "
+              f"follower CPU {statistics.median(_follower_cpu_us(s) for s in v):.0f} us/step "
+              f"({v[0].get('security')})")
+    print(f"security   alternated, median of {repeats} each: secure costs {100 * (1 - med['secure'] / med['insecure']):.0f} % "
+          f"of RTF (target <= 10 %)")
+
+
 def run_bench(*, duration: float = 2.0, repeats: int = 3, only: list[str] | None = None,
               scale_duration: float = 5.0, keep: Path | None = None) -> int:
     sections = only or list(SECTIONS)
@@ -238,4 +264,6 @@ def run_bench(*, duration: float = 2.0, repeats: int = 3, only: list[str] | None
             _scale(scale_duration, repeats, root)
         if "rerun" in sections:
             _rerun(duration, repeats, root)
+        if "security" in sections:
+            _security(duration, repeats, root)
     return 0
