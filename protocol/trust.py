@@ -179,7 +179,10 @@ class Trust:
                     raise ValueError(f"--secure {ident.folder}: users.txt missing (a listener needs it)")
                 auth["dictionary_file"] = str(ident.users_path)
             transport.setdefault("auth", {})["usrpwd"] = auth
-        out["access_control"] = self.acl
+        if self.mechanism == "tls" or listens:
+            # usrpwd names only whoever connects to a listener: a connecting side could not tell who
+            # its listener is, so the listener (the router) enforces the rules and the client trusts it
+            out["access_control"] = self.acl
         return out
 
 

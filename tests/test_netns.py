@@ -1,4 +1,7 @@
-"""Two followers in their own Linux network namespaces, joined through a Zenoh router, complete a run.
+"""Two followers in their own Linux network namespaces, joined through a secure Zenoh router, complete a run.
+
+Secure as docs/security.md says to run across machines: ``corral secure init`` once, and each
+namespace's follower handed ``ca.pem`` and only its own certificate and key.
 
 The test makes the namespaces itself (ip netns + veth on a private 10.231.x.0/24
 pair of links) and removes them afterwards; it is skipped, saying why, where
@@ -62,8 +65,21 @@ def namespaces():
             _ip("netns", "del", ns)
 
 
+def _own_identity(team: Path, role: str, folder: Path) -> Path:
+    """A folder with the CA's certificate and only ``role``'s certificate and key (what that machine gets)."""
+    folder.mkdir(mode=0o700)
+    for name in ("ca.pem", f"{role}.pem", f"{role}.key"):
+        shutil.copy2(team / name, folder / name)
+    return folder
+
+
 def test_followers_in_separate_namespaces_join_through_a_router(namespaces, tmp_path):
     ns_a, ns_b = namespaces
+    team = tmp_path / "team"
+    init = subprocess.run([PY, "-m", "launch.cli", "secure", "init", str(team)], cwd=ROOT,
+                          env=dict(os.environ, PYTHONPATH=str(ROOT)), capture_output=True, text=True, timeout=120)
+    assert init.returncode == 0, init.stderr
+    own = {i: _own_identity(team, f"f{i}", tmp_path / f"f{i}-only") for i in (1, 2)}
     port = 17000 + os.getpid() % 1000
     env = dict(os.environ, PYTHONPATH=str(ROOT), PYTHONUNBUFFERED="1")
     run = ["--run-id", "netns", "--duration", str(DURATION), "--scenario", "paper-tuned"]
@@ -78,16 +94,16 @@ def test_followers_in_separate_namespaces_join_through_a_router(namespaces, tmp_
 
     try:
         router = spawn([PY, "-m", "launch.cli", "router", "--listen", local, "--listen", f"tcp/10.231.1.1:{port}",
-                        "--listen", f"tcp/10.231.2.1:{port}"], "router")
+                        "--listen", f"tcp/10.231.2.1:{port}", "--secure", str(team), "--run-id", "netns"], "router")
         deadline = time.monotonic() + 60
         while "ready" not in (tmp_path / "router.log").read_text():
             assert router.poll() is None and time.monotonic() < deadline, (tmp_path / "router.log").read_text()
             time.sleep(0.05)
         server = spawn([PY, "-m", "launch.engines.serve", *run, "--out", str(tmp_path / "out"), "--connect", local,
-                        "--stall-timeout", "10"], "server")
+                        "--stall-timeout", "10", "--secure", str(team)], "server")
         for i, ns, ep in ((1, ns_a, f"tcp/10.231.1.1:{port}"), (2, ns_b, f"tcp/10.231.2.1:{port}"),
                           (3, None, local), (4, None, local), (5, None, local)):
-            cmd = [PY, "-m", "agents", *run, "--follower", f"f{i}", "--connect", ep]
+            cmd = [PY, "-m", "agents", *run, "--follower", f"f{i}", "--connect", ep, "--secure", str(own.get(i, team))]
             spawn((["ip", "netns", "exec", ns] if ns else []) + cmd, f"f{i}")
         code = server.wait(timeout=240)
         logs = {p.name: p.read_text() for p in tmp_path.glob("*.log")}
@@ -106,5 +122,6 @@ def test_followers_in_separate_namespaces_join_through_a_router(namespaces, tmp_
                 p.wait()
     s = json.loads((tmp_path / "out" / "summary.json").read_text())
     sc = load_scenario("paper-tuned").replace(**{"run.duration_s": DURATION})
-    assert s["status"] == "ok" and s["steps"] == sc.steps
+    assert s["status"] == "ok" and s["steps"] == sc.steps and s["rejected_setpoints"] == {}
+    assert sorted(p.name for p in own[1].iterdir()) == ["ca.pem", "f1.key", "f1.pem"]
     assert s["trajectory_digest"] == run_inprocess(sc, seed=sc.seed)[0].digest

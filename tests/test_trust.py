@@ -332,3 +332,28 @@ def test_the_wire_limits_of_every_bundled_scenario_leave_its_runs_far_inside():
         lim = WireLimits.from_scenario(load_scenario(name))
         assert lim.position_m >= 10 * p and lim.speed_mps >= 10 * v and lim.accel_mps2 >= 10 * u, name
         assert lim.position_m < 1e3 and lim.speed_mps < 1e4  # and they refuse the 3e13 m of issue 15
+
+
+def test_user_password_over_a_router_authenticates_and_confines_too(tmp_path):
+    """--auth usrpwd (router topologies): the same trajectory; a wrong password opens no link."""
+    out = tmp_path / "run"
+    proc = _launch(out, duration=0.3, run_id="usrpwd", extra=("--topology", "router", "--auth", "usrpwd", "--rerun",
+                                                              "off", "--no-figures"))
+    code, _, stderr = _finish(proc, 300)
+    s = json.loads((out / "summary.json").read_text())
+    assert code == 0 and s["status"] == "ok", stderr[-2000:]
+    assert s["security"].startswith("usrpwd") and s["refused"] == {}
+    assert s["trajectory_digest"] == run_inprocess(SC.replace(**{"run.duration_s": 0.3}), seed=1)[0].digest
+    ep = free_loopback_endpoint()
+    ids = issue_identities(tmp_path / "ids", identity_roles(SC.team.followers))
+    router = _open(zenoh_config(listen=[ep], router=True, trust=Trust.for_role(
+        ids, "router", keys=RunKeys("usrpwd"), neighbors=SC.neighbors, mechanism="usrpwd")))
+    try:
+        with pytest.raises(zenoh.ZError):  # a client with no router it may link to fails at once
+            _open({"mode": "client", "connect": {"endpoints": [ep]}, "scouting": {"multicast": {"enabled": False}},
+                   "transport": {"auth": {"usrpwd": {"user": "f1", "password": "guessed"}}}})
+        good = _open(zenoh_config(connect=[ep], client=True, trust=Trust.for_role(
+            ids, "f1", keys=RunKeys("usrpwd"), neighbors=SC.neighbors, mechanism="usrpwd")))
+        good.close()
+    finally:
+        router.close()
