@@ -220,8 +220,9 @@ def _refusals_and_tampering(summary: dict, children: list) -> None:
     from launch.analysis.tampering import merge_refusals, tampering_status
 
     by_receiver = {c.role: c.refused for c in children if c.refused}
-    if summary.get("server_refused"):
-        by_receiver[SERVER_ROLE] = summary["server_refused"]
+    server = summary.pop("server_refused", None)
+    if server:
+        by_receiver[SERVER_ROLE] = server
     summary["refused"], summary["refused_from"] = merge_refusals(by_receiver)
     status, cause, followers = tampering_status(summary)
     if status != summary.get("status"):
