@@ -249,7 +249,7 @@ class FollowerProcess:
 
         HELLOs still arriving are taken as such; anything else is refused and counted, and the wait
         goes on. One exception: the message of this very step and exchange whose numbers are not
-        possible (non-finite, outside the arena) is j's answer, and a bad one; j's last accepted
+        possible (non-finite, outside the arena, the wrong degree) is j's answer, and a bad one; j's last accepted
         numbers stand in for it (held, as a lost message would be), so the run goes on, degraded,
         with j named in its refusals. Before j said anything valid, the follower stops."""
         sub = self._sub_nb[j]
@@ -268,7 +268,7 @@ class FollowerProcess:
                 wire.check_estimate_values(self.limits, j, k, ex, deg, f)
             except wire.WireError as err:
                 self._reject(err.reason, name, "estimate")
-                if err.reason in ("nonfinite", "out_of_bounds") and k == step and ex == exchange:
+                if err.reason in ("nonfinite", "out_of_bounds", "wrong_degree") and k == step and ex == exchange:
                     if j not in self._held:
                         raise FollowerStopped(f"{self.name}: {name}'s estimate of step {step} refused ({err}); "
                                               f"it said nothing valid before") from None

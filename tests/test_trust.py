@@ -357,3 +357,20 @@ def test_user_password_over_a_router_authenticates_and_confines_too(tmp_path):
         good.close()
     finally:
         router.close()
+
+
+def test_refusals_are_kept_by_receiver_and_by_sender_and_decide_the_status():
+    from launch.analysis.tampering import merge_refusals, tampering_status
+
+    received, sent = merge_refusals({"f2": {"f1": {"estimate": {"nonfinite": 1}}},
+                                     "f5": {"f1": {"estimate": {"nonfinite": 1}}, "server": {"sensors": {"stale_step": 2}}},
+                                     "server": {"f3": {"status": {"future_step": 4}}}})
+    assert received == {"f2": {"estimate": {"nonfinite": 1}}, "f5": {"estimate": {"nonfinite": 1}, "sensors": {"stale_step": 2}},
+                        "server": {"status": {"future_step": 4}}}
+    assert sent == {"f1": {"estimate": {"nonfinite": 2}}, "server": {"sensors": {"stale_step": 2}},
+                    "f3": {"status": {"future_step": 4}}}
+    status, cause, followers = tampering_status({"status": "ok", "finite": True, "refused_from": sent})
+    assert status == "degraded" and followers == ["f1", "f3"] and "nonfinite x2" in cause
+    assert tampering_status({"status": "ok", "finite": True, "refused_from": {}}) == ("ok", None, [])
+    assert tampering_status({"status": "ok", "finite": False})[0] == "failed"
+    assert tampering_status({"status": "failed", "finite": True, "refused_from": sent})[0] == "failed"

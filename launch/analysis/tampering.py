@@ -31,7 +31,7 @@ def merge_refusals(by_receiver: dict[str, dict]) -> tuple[dict, dict]:
 def tampering_status(summary: dict) -> tuple[str, str | None, list[str]]:
     """(status, cause, the followers named) for a run's summary; ``status`` is the run's own unless the
     run was tampered with: "failed" for a non-finite state or a duplicate run id, "degraded" for
-    refused messages (naming their senders)."""
+    refused messages (naming their senders; a run that failed anyway stays "failed", with the cause)."""
     status = summary.get("status", "failed")
     if not summary.get("finite", True):
         return "failed", "a non-finite value reached the state", []
@@ -39,9 +39,9 @@ def tampering_status(summary: dict) -> tuple[str, str | None, list[str]]:
         return "failed", summary.get("error") or "duplicate run id", []
     sent = summary.get("refused_from") or {}
     senders = sorted(s for s, kinds in sent.items() if any(sum(r.values()) for r in kinds.values()))
-    if not senders or status == "failed":
+    if not senders:
         return status, None, []
     parts = [f"{s} ({', '.join(f'{kind}: ' + ', '.join(f'{r} x{n}' for r, n in sorted(reasons.items())) for kind, reasons in sorted(sent[s].items()))})"
              for s in senders]
     followers = [s for s in senders if s.startswith("f")]
-    return "degraded", "refused messages from " + "; ".join(parts), followers
+    return ("degraded" if status == "ok" else status), "refused messages from " + "; ".join(parts), followers
