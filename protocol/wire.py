@@ -294,21 +294,18 @@ def read_sensors(buf: bytes, endpoint: MavlinkEndpoint, *, limits: WireLimits | 
         b3 = b2 + n_lp1
         ahead = (t1, rows[b2:b3], rows[b3:])
     x, y, z, vx, vy, vz = ned
-    if limits is not None:
-        _check_sensors(limits, follower_expected, follower, step, t, ned, rows, (n_det, n_lp, n_lv, n_lp1, n_lv1),
-                       t1, has_ahead)
-    elif follower_expected is not None and follower != follower_expected:
+    if follower_expected is not None and follower != follower_expected:
         raise WireError("wrong_follower", f"sensors for follower {follower}, expected {follower_expected}")
+    if limits is not None:
+        _check_sensors(limits, step, t, ned, rows, (n_det, n_lp, n_lv, n_lp1, n_lv1), t1, has_ahead)
     # LOCAL_NED -> world, as ned_to_world
     return (follower, step, t, np.array((y, x, -z), dtype=np.float64), np.array((vy, vx, -vz), dtype=np.float64),
             rows[:n_det], rows[n_det:b1], rows[b1:b2], ahead)
 
 
-def _check_sensors(lim: WireLimits, expected, follower, step, t, ned, rows, counts, t1, has_ahead) -> None:
+def _check_sensors(lim: WireLimits, step, t, ned, rows, counts, t1, has_ahead) -> None:
     """SENSORS' numbers against the scenario's bounds; WireError naming the first that is not possible."""
     n_det, n_lp, n_lv, n_lp1, n_lv1 = counts
-    if expected is not None and follower != expected:
-        raise WireError("wrong_follower", f"sensors for follower {follower}, expected {expected}")
     if step > lim.steps:
         raise WireError("past_end", f"sensors: step {step} after the run's last step {lim.steps}")
     if t != lim.time_of(step) or (has_ahead and (step >= lim.steps or t1 != lim.time_of(step + 1))):

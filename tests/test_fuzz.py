@@ -24,7 +24,7 @@ from protocol.messages import FollowerObservation, LeaderLookahead
 from protocol.scenario import ScenarioError, bundled_scenarios, load_scenario, parse_scenario
 from sim_server.world import World
 
-FAST, SLOW = 200, 4_000
+FAST, SLOW = 100, 4_000
 SC = load_scenario("paper-tuned")
 LIM = WireLimits.from_scenario(SC)
 EP = wire.MavlinkEndpoint(system=1, component=wire.ONBOARD_COMPONENT)
