@@ -32,13 +32,44 @@ import zenoh
 from agents.controllers import make_controller
 from agents.driver import advance
 from protocol import wire
+from protocol.limits import WireLimits
 from protocol.messages import FollowerObservation
 from protocol.keys import SERVER_ROLE, RunKeys, follower_name
 from protocol.plumbing.resources import peak_rss_mib
-from protocol.reports import ProcessReport, Refusals
-from protocol.transport import undeclare_all
+from protocol.reports import ProcessReport, refusals_by_kind
+from protocol.transport import undeclare_all, subscriber_channel
 
 __all__ = ["FollowerProcess", "FollowerStopped"]
+
+
+TEST_FAULT_ENV = "CORRAL_TEST_FAULT"
+"""Test-only fault hook, ``f<i>:nan_estimate@<step>``: that follower publishes its estimate of that step
+with NaN numbers (its own state stays sound). Only tests set it (tests/test_trust.py)."""
+
+
+def _test_fault(name: str) -> int | None:
+    import os
+
+    who, _, what = os.environ.get(TEST_FAULT_ENV, "").partition(":")
+    kind, _, step = what.partition("@")
+    return int(step) if who == name and kind == "nan_estimate" and step.isdigit() else None
+
+
+class _NanEstimateAt:
+    """The estimate publisher of a follower under the test fault: step ``step``'s estimates go out as NaN."""
+
+    def __init__(self, pub, step: int):
+        self._pub, self._step = pub, step
+
+    def put(self, buf: bytes, **kw) -> None:
+        if wire.peek_kind(buf) == wire.Kind.ESTIMATE:
+            f, k, ex, deg, _ = wire.read_estimate(buf)
+            if k == self._step:
+                buf = wire.encode_estimate(wire.estimate_message(f, k, deg, [float("nan")] * 6), ex)
+        self._pub.put(buf, **kw)
+
+    def undeclare(self) -> None:
+        self._pub.undeclare()
 
 
 class FollowerStopped(RuntimeError):
@@ -60,7 +91,11 @@ class FollowerProcess:
         self.neighbors = list(scenario.neighbors[follower])
         self.controller = make_controller(scenario=scenario, follower=follower)
         self.ep = wire.MavlinkEndpoint(system=wire.vehicle_system_id(follower), component=wire.ONBOARD_COMPONENT)
-        self.refused = Refusals()
+        self.limits = WireLimits.from_scenario(scenario)
+        self.refused: dict[tuple[str, str, str], int] = {}
+        """Refused messages by (sender, kind, reason): the sender is whose key it came on."""
+        self._held: dict[int, tuple[int, tuple]] = {}  # each neighbour's last accepted (degree, numbers)
+        self._next_sensors = 0  # the step whose sensors are due
         self._declared: list = []
         self._heard: set[int] = set()
         self._named_me: set[int] = set()
@@ -82,8 +117,11 @@ class FollowerProcess:
         self._pub_est = s.declare_publisher(k.estimate(self.i), **opts)
         self._pub_sp = s.declare_publisher(k.setpoint(self.i), **opts)
         self._declared += [self._pub_est, self._pub_sp]
-        self._sub_sensors = s.declare_subscriber(k.sensors(self.i))
-        self._sub_nb = {j: s.declare_subscriber(k.estimate(j)) for j in self.neighbors}
+        fault = _test_fault(self.name)
+        if fault is not None:
+            self._pub_est = _NanEstimateAt(self._pub_est, fault)
+        self._sub_sensors = s.declare_subscriber(k.sensors(self.i), subscriber_channel())
+        self._sub_nb = {j: s.declare_subscriber(k.estimate(j), subscriber_channel()) for j in self.neighbors}
         self.subscriptions = [k.sensors(self.i)] + [k.estimate(j) for j in self.neighbors]
         self._declared += [self._sub_sensors, *self._sub_nb.values()]
         self._wakers = [s.declare_publisher(key, allowed_destination=zenoh.Locality.SESSION_LOCAL)
@@ -122,6 +160,16 @@ class FollowerProcess:
                 self._wake(f"{self.name}: nothing from the network for {self.timeout_s:g} s")
                 return
 
+    def _reject(self, reason: str, sender: str = SERVER_ROLE, kind: str = "sensors") -> None:
+        key = (sender, kind, reason)
+        self.refused[key] = self.refused.get(key, 0) + 1
+
+    def _sensors_due(self, step: int) -> None:
+        """Sensors of ``step`` decoded: WireError unless it is the step the lockstep is at (a replayed
+        or rewritten one is refused, and the follower waits for the real one)."""
+        wire.check_step(step, self._next_sensors, "sensors")
+        self._next_sensors = step + 1
+
     def _recv(self, sub) -> bytes:
         buf = sub.recv().payload.to_bytes()
         if buf == wire.WAKE:
@@ -130,12 +178,9 @@ class FollowerProcess:
 
     def _on_hello(self, j: int, buf: bytes) -> None:
         try:
-            sender, heard = wire.decode_hello(buf)
+            _, heard = wire.decode_hello(buf, limits=self.limits, sender=j)
         except wire.WireError as err:
-            self.refused.count("hello", err.reason)
-            return
-        if sender != j:
-            self.refused.count("hello", "wrong_follower")
+            self._reject(err.reason, follower_name(j), "hello")
             return
         self._heard.add(j)
         if self.i in heard:
@@ -157,6 +202,7 @@ class FollowerProcess:
                 next_hello = now + self.hello_period_s
             if token is None and self._heard >= want and self._named_me >= want \
                     and self._pub_sp.matching_status.matching:
+                self._refuse_duplicate_run()
                 token = self.session.liveliness().declare_token(self.keys.alive(self.name))
                 self._declared.append(token)
             if self._stop_reason is not None or now >= deadline:
@@ -181,39 +227,63 @@ class FollowerProcess:
                 if buf == wire.WAKE:
                     continue
                 if token is None:
-                    self.refused.count("sensors", "before_ready")
+                    self._reject("before_ready")
                     continue
                 return buf
             if not got:
                 time.sleep(poll)
+
+    def _refuse_duplicate_run(self) -> None:
+        """FollowerStopped if another process already holds this follower's token: a second run of
+        the same id on this network, whose server will hear it (issue 15: two such runs cross-talked)."""
+        key = self.keys.alive(self.name)
+        if any(r.ok is not None for r in self.session.liveliness().get(key, timeout=1.0)):
+            raise FollowerStopped(f"{self.name}: run id {self.keys.run_id!r} is already in use on this network "
+                                  f"(another {self.name} holds {key}): refused at start")
+
+    def _neighbour_fields(self, j: int, step: int, exchange: int) -> tuple[int, tuple]:
+        """Neighbour j's estimate message of this step and exchange: (its degree, its six numbers).
+
+        HELLOs still arriving are taken as such; anything else is refused and counted, and the wait
+        goes on. One exception: the message of this very step and exchange whose numbers are not
+        possible (non-finite, outside the arena, the wrong degree) is j's answer, and a bad one; j's last accepted
+        numbers stand in for it (held, as a lost message would be), so the run goes on, degraded,
+        with j named in its refusals. Before j said anything valid, the follower stops."""
+        sub = self._sub_nb[j]
+        early = self._early[j]
+        name = follower_name(j)
+        while True:
+            buf = early.pop(0) if early else self._recv(sub)
+            if wire.peek_kind(buf) == wire.Kind.HELLO:
+                self._on_hello(j, buf)
+                continue
+            k = ex = None
+            try:
+                _, k, ex, deg, f = wire.read_estimate(buf, sender=j)
+                per = self.limits.substeps
+                wire.check_step(k * per + ex, step * per + exchange, "estimate", self.limits.steps * per + per - 1)
+                wire.check_estimate_values(self.limits, j, k, ex, deg, f)
+            except wire.WireError as err:
+                self._reject(err.reason, name, "estimate")
+                if err.reason in ("nonfinite", "out_of_bounds", "wrong_degree") and k == step and ex == exchange:
+                    if j not in self._held:
+                        raise FollowerStopped(f"{self.name}: {name}'s estimate of step {step} refused ({err}); "
+                                              f"it said nothing valid before") from None
+                    return self._held[j]
+                continue
+            self._held[j] = deg, f
+            return deg, f
 
     # -- the driver's link ------------------------------------------------------------
     def publish_estimate(self, msg) -> None:
         self._pub_est.put(wire.encode_estimate(msg, 0))
 
     def gather_estimates(self, step: int, controller) -> None:
-        """Each G^f neighbour's estimate of ``step``, from its own FIFO channel, into ``controller.received``.
-
-        HELLOs still arriving are taken as such; anything else is refused and counted."""
+        """Each G^f neighbour's estimate of ``step``, from its own FIFO channel, into ``controller.received``
+        (checked and refused by :meth:`_neighbour_fields`)."""
         estimate, drift, degree = controller.received
         for r, j in enumerate(self.neighbors):
-            sub, early = self._sub_nb[j], self._early[j]
-            while True:
-                buf = early.pop(0) if early else self._recv(sub)
-                if wire.peek_kind(buf) == wire.Kind.HELLO:
-                    self._on_hello(j, buf)
-                    continue
-                try:
-                    sender, k, ex, deg, f = wire.read_estimate(buf)
-                except wire.WireError as err:
-                    self.refused.count("estimate", err.reason)
-                    continue
-                if sender != j:
-                    self.refused.count("estimate", "wrong_follower")
-                elif k != step or ex != 0:
-                    self.refused.count("estimate", "out_of_turn")
-                else:
-                    break
+            deg, f = self._neighbour_fields(j, step, 0)
             estimate[r] = f[0:3]
             drift[r] = f[3:6]
             degree[r] = deg
@@ -235,19 +305,20 @@ class FollowerProcess:
         self.loop_cpu_start = time.process_time()
         steps = self.sc.steps
         timeout = self.timeout_s
-        ep, sub_sensors, read_sensors = self.ep, self._sub_sensors, wire.read_sensors
+        ep, me, limits, sub_sensors, read_sensors = self.ep, self.i, self.limits, self._sub_sensors, wire.read_sensors
         while True:
             self._deadline = time.monotonic() + timeout
             try:
-                _, k, t, pos, vel, det, lp, lv, ahead = read_sensors(buf, ep)
+                _, k, t, pos, vel, det, lp, lv, ahead = read_sensors(buf, ep, limits=limits, follower=me)
+                self._sensors_due(k)
             except wire.WireError as err:
-                self.refused.count("sensors", err.reason)
+                self._reject(err.reason)
                 buf = self._recv(sub_sensors)
                 continue
             advance(ctrl, self, k, t, pos, vel, det, lp, lv, ahead if k < steps else None)
             self.answered += 1
             if on_step is not None:
-                on_step(k, t, FollowerObservation(follower=self.i, step=k, t=t, position=pos, velocity=vel,
+                on_step(k, t, FollowerObservation(follower=me, step=k, t=t, position=pos, velocity=vel,
                                                   detections=det, leader_positions=lp, leader_velocities=lv),
                         ctrl.status(), ctrl.report())
             if k >= steps:
@@ -257,7 +328,7 @@ class FollowerProcess:
     def report(self, error: str | None) -> ProcessReport:
         """The end-of-run report (protocol/reports.py); the controller's refused observations as kind observation."""
         counters = self.controller.report()
-        refused = dict(self.refused)
+        refused = refusals_by_kind(self.refused)
         if counters.get("rejected_observations"):
             refused["observation"] = {"nonfinite": counters["rejected_observations"]}
         loop = None if self.loop_cpu_start is None else time.process_time() - self.loop_cpu_start

@@ -11,7 +11,7 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-__all__ = ["ProcessReport", "ReportError", "Refusals", "REFUSAL_KINDS", "read_reports"]
+__all__ = ["ProcessReport", "ReportError", "Refusals", "REFUSAL_KINDS", "read_reports", "refusals_by_kind"]
 
 REFUSAL_KINDS = ("estimate", "sensors", "setpoint", "status", "hello", "observation")
 """What a process refuses: a neighbour's estimate, its sensors, a setpoint or its status attachment (the
@@ -31,6 +31,14 @@ class Refusals(dict):
     def count(self, kind: str, reason: str) -> None:
         by_reason = self.setdefault(kind, {})
         by_reason[reason] = by_reason.get(reason, 0) + 1
+
+
+def refusals_by_kind(by_sender: dict[tuple[str, str, str], int]) -> Refusals:
+    """Counts keyed (sender, kind, reason) without the sender: kind -> reason -> count."""
+    out = Refusals()
+    for (_, kind, reason), n in sorted(by_sender.items()):
+        out.setdefault(kind, {})[reason] = out.get(kind, {}).get(reason, 0) + int(n)
+    return out
 
 
 class ProcessReport(BaseModel):
