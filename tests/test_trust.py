@@ -226,7 +226,9 @@ def test_replayed_and_step_rewritten_messages_are_refused_and_counted(tmp_path, 
     try:
         _wait_for(lambda: all(len(v) >= 5 for v in heard.values()), 120, "f1's and the server's messages")
         now = wire.read_estimate(heard["estimate"][-1])[1]
-        ahead, beyond = now + 1000, SC.steps + 7
+        # ahead: halfway to the run's end (now + 1000 was past the end when the listener heard late, a flake)
+        ahead, beyond = now + (SC.steps - now) // 2, SC.steps + 7
+        assert ahead > now + 100, f"heard f1 at step {now} of {SC.steps}: too late to test a step ahead"
         for est in heard["estimate"][:5]:
             for b in (est, _restep(est, ahead), _restep(est, beyond)):
                 ears["f1"].put(keys.estimate(0), b)
