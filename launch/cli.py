@@ -16,30 +16,43 @@ import argparse
 import sys
 from pathlib import Path
 
-from launch.run import ENGINES, execute
+from launch import flags
+from launch.analysis.verdict import EXIT_CODES, verdict_lines
+from launch.run import ENGINES, MAX_STEPS, execute
+from protocol.plumbing.lifetime import Interrupted
 from protocol.scenario import ScenarioError
 
 __all__ = ["main"]
 
 
+def _run_id(text: str) -> str:
+    from protocol.keys import RUN_ID_PATTERN
+
+    if not RUN_ID_PATTERN.match(text):
+        raise argparse.ArgumentTypeError(f"{text!r}: use 1-64 of A-Z a-z 0-9 _ . - (it is one key-expression chunk)")
+    return text
+
+
 def _add_run_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", default="paper-tuned", help="a TOML path or a bundled name (paper, paper-tuned)")
-    p.add_argument("--seed", type=int, default=None, help="overrides the scenario's seed")
-    p.add_argument("--duration", type=float, default=None, help="overrides run.duration_s [s]")
+    p.add_argument("--seed", type=flags.seed, default=None, help="overrides the scenario's seed (an integer >= 0)")
+    p.add_argument("--duration", type=flags.seconds, default=None, help="overrides run.duration_s [s]")
     p.add_argument("--out", type=Path, default=None, help="output folder (default: a fresh one under runs/)")
     p.add_argument("--quiet", action="store_true", help="no progress line")
+    p.add_argument("--force", action="store_true", help=f"run more than {MAX_STEPS:.0e} control steps")
 
 
 def _parser() -> argparse.ArgumentParser:
     from protocol.plumbing.scheduling import SCHEDULING
 
-    ap = argparse.ArgumentParser(prog="corral", description="Distributed containment control (Bechlioulis 2024).")
+    ap = flags.Parser(prog="corral", description="Distributed containment control (Bechlioulis 2024).",
+                      epilog="exit codes: 0 ok, 2 an input refused, 3 failed, 4 degraded (docs/outcomes.md)")
     sub = ap.add_subparsers(dest="command", required=True)
     run = sub.add_parser("run", help="the sampled closed loop: each follower's own step code")
     _add_run_flags(run)
     run.add_argument("--engine", choices=ENGINES, default="processes",
                      help="processes: 1 sim server + N follower processes over Zenoh; inprocess: one process")
-    run.add_argument("--stall-timeout", type=float, default=2.0,
+    run.add_argument("--stall-timeout", type=flags.seconds, default=2.0,
                      help="processes: a follower silent this long has stalled and the run stops [s]")
     run.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
                      help="processes: run every process as a client of this Zenoh router (repeatable)")
@@ -56,7 +69,7 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--topology", choices=("graph", "mesh", "router"), default="graph",
                      help="processes on one machine: graph (peers linked along G^f and to the server), "
                           "mesh (every pair of peers linked) or router (every process a client of a local router)")
-    run.add_argument("--run-id", default=None, help="processes: the run's key namespace (default: fresh)")
+    run.add_argument("--run-id", type=_run_id, default=None, help="processes: the run's key namespace (default: fresh)")
     run.add_argument("--scheduling", choices=SCHEDULING, default="pinned",
                      help="processes: pinned (the default: batch, and each follower held to one CPU), batch "
                           "(followers and the server's Zenoh threads under SCHED_BATCH) or normal (the kernel's "
@@ -89,7 +102,14 @@ def _launch_options(args):
 
 
 def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else list(argv)
+    try:
+        return _main(sys.argv[1:] if argv is None else list(argv))
+    except KeyboardInterrupt:  # a Ctrl-C before a run's own handlers are in place (imports, a delegated command)
+        print("corral: interrupted", file=sys.stderr)
+        return EXIT_CODES["failed"]
+
+
+def _main(argv: list[str]) -> int:
     if argv and argv[0] in _DELEGATED:
         import importlib
 
@@ -106,28 +126,41 @@ def main(argv: list[str] | None = None) -> int:
             seed=args.seed, duration=args.duration, out=args.out, quiet=args.quiet,
             launch_options=_launch_options(args), rerun=getattr(args, "rerun", "off"),
             rerun_url=getattr(args, "rerun_url", None),
-            figures=args.command == "run" and not getattr(args, "no_figures", False),
+            figures=args.command == "run" and not getattr(args, "no_figures", False), force=args.force,
         )
     except ScenarioError as err:
-        print(f"corral: scenario refused: {err}", file=sys.stderr)
-        return 2
-    if code:
-        print(f"corral: run failed: {summary['error']}", file=sys.stderr)
+        print(f"corral: refused: {err}", file=sys.stderr)
+        return EXIT_CODES["refused"]
+    except Interrupted as err:
+        print(f"corral: {err} (before it started: nothing was written)", file=sys.stderr)
+        return EXIT_CODES["failed"]
+    _end_screen(out, summary)
+    return code
+
+
+def _end_screen(out: Path, summary: dict) -> None:
+    """What the run measured, its verdict, and where its files are."""
+    if summary.get("status") == "failed":
+        print(f"corral: run failed: {summary.get('error')}", file=sys.stderr)
     keys = ("engine", "seed", "duration_s", "rtf", "min_distance_m", "collisions", "contained_from_s",
             "estimate_error_tail_m", "theorem1_bound_m", "consensus_breaches", "distance_breaches",
             "velocity_breaches", "peak_accel_mps2", "finite")
     for k in keys:
-        v = summary[k]
-        print(f"  {k:24s} {v:.6g}" if isinstance(v, float) else f"  {k:24s} {v}")
-    print(f"summary:   {out / 'summary.json'} (time series: {out / 'timeseries.npz'})")
+        v = summary.get(k)
+        print(f"  {k:24s} {v:.6g}" if isinstance(v, float) else f"  {k:24s} {'null' if v is None else v}")
+    for line in verdict_lines(summary):
+        print(line)
+    series = out / "timeseries.npz"
+    if not series.exists():
+        series = out / "timeseries.arrows"
+    print(f"summary:   {out / 'summary.json'} (time series: {series})")
     if summary.get("recording"):
         print(f"recording: {summary['recording']}  (open: rerun {summary['recording']})")
     if summary.get("figures"):
         print(f"figures:   {out / 'figures'}/ ({len(summary['figures'])} PNG; rebuild: corral report {out})")
-    for key in ("recording_error", "figures_error"):
+    for key in ("recording_error", "figures_error", "stream_error"):
         if summary.get(key):
             print(f"warning: {key.replace('_', ' ')}: {summary[key]}", file=sys.stderr)
-    return code
 
 
 if __name__ == "__main__":

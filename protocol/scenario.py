@@ -8,6 +8,7 @@ in the file are 1-based, as printed in the paper; in memory they are 0-based.
 from __future__ import annotations
 
 import math
+import re
 import tomllib
 from collections import deque
 from pathlib import Path
@@ -25,6 +26,7 @@ __all__ = [
     "bundled_scenarios",
     "graph_diameter",
     "SCHEMA",
+    "NAME_PATTERN",
 ]
 
 SCHEMA = "corral.scenario/1"
@@ -167,8 +169,9 @@ class Run(_Section):
 
 
 class Validation(_Section):
-    accept: list[Literal["theorem1_kr_gt_lambda"]] = []
-    """Theorem conditions this scenario knowingly violates (e.g. Table 1 has k_r = lambda)."""
+    accept: list[Literal["theorem1_kr_gt_lambda", "control_rate_below_minimum"]] = []
+    """Theorem conditions this scenario knowingly violates (e.g. Table 1 has k_r = lambda), or a
+    control rate below :attr:`Scenario.min_control_rate_hz` (to study the loop failing)."""
 
 
 class Controller(_Section):
@@ -203,9 +206,15 @@ class Controller(_Section):
     rho0_offset: PosFloat = 0.1
 
 
+NAME_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,39}$")
+"""A scenario's name: part of its run's folder name and Zenoh key namespace (protocol.keys.RUN_ID_PATTERN,
+64 characters with the time stamp and a random suffix), so no separator, space or leading dot."""
+
+
 class Scenario(_Section):
     schema_: Literal["corral.scenario/1"] = Field(alias="schema")
     name: str
+    """1-40 of A-Z a-z 0-9 _ . -, starting with a letter or digit (NAME_PATTERN)."""
     seed: Annotated[int, Field(ge=0)]
     team: Team
     graphs: Graphs
@@ -225,6 +234,9 @@ class Scenario(_Section):
     @model_validator(mode="after")
     def _check(self) -> "Scenario":
         n, m = self.team.followers, self.team.leaders
+        if not NAME_PATTERN.match(self.name):
+            raise ValueError(f"name: {self.name[:50]!r}{'...' if len(self.name) > 50 else ''} must be 1-40 of "
+                             "A-Z a-z 0-9 _ . - starting with a letter or digit (it names the run's folder and keys)")
         nb = self.graphs.follower_neighbors
         if len(nb) != n:
             raise ValueError(f"graphs.follower_neighbors: has {len(nb)} rows, team.followers is {n}")
@@ -267,6 +279,26 @@ class Scenario(_Section):
                 raise ValueError(f"graphs.observed_leaders[{i}]: repeated leader")
         if self.leaders.formation == "regular_tetrahedron" and m != 4:
             raise ValueError(f"team.leaders: a regular_tetrahedron formation has 4 leaders, not {m}")
+        two_r = 2 * self.team.radius_m
+        inradius = self.leaders.edge_m / (2 * math.sqrt(6))  # of the regular tetrahedron
+        if inradius <= two_r:
+            raise ValueError(
+                f"leaders.edge_m: the hull's inradius {inradius:.3g} m (edge {self.leaders.edge_m:g} m) must exceed "
+                f"2R = {two_r:g} m, to hold a follower a body's width inside every face (leaders closer than 2R "
+                "would touch)")
+        gap = two_r + self.followers.start_clearance_m
+        if n > 1 and init is None and gap >= 2 * math.sqrt(3) * self.followers.start_box_m:
+            raise ValueError(
+                f"followers.start_clearance_m: two followers cannot start {gap:g} m apart in a box of diagonal "
+                f"{2 * math.sqrt(3) * self.followers.start_box_m:.3g} m (followers.start_box_m)")
+        rate = self.run.control_rate_hz
+        if (self.controller.kind == "proposed" and rate <= self.min_control_rate_hz
+                and "control_rate_below_minimum" not in self.validation.accept):
+            raise ValueError(
+                f"run.control_rate_hz: {rate:g} Hz cannot hold the funnels; the sampled loop needs more than "
+                f"{self.min_control_rate_hz:.4g} Hz = max(k_d / (2 rho_d_inf), sqrt(3) d_max / rho_v_inf) "
+                "(docs/discretization.md, 'The slowest control rate'; list 'control_rate_below_minimum' in "
+                "validation.accept to run it anyway)")
         if self.cyber.k_r <= self.cyber.lambda_ and "theorem1_kr_gt_lambda" not in self.validation.accept:
             raise ValueError(
                 f"cyber.k_r: Theorem 1 needs k_r > lambda, got k_r = {self.cyber.k_r} <= lambda = {self.cyber.lambda_}"
@@ -321,6 +353,17 @@ class Scenario(_Section):
     def diameter(self) -> int:
         d = graph_diameter(self.neighbors)
         return 0 if d is None else d
+
+    @property
+    def min_control_rate_hz(self) -> float:
+        """Below this the sampled eqs. (7)-(10) cannot hold their funnels (docs/discretization.md,
+        "The slowest control rate") [Hz]: eq. (7) held over a step maps the distance error near the
+        funnel floor as e+ = (1 - h k_d / rho_d_inf) e, convergent only for h k_d / rho_d_inf < 2; and
+        the end-of-hold eq. (10) leaves the disturbance unpredicted, up to h sqrt(3) d_max per step,
+        which must stay below the velocity funnel's floor rho_v_inf."""
+        ph = self.physical
+        d_max = math.sqrt(3) * self.disturbance.amplitude_mps2[1]
+        return max(ph.k_d / (2 * ph.rho_d_inf), d_max / ph.rho_v_inf)
 
     @property
     def theorem1_bound_m(self) -> float:
@@ -412,8 +455,14 @@ def load_scenario(path_or_name: str | Path, *, duration_s: float | None = None) 
             raise ScenarioError(
                 f"scenario: {path_or_name!r} is neither a file nor a bundled scenario ({', '.join(bundled)})"
             )
+    if p.is_dir():
+        raise ScenarioError(f"scenario {p}: is a folder, not a TOML file")
     try:
-        data = tomllib.loads(p.read_text())
+        data = tomllib.loads(p.read_text(encoding="utf-8"))
+    except UnicodeDecodeError as err:
+        raise ScenarioError(f"scenario {p}: not UTF-8 text (a binary file?): byte {err.start}") from None
+    except OSError as err:
+        raise ScenarioError(f"scenario {p}: cannot read it: {err.strerror}") from None
     except tomllib.TOMLDecodeError as err:
         raise ScenarioError(f"scenario {p}: not valid TOML: {err}") from None
     sc = parse_scenario(data)

@@ -33,7 +33,7 @@ __all__ = [
     "MavlinkEndpoint", "ACCEL_ONLY_TYPE_MASK", "MAV_FRAME_LOCAL_NED", "AUTOPILOT_COMPONENT", "ONBOARD_COMPONENT",
     "vehicle_system_id",
     "encode_sensors", "decode_sensors", "encode_estimate", "decode_estimate", "encode_hello", "decode_hello",
-    "peek_kind", "WAKE", "format_progress", "parse_progress",
+    "peek_kind", "WAKE", "format_progress", "parse_progress", "HEARTBEAT",
     "encode_status", "encode_status_values", "decode_status", "COUNTER_FIELDS", "RATIO_FIELDS",
     "read_sensors", "read_estimate", "estimate_message",
     "encode_setpoint", "decode_setpoint",
@@ -520,6 +520,8 @@ def decode_status(buf: bytes) -> tuple[Header, FollowerStatus, dict]:
 
 # ---- sim server -> launcher (its stdout) -----------------------------------------------
 _PROGRESS = "@progress"
+HEARTBEAT = "@alive"
+"""The sim server's heartbeat line, every watchdog period: its launcher's sign that it is not stopped or hung."""
 
 
 def format_progress(t: float, rtf: float, worst_d: float, worst_v: float) -> str:

@@ -12,7 +12,10 @@ order in which setpoints arrive or on the wall clock.
 Faults end the run with :class:`RunStopped` naming the follower: its liveliness
 token vanished (the process died), or no setpoint came within ``stall_timeout_s``
 (it stalled). Malformed setpoints are rejected and counted by reason, and the
-server goes on waiting for the real one.
+server goes on waiting for the real one. A stop signal (``stop``, noted by the
+process's handler) ends the run the same way, within a watchdog period even while
+it waits. The watchdog thread also calls ``on_tick`` every period: the process's
+heartbeat, so its launcher can tell a stopped or hung server from a slow one.
 """
 
 from __future__ import annotations
@@ -54,7 +57,7 @@ class LockstepServer:
     """Serve ``scenario``'s world with ``seed`` to its N followers over ``session``."""
 
     def __init__(self, scenario, *, seed: int, session: zenoh.Session, keys: RunKeys,
-                 stall_timeout_s: float, startup_timeout_s: float):
+                 stall_timeout_s: float, startup_timeout_s: float, stop=None, on_tick=None):
         self.sc = scenario
         self.world = World(scenario, seed)
         self.n = scenario.team.followers
@@ -69,6 +72,9 @@ class LockstepServer:
         self._lost: list[str] = []
         self._deadline: float | None = None
         self._closing = threading.Event()
+        self.stop = stop
+        """A protocol.plumbing.lifetime.StopSignals (its ``received``), or None."""
+        self._on_tick = on_tick
         self._ep = wire.MavlinkEndpoint(system=wire.vehicle_system_id(0), component=wire.AUTOPILOT_COMPONENT)
         self._declared = []
 
@@ -96,10 +102,18 @@ class LockstepServer:
             pass  # closing concurrently: nobody is waiting any more
 
     def _watch(self) -> None:
+        # While the main thread waits it is woken every period: a stop signal's handler (which
+        # runs on the main thread only) then gets its turn, and a passed deadline is seen.
         period = min(0.25, self.stall_timeout_s / 4)
         while not self._closing.wait(period):
-            if self._deadline is not None and time.monotonic() > self._deadline:
+            if self._on_tick is not None:
+                self._on_tick()
+            if self._deadline is not None:
                 self._wake()
+
+    def _check_stop(self, when: str) -> None:
+        if self.stop is not None and self.stop.received:
+            raise RunStopped(f"{self.stop.first} received {when}: the run was stopped before its end")
 
     def open(self) -> None:
         s, k = self.session, self.keys
@@ -130,6 +144,7 @@ class LockstepServer:
             if names <= self._alive and matched:
                 self._lost.clear()
                 return
+            self._check_stop("while the followers were joining")
             if time.monotonic() > deadline:
                 missing = sorted(names - self._alive) or [follower_name(i) for i, p in enumerate(self._pubs)
                                                            if not p.matching_status.matching]
@@ -160,6 +175,7 @@ class LockstepServer:
             payload = smp.payload.to_bytes()
             key = str(smp.key_expr)
             if key == wake_key and payload == WAKE:
+                self._check_stop(f"at step {k}")
                 if self._lost:
                     role = self._lost[0]
                     raise RunStopped(f"follower {role} died: its liveliness token vanished at step {k}",

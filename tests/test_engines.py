@@ -11,6 +11,7 @@ import sys
 import numpy as np
 import pytest
 
+from launch.analysis.verdict import EXIT_CODES
 from launch.run import execute
 from launch.engines.inprocess import run_inprocess
 from launch.analysis.metrics import SUMMARY_KEYS
@@ -27,7 +28,13 @@ def tuned_run(tmp_path_factory):
 
 def test_paper_tuned_meets_the_guarantees(tuned_run):
     code, out, s = tuned_run
-    assert code == 0 and s["status"] == "ok"
+    assert code == 0 and s["status"] == "ok" and s["error"] is None
+    # every claim of the verdict passed, each with its numbers (docs/outcomes.md)
+    assert set(s["verdict"]) == {"collision_free", "contained", "estimate_error", "funnels", "inputs", "no_refusals"}
+    assert all(c["pass"] is True for c in s["verdict"].values()), s["verdict"]
+    assert s["verdict"]["estimate_error"]["estimate_error_tail_m"] == s["estimate_error_tail_m"]
+    assert s["verdict"]["contained"]["contained_from_s"] <= s["tail_from_s"] == 10.0
+    assert s["why_null"] == {}
     assert s["finite"] is True
     assert s["collisions"] == 0 and s["min_distance_m"] > 2 * 0.2
     assert s["contained_from_s"] is not None and s["contained_from_s"] <= 10.0
@@ -58,7 +65,9 @@ def test_outputs_hold_every_summary_key_and_the_figure_signals(tuned_run):
 
 def test_paper_as_printed_runs_to_the_end_and_counts_its_breaches(tmp_path):
     code, out, s = execute(command="run", scenario="paper", duration=5.0, out=tmp_path / "p")
-    assert code == 0 and s["finite"] is True and s["steps"] == 5000
+    assert s["finite"] is True and s["steps"] == 5000
+    # it completes, and the breached funnels make it degraded, named in the verdict
+    assert code == EXIT_CODES["degraded"] and s["status"] == "degraded" and s["verdict"]["funnels"]["pass"] is False
     # unfiltered noise and Table 1's lambda = 2 break the velocity funnel (docs/discretization.md)
     assert s["velocity_breaches"] > 0
     counters = s["distance_breaches"] + s["velocity_breaches"] + s["consensus_breaches"]
@@ -83,7 +92,7 @@ def test_a_failing_run_saves_what_it_produced_and_exits_nonzero(tmp_path, monkey
 
     monkeypatch.setattr(World, "step_plant", broken)
     code, out, s = execute(command="run", scenario="paper-tuned", duration=2.0, out=tmp_path / "f")
-    assert code == 1
+    assert code == EXIT_CODES["failed"]
     data = json.loads((out / "summary.json").read_text())
     assert data["status"] == "failed" and "plant exploded" in data["error"]
     assert data["steps"] == 300
@@ -106,8 +115,9 @@ def test_cli_refuses_a_bad_scenario_naming_the_field(tmp_path):
 def test_cli_run_prints_where_its_outputs_are(tmp_path):
     r = subprocess.run([sys.executable, "-m", "launch.cli", "run", "--duration", "0.2", "--quiet", "--out", str(tmp_path / "o")],
                        capture_output=True, text=True, timeout=120)
-    assert r.returncode == 0, r.stderr
+    assert r.returncode == EXIT_CODES["degraded"], r.stderr  # 0.2 s: too short to be contained
     assert f"{tmp_path / 'o'}/summary.json" in r.stdout
+    assert "verdict   degraded (exit 4): claims not met: contained, estimate_error" in r.stdout
     assert json.loads((tmp_path / "o" / "summary.json").read_text())["steps"] == 200
 
 

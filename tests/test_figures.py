@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from matplotlib.image import imread
 
+from launch.analysis.verdict import completed
 from launch.run import execute
 from launch.cli import main as corral
 from launch.analysis.figures import FIGURES, make_figures
@@ -19,8 +20,8 @@ PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
     out = tmp_path_factory.mktemp("run")
-    code, out, _ = execute(command="run", scenario="paper-tuned", duration=2.0, out=out, quiet=True)
-    assert code == 0
+    code, out, summary = execute(command="run", scenario="paper-tuned", duration=2.0, out=out, quiet=True)
+    assert completed(summary), summary["error"]
     return out
 
 

@@ -106,5 +106,5 @@ def test_followers_in_separate_namespaces_join_through_a_router(namespaces, tmp_
                 p.wait()
     s = json.loads((tmp_path / "out" / "summary.json").read_text())
     sc = load_scenario("paper-tuned").replace(**{"run.duration_s": DURATION})
-    assert s["status"] == "ok" and s["steps"] == sc.steps
+    assert s["status"] in ("ok", "degraded") and s["steps"] == sc.steps  # completed (a short run)
     assert s["trajectory_digest"] == run_inprocess(sc, seed=sc.seed)[0].digest

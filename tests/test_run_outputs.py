@@ -14,6 +14,7 @@ import pytest
 from matplotlib.image import imread
 from rerun.chunk import RrdReader
 
+from launch.analysis.verdict import EXIT_CODES
 from launch.run import execute
 from protocol.recording import FOLLOWER_LEAVES, Paths
 
@@ -31,7 +32,8 @@ def runs(tmp_path_factory):
                                          ("inproc_save", "inprocess", "save", False)):
         code, out, summary = execute(command="run", scenario="paper-tuned", engine=engine, seed=1, duration=DURATION,
                                      out=base / name, quiet=True, rerun=rerun, figures=figures)
-        assert code == 0, summary.get("error")
+        # 1 s is too short for containment and Theorem 1's bound (the tail is t >= 0.5 s): completed, degraded
+        assert code == EXIT_CODES["degraded"] and summary["status"] == "degraded", summary.get("error")
         made[name] = (out, summary)
     return made
 

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import pytest
 
+from launch.analysis.verdict import EXIT_CODES
 from launch.engines.inprocess import run_inprocess
 from protocol.keys import RunKeys
 from protocol.scenario import load_scenario
@@ -105,9 +106,10 @@ def test_processes_engine_matches_inprocess_bit_for_bit(tmp_path):
     out = tmp_path / "run"
     proc = _launch(out, duration=1.0, run_id="digest")
     code, stdout, stderr = _finish(proc, 240)
-    assert code == 0, stderr[-3000:]
+    assert code == EXIT_CODES["degraded"], stderr[-3000:]  # 1 s: too short to be contained
     s = json.loads((out / "summary.json").read_text())
-    assert s["engine"] == "processes" and s["status"] == "ok" and s["collisions"] == 0
+    assert s["engine"] == "processes" and s["status"] == "degraded" and s["collisions"] == 0
+    assert s["verdict"]["no_refusals"]["pass"] and s["verdict"]["collision_free"]["pass"]
     sc = load_scenario("paper-tuned").replace(**{"run.duration_s": 1.0})
     rec, counters, _, err = run_inprocess(sc, seed=1)
     assert err is None
@@ -144,10 +146,12 @@ def test_a_killed_follower_stops_the_run_with_its_name(tmp_path):
             assert placed == {frozenset({cpus[(int(role[1:]) - 1) % len(cpus)]})}, (role, placed)
     os.kill(pids["f3"], signal.SIGKILL)
     code, _, stderr = _finish(proc, 60)
-    assert code != 0
+    assert code == EXIT_CODES["failed"]
     s = json.loads((out / "summary.json").read_text())
     assert s["status"] == "failed" and "f3" in s["error"] and "died" in s["error"]
-    assert 0 < s["steps"] < 20_000  # the partial run is saved
+    assert 0 < s["steps"] < 10_000  # the partial run is saved, and it never reached the tail (t >= 10 s):
+    assert s["estimate_error_tail_m"] is None and "no sample in the tail" in s["why_null"]["estimate_error_tail_m"]
+    assert s["verdict"]["estimate_error"]["pass"] is None
     assert (out / "timeseries.npz").stat().st_size > 0
     assert "f3" in stderr  # the launcher tells the user
     assert all(_gone(p) for p in pids.values()), "a process was left behind"
@@ -206,7 +210,8 @@ def test_malformed_setpoints_are_rejected_and_counted(tmp_path):
                          timeout=60)
     assert "injected" in inj.stdout, inj.stderr[-2000:]
     code, _, stderr = _finish(proc, 240)
-    assert code == 0, stderr[-3000:]
+    assert code == EXIT_CODES["degraded"], stderr[-3000:]  # refused messages: a claim failed
+    assert not json.loads((out / "summary.json").read_text())["verdict"]["no_refusals"]["pass"]
     s = json.loads((out / "summary.json").read_text())
     rejected = s["rejected_setpoints"]
     for reason in ("wrong_message", "wrong_type_mask", "wrong_frame", "nonfinite", "wrong_target", "undecodable",
@@ -231,7 +236,7 @@ def test_the_follower_graph_decides_who_hears_whom(tmp_path):
     path = _scenario_with_graph(tmp_path, ring)
     out = tmp_path / "run"
     code, _, stderr = _finish(_launch(out, duration=0.5, run_id="ring", scenario=str(path)), 240)
-    assert code == 0, stderr[-3000:]
+    assert code == EXIT_CODES["degraded"], stderr[-3000:]  # completed; 0.5 s is too short to be contained
     subs = dict(re.findall(r"^\[(f\d)\] up: pid \d+, subscribed to (.*)$", _log(out), re.M))
     keys = RunKeys("ring")
     sc = load_scenario(path)
@@ -254,10 +259,10 @@ def test_ctrl_c_saves_the_partial_run_and_leaves_nothing(tmp_path):
     pids = _pids(out)
     assert all(set().union(*_policies(p).values()) == {os.SCHED_OTHER} for p in pids.values())  # the kernel's defaults
     proc.send_signal(signal.SIGINT)
-    code, _, _ = _finish(proc, 60)
-    assert code != 0
+    code, _, stderr = _finish(proc, 60)
+    assert code == EXIT_CODES["failed"] and "Traceback" not in stderr
     s = json.loads((out / "summary.json").read_text())
-    assert s["status"] == "failed" and "interrupt" in s["error"]
+    assert s["status"] == "failed" and s["error"].startswith("interrupted: the launcher got SIGINT")
     assert all(_gone(p) for p in pids.values())
 
 
@@ -268,7 +273,7 @@ def test_a_baseline_runs_on_the_processes_engine_too(tmp_path):
     path.write_text(text)
     out = tmp_path / "run"
     code, _, stderr = _finish(_launch(out, duration=0.3, run_id="baseline", scenario=str(path)), 240)
-    assert code == 0, stderr[-3000:]
+    assert code == EXIT_CODES["degraded"], stderr[-3000:]  # completed; 0.3 s is too short to be contained
     s = json.loads((out / "summary.json").read_text())
     sc = load_scenario(path).replace(**{"run.duration_s": 0.3})
     assert sc.controller.kind == "prescribed_time"
@@ -284,7 +289,7 @@ def test_every_topology_gives_the_same_trajectory(tmp_path, topology):
     out = tmp_path / "run"
     code, _, stderr = _finish(_launch(out, duration=0.3, run_id=f"topo-{topology}",
                                       extra=("--topology", topology)), 240)
-    assert code == 0, stderr[-3000:]
+    assert code == EXIT_CODES["degraded"], stderr[-3000:]  # completed; 0.3 s is too short to be contained
     s = json.loads((out / "summary.json").read_text())
     assert s["topology"] == topology
     ref = run_inprocess(load_scenario("paper-tuned").replace(**{"run.duration_s": 0.3}), seed=1)[0].digest
@@ -300,7 +305,7 @@ def test_a_follower_that_fails_before_joining_stops_the_run_with_its_name(tmp_pa
                             stderr=subprocess.PIPE, text=True)
     code, _, stderr = _finish(proc, 120)
     elapsed = time.monotonic() - t0
-    assert code != 0
+    assert code == EXIT_CODES["failed"]
     s = json.loads((out / "summary.json").read_text())
     assert s["status"] == "failed" and s["error"].startswith("follower f3 exited with code"), s["error"]
     assert elapsed < 40, elapsed

@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from agents.baselines import check_exponent_condition
-from launch.analysis.metrics import _clean, write_outputs
+from launch.analysis.outputs import clean_json as _clean, write_outputs
 from protocol.scenario import ScenarioError, load_scenario
 from sim_server.world import hull_inradius
 

@@ -37,7 +37,11 @@ class RunFilesError(ValueError):
 
 
 def load_run(out: Path) -> tuple[dict, dict]:
-    """(time series arrays, summary) of run folder ``out``; RunFilesError names a bad file."""
+    """(time series arrays, summary) of run folder ``out``; RunFilesError names a bad file.
+
+    The series come from timeseries.npz (a finished run) or else from timeseries.arrows (a run
+    still going, or one whose process was killed: launch/analysis/outputs.py).
+    """
     out = Path(out)
     if not out.is_dir():
         raise RunFilesError(f"{out}: no such run folder")
@@ -54,7 +58,15 @@ def load_run(out: Path) -> tuple[dict, dict]:
         with np.load(tp) as z:
             ts = {k: z[k] for k in z.files}
     except FileNotFoundError:
-        raise RunFilesError(f"{tp}: missing") from None
+        from launch.analysis.outputs import STREAM, read_series_stream
+
+        sp = out / STREAM
+        if not sp.exists():
+            raise RunFilesError(f"{tp}: missing (and no {STREAM})") from None
+        try:
+            ts, tp = read_series_stream(sp), sp
+        except Exception as err:  # noqa: BLE001 - arrow and OS errors alike mean "unreadable"
+            raise RunFilesError(f"{sp}: unreadable: {type(err).__name__}: {err}") from None
     except Exception as err:  # noqa: BLE001 - zip, pickle and format errors all mean "unreadable"
         raise RunFilesError(f"{tp}: unreadable: {type(err).__name__}: {err}") from None
     if "t" not in ts:

@@ -7,28 +7,31 @@ keeps running extrema every sample and the time series at the record rate.
 from __future__ import annotations
 
 import hashlib
-import json
 import math
-from pathlib import Path
 
 import numpy as np
 
 from protocol.messages import TeamStatus
 from sim_server.world import hull_centre, hull_inradius, inside_hull
 
-__all__ = ["Recorder", "write_outputs", "SUMMARY_KEYS", "true_estimate_target"]
+__all__ = ["Recorder", "SUMMARY_KEYS", "true_estimate_target"]
 
 SUMMARY_KEYS = (
     "scenario", "engine", "seed", "duration_s", "dt_s", "steps", "wall_s", "rtf", "min_distance_m",
     "collisions", "contained_from_s", "estimate_error_tail_m", "theorem1_bound_m", "consensus_breaches",
     "distance_breaches", "velocity_breaches", "peak_accel_mps2", "finite", "trajectory_digest",
+    "status", "error", "verdict", "tail_from_s", "why_null",
 )
 
+
+_BREACHES = ("consensus_breaches", "distance_breaches", "velocity_breaches")
 
 # the FollowerStatus fields stored per follower at the record rate
 _STATUS_SERIES = ("distance_error", "distance_funnel", "velocity_error", "velocity_funnel", "consensus_ratio")
 
 _BATCH = 512  # control samples whose metrics one vectorised pass computes (~0.5 ms at N = 5)
+CHUNK_S = 1.0
+"""At most this much simulated time between two flushes: what a crash can lose of the streamed outputs [s]."""
 
 
 def _norms(v: np.ndarray) -> np.ndarray:
@@ -133,13 +136,17 @@ def _estimate_target(leader_sets: list[list[int]], rows: list) -> np.ndarray:
 class Recorder:
     """Accumulates a run's measurements; ``summary()`` and ``timeseries()`` read them out.
 
-    :meth:`record` only copies a sample into a buffer; every _BATCH samples (and before any
-    read-out: :meth:`flush`) one vectorised pass computes their metrics, elementwise in the order
-    of operations the per-sample formulas had, so the numbers are the same bit for bit. The
-    running values (min_ff ... peak_accel, finite) are current after a flush.
+    :meth:`record` only copies a sample into a buffer; every _BATCH samples, at most CHUNK_S of
+    simulated time (and before any read-out: :meth:`flush`) one vectorised pass computes their
+    metrics, elementwise in the order of operations the per-sample formulas had, so the numbers
+    are the same bit for bit. The running values (min_ff ... peak_accel, finite) are current after
+    a flush, and ``on_chunk(recorder)`` (if set: launch.analysis.outputs.RunWriter) is called then,
+    so the outputs on disk follow the run. ``stop`` (if set: a protocol.plumbing.lifetime.StopSignals)
+    is looked at before each sample: a stop signal ends the run there, between two whole samples.
+    ``counters_source`` (if set) gives the followers' counters so far, for a summary written mid-run.
     """
 
-    def __init__(self, scenario, *, engine: str, seed: int, steps: int, dt: float):
+    def __init__(self, scenario, *, engine: str, seed: int, steps: int, dt: float, stop=None, on_chunk=None):
         self.sc = scenario
         self.engine = engine
         self.seed = seed
@@ -149,6 +156,12 @@ class Recorder:
         self.two_r = 2.0 * scenario.team.radius_m
         every = scenario.run.control_rate_hz / scenario.run.record_rate_hz
         self.record_every = max(1, int(round(every)))
+        self._batch = max(1, min(_BATCH, int(CHUNK_S * scenario.run.control_rate_hz)))
+        self.stop = stop
+        self.on_chunk = on_chunk
+        self.counters_source = None
+        self.tail_samples = 0
+        self.accel_samples = 0
         self._digest = hashlib.sha256()
         self.samples = 0
         self.min_ff = math.inf
@@ -193,6 +206,8 @@ class Recorder:
         ``statuses``: the followers' FollowerStatus in id order, or one TeamStatus (the sim server's).
         Everything is copied: the caller may reuse its arrays.
         """
+        if self.stop is not None and self.stop.received:
+            self.stop.raise_at(t)
         self.samples += 1
         self.t_last = t
         b = len(self._t)
@@ -228,7 +243,7 @@ class Recorder:
             for key in ("min_distance", "inside", "accel_norm"):
                 s[key].append(None)  # filled in by the flush
             self._deferred.append((b, len(s["t"]) - 1))
-        if b + 1 == _BATCH:
+        if b + 1 == self._batch:
             self.flush()
 
     def flush(self) -> None:
@@ -264,10 +279,12 @@ class Recorder:
             self.collisions += int(np.count_nonzero(mind < self.two_r))
             self._contain(inside.all(axis=1))
             err_on = np.array(self._err_on)
+            self.tail_samples += int(np.count_nonzero(err_on))
             if err_on.any():
                 err = _max_rows(_norms(self._est[:f][err_on] - self._target[:f][err_on][:, None, :]))
                 self.error_tail = max(self.error_tail, float(err.max())) if np.isfinite(err).all() else math.inf
             accel_on = np.array(self._accel_on)
+            self.accel_samples += int(np.count_nonzero(accel_on))
             a_norm = _norms(self._accel[:f])
             if accel_on.any():
                 a = _max_rows(a_norm[accel_on])
@@ -286,6 +303,8 @@ class Recorder:
         self._t.clear()
         self._err_on.clear()
         self._accel_on.clear()
+        if self.on_chunk is not None:
+            self.on_chunk(self)
 
     def _contain(self, all_inside: np.ndarray) -> None:
         """Containment state after these samples: contained since the first of the last unbroken run inside."""
@@ -303,11 +322,41 @@ class Recorder:
         self.flush()
         return self._digest.hexdigest()
 
+    @property
+    def tail_from_s(self) -> float:
+        """Where the tail starts (the estimate error's window, and containment's): step steps // 2 [s]."""
+        return (self.steps // 2) * self.dt
+
+    def _nulls(self, counters: dict) -> dict:
+        """Why each metric that has no samples behind it is null."""
+        at = f"the run stopped at t = {self.t_last:.6g} s" if self.samples else "no sample was recorded"
+        why = {}
+        if not self.samples:
+            why["min_distance_m"] = at
+        if not self.tail_samples:
+            why["estimate_error_tail_m"] = f"no sample in the tail (t >= {self.tail_from_s:.6g} s): {at}"
+        if not self.accel_samples:
+            why["peak_accel_mps2"] = f"no command recorded: {at}"
+        for key in _BREACHES:
+            if key not in counters:
+                why[key] = "no follower reported its counters"
+        return why
+
     def summary(self, *, wall_s: float, counters: dict, status: str = "ok", error: str | None = None,
                 extra: dict | None = None) -> dict:
+        """summary.json's numbers; a metric with no samples behind it is None, its reason in ``why_null``.
+
+        ``status`` is what the engine saw (ok: ran to its end; failed); launch.analysis.verdict
+        turns the numbers into the run's status and verdict.
+        """
         self.flush()
         sc = self.sc
         duration = self.t_last
+        nulls = self._nulls(counters)
+
+        def known(key, value):
+            return None if key in nulls else value
+
         out = {
             "scenario": sc.name,
             "engine": self.engine,
@@ -317,24 +366,26 @@ class Recorder:
             "duration_s": duration,
             "dt_s": self.dt,
             "steps": max(self.samples - 1, 0),
+            "samples": self.samples,
             "wall_s": wall_s,
             "rtf": duration / wall_s if wall_s > 0 else None,
-            "min_distance_m": min(self.min_ff, self.min_fl),
+            "min_distance_m": known("min_distance_m", min(self.min_ff, self.min_fl)),
             "min_follower_distance_m": self.min_ff,
             "min_leader_distance_m": self.min_fl,
             "collisions": self.collisions,
             "contained_from_s": self.contained_since if self.contained_now else None,
-            "estimate_error_tail_m": self.error_tail,
+            "tail_from_s": self.tail_from_s,
+            "estimate_error_tail_m": known("estimate_error_tail_m", self.error_tail),
             "theorem1_bound_m": sc.theorem1_bound_m,
             "hull_inradius_m": hull_inradius(sc.leaders.edge_m),
-            "consensus_breaches": int(counters.get("consensus_breaches", 0)),
-            "distance_breaches": int(counters.get("distance_breaches", 0)),
-            "velocity_breaches": int(counters.get("velocity_breaches", 0)),
+            **{key: known(key, int(counters.get(key, 0))) for key in _BREACHES},
             "contacts": int(counters.get("contacts", 0)),
             "nonfinite_commands": int(counters.get("nonfinite_commands", 0)),
-            "peak_accel_mps2": self.peak_accel,
+            "rejected_observations": int(counters.get("rejected_observations", 0)),
+            "peak_accel_mps2": known("peak_accel_mps2", self.peak_accel),
             "finite": bool(self.finite and counters.get("nonfinite_commands", 0) == 0),
             "trajectory_digest": self.digest,
+            "why_null": nulls,
         }
         for key in ("worst_consensus_ratio", "worst_distance_ratio", "worst_velocity_ratio"):
             if key in counters:
@@ -343,23 +394,18 @@ class Recorder:
             out.update(extra)
         return out
 
+    @property
+    def complete_rows(self) -> int:
+        """Rows of ``series`` whose every value is in (the metrics of the rest come with the next flush)."""
+        return len(self.series["t"]) - len(self._deferred)
+
+    def series_shapes(self) -> dict[str, tuple]:
+        """Each stored series' per-sample shape (N followers, M leaders), in the order of ``series``."""
+        n, m = self.n, self.sc.team.leaders
+        per = {"positions": (n, 3), "leaders": (m, 3), "centre": (3,), "estimates": (n, 3), "target": (3,),
+               "min_distance": (), "max_centre_distance": (), "t": ()}
+        return {k: per.get(k, (n,)) for k in self.series}
+
     def timeseries(self) -> dict[str, np.ndarray]:
         self.flush()
         return {k: np.asarray(v, dtype=bool if k == "inside" else float) for k, v in self.series.items()}
-
-
-def _clean(obj):
-    """JSON has no inf/NaN: write them as null."""
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    if isinstance(obj, dict):
-        return {k: _clean(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_clean(v) for v in obj]
-    return obj
-
-
-def write_outputs(out: Path, summary: dict, series: dict[str, np.ndarray]) -> None:
-    out.mkdir(parents=True, exist_ok=True)
-    np.savez_compressed(out / "timeseries.npz", **series)
-    (out / "summary.json").write_text(json.dumps(_clean(summary), indent=2) + "\n")

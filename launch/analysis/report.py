@@ -2,8 +2,10 @@
 
     corral report OUT [--no-figures] [--rrd]
 
-Exit codes: 0 printed (whatever the run's own status), 2 the folder or one of
-its files is missing or unreadable (the message names the file).
+Reads a finished run (timeseries.npz) and a partial one alike (timeseries.arrows: a run still
+going, or killed; its summary.json is the last checkpoint). Exit codes: 0 printed (whatever the
+run's own status), 2 the folder or one of its files is missing or unreadable (the message names
+the file).
 """
 
 from __future__ import annotations
@@ -60,6 +62,12 @@ def format_summary(out: Path, summary: dict, consts: dict, figures: list[Path] |
         f"finite       {_verdict(g('finite'), 'yes', 'NO')}",
         f"digest       {g('trajectory_digest', 'n/a')}",
     ]
+    if g("verdict"):
+        from launch.analysis.verdict import verdict_lines
+
+        lines += verdict_lines(s)
+    elif g("checkpoint_pid") is not None:
+        lines.append(f"verdict      none: the run did not finish (last checkpoint at t = {_num(g('duration_s'), '.6g', ' s')})")
     if figures is None:
         lines.append("figures      not rebuilt (--no-figures)")
     else:
@@ -107,6 +115,9 @@ def main(argv: list[str]) -> int:
         return 2
     for line in format_summary(out, summary, run_constants(summary), figures):
         print(line)
+    t = ts["t"]
+    source = "timeseries.npz" if (out / "timeseries.npz").exists() else "timeseries.arrows, partial"
+    print(f"series       {len(t)} samples" + (f", t = {t[0]:.6g} .. {t[-1]:.6g} s" if len(t) else "") + f" ({source})")
     if rrd is not None:
         print(f"recording    {rrd}  (open with: rerun {rrd})")
     return 0

@@ -21,11 +21,13 @@ from sim_server.world import World
 __all__ = ["run_inprocess", "true_estimate_target"]
 
 
-def run_inprocess(scenario, *, seed: int, progress=None, logger=None) -> tuple[Recorder, dict, float, str | None]:
+def run_inprocess(scenario, *, seed: int, progress=None, logger=None,
+                  recorder: Recorder | None = None) -> tuple[Recorder, dict, float, str | None]:
     """Run ``scenario`` to its end; returns (recorder, counters, wall seconds, error or None).
 
     ``logger`` (optional, e.g. protocol.recording.RunLogger) gets
     ``step(k, t, positions, leaders, observations, statuses, counters)`` every step; it only reads.
+    ``recorder``: one made by the caller (with its stop signals and streamed outputs), else a plain one.
 
     An exception inside the loop ends the run early: what was recorded so far is
     kept and the error is returned, so the caller can save it and exit non-zero.
@@ -37,7 +39,8 @@ def run_inprocess(scenario, *, seed: int, progress=None, logger=None) -> tuple[R
     neighbors = sc.neighbors
     leader_sets = sc.leader_sets
     steps = sc.steps
-    rec = Recorder(sc, engine="inprocess", seed=seed, steps=steps, dt=sc.dt)
+    rec = recorder or Recorder(sc, engine="inprocess", seed=seed, steps=steps, dt=sc.dt)
+    rec.counters_source = lambda: merge_counters(f.report() for f in followers)
     error = None
     t0 = time.perf_counter()
     u = np.zeros((n, 3))

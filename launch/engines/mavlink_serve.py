@@ -89,7 +89,8 @@ def main(argv: list[str] | None = None) -> int:
     seed = sc.seed if args.seed is None else args.seed
     import zenoh
 
-    from launch.analysis.metrics import Recorder, write_outputs
+    from launch.analysis.metrics import Recorder
+    from launch.analysis.outputs import write_outputs
     from protocol.transport import zenoh_config
 
     cfg = zenoh_config(listen=args.listen, connect=args.connect, client=bool(args.connect),

@@ -24,6 +24,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from agents.controllers import make_controller
+from launch.analysis.outputs import write_json_atomic
+from launch.analysis.verdict import apply_verdict, exit_code
 from launch.progress import ProgressBar
 from protocol import wire
 from protocol.keys import SERVER_ROLE, follower_name
@@ -118,6 +120,8 @@ class _Child:
                                      env=env, start_new_session=True, text=True, bufsize=1)
         self.pid = self.proc.pid
         self.first_line = _Lines()
+        self.alive_at: float | None = None
+        """When it last printed the heartbeat (or anything after it): the launcher's watchdog on the server."""
         self.peak_rss_mib: float | None = None
         self.cpu_s: float | None = None
         self._thread = threading.Thread(target=self._pump, args=(log, lock, progress), daemon=True)
@@ -126,6 +130,10 @@ class _Child:
     def _pump(self, log, lock, progress: ProgressBar) -> None:
         for line in self.proc.stdout:
             line = line.rstrip("\n")
+            if line == wire.HEARTBEAT or self.alive_at is not None:
+                self.alive_at = time.monotonic()
+                if line == wire.HEARTBEAT:
+                    continue
             if self.role == SERVER_ROLE:
                 p = wire.parse_progress(line)
                 if p is not None:
@@ -168,9 +176,66 @@ def _wait_all(children: list[_Child], deadline: float) -> None:
             pass
 
 
+def _server_silence(server: _Child, opt: LaunchOptions, started: float) -> str | None:
+    """Why the sim server counts as stopped or hung (no heartbeat within the stall timeout, or none
+    since its start within the startup timeout), else None."""
+    now = time.monotonic()
+    if server.alive_at is None:
+        if now - started <= opt.startup_timeout_s:
+            return None
+        silent, limit = now - started, f"startup timeout {opt.startup_timeout_s:g} s"
+    else:
+        silent, limit = now - server.alive_at, f"stall timeout {opt.stall_timeout_s:g} s"
+        if silent <= opt.stall_timeout_s:
+            return None
+    state = proc_state(server.pid)
+    return (f"the sim server (pid {server.pid}) gave no sign of life for {silent:.1f} s ({limit})"
+            + (f": it is {state}" if state else "") + "; the run was stopped")
+
+
+def proc_state(pid: int) -> str | None:
+    """Linux: 'stopped' (SIGSTOP, state T), 'traced' or None for any other state or no /proc."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            state = f.read().rsplit(")", 1)[1].split()[0]
+    except (OSError, IndexError):
+        return None
+    return {"T": "stopped (SIGSTOP)", "t": "stopped by a tracer"}.get(state)
+
+
+def _server_summary(out: Path, sc, seed: int, server: _Child | None) -> dict:
+    """The sim server's summary.json (final, or its last checkpoint if it died), else one with no
+    samples, every metric null with its reason."""
+    try:
+        summary = json.loads((out / "summary.json").read_text())
+        if isinstance(summary, dict):
+            if summary.pop("checkpoint_pid", None) is not None:  # it died before its final summary
+                summary["error"] = _death(server) + (f" at t = {summary.get('duration_s') or 0:.6g} s (its last "
+                                                     "checkpoint: the data up to there is saved)")
+            return summary
+    except (OSError, ValueError):
+        pass
+    from launch.analysis.metrics import Recorder
+
+    return Recorder(sc, engine="processes", seed=seed, steps=sc.steps, dt=sc.dt).summary(
+        wall_s=0.0, counters={}, status="failed",
+        error=(_death(server) + " before its first checkpoint") if server else "no sim server was started")
+
+
+def _death(server: _Child | None) -> str:
+    code = server.proc.returncode if server else None
+    how = (f"was killed by {signal.Signals(-code).name}" if code is not None and code < 0
+           else f"exited with code {code}")
+    return f"the sim server (pid {server.pid if server else '?'}) {how} without its final summary"
+
+
 def run_processes(sc, *, scenario_arg: str, seed: int, duration: float | None, out: Path, quiet: bool,
-                  options: LaunchOptions | None = None) -> tuple[int, dict]:
-    """Run ``sc`` as 1 + N processes; returns (exit code, summary). Outputs land in ``out``."""
+                  options: LaunchOptions | None = None, stop=None) -> tuple[int, dict]:
+    """Run ``sc`` as 1 + N processes; returns (exit code, summary). Outputs land in ``out``.
+
+    ``stop`` (a protocol.plumbing.lifetime.StopSignals, or None: the caller takes no signals) ends
+    the run at the first stop signal: the sim server is asked to stop (SIGINT) and saves what it has.
+    """
     opt = options or LaunchOptions()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -216,34 +281,47 @@ def run_processes(sc, *, scenario_arg: str, seed: int, duration: float | None, o
     progress = ProgressBar(sc.run.duration_s if duration is None else duration, quiet)
     lock = threading.Lock()
     children: list[_Child] = []
-    interrupted = False
+    interrupted = None  # the stop signal the launcher got, if any
     early_error = None
+    server = None
     t_start = time.perf_counter()
+
+    def stop_asked() -> bool:
+        return stop is not None and bool(stop.received)
+
     with open(out / "run.log", "w") as log:
         try:
             if router_cmd is not None:
                 children.append(_Child("router", router_cmd, router_env, log, lock, progress))
                 deadline = time.monotonic() + opt.startup_timeout_s
                 while "ready" not in children[-1].first_line.wait_text(0.05):
-                    if children[-1].proc.poll() is not None or time.monotonic() > deadline:
+                    if children[-1].proc.poll() is not None or time.monotonic() > deadline or stop_asked():
                         raise RuntimeError("the Zenoh router did not start")
-            children.append(_Child(SERVER_ROLE, [py, "-m", "launch.engines.serve", *common, "--seed", str(seed),
-                                                 "--out", str(out), "--stall-timeout", repr(opt.stall_timeout_s),
-                                                 "--startup-timeout", repr(opt.startup_timeout_s), *net_server],
-                                   env, log, lock, progress))
-            for i in range(n):
-                children.append(_Child(follower_name(i), [py, "-m", "agents", *common, "--follower", follower_name(i),
-                                                          "--timeout", repr(opt.follower_timeout_s), *net_follower,
-                                                          *per_follower[i]],
+            if not stop_asked():
+                children.append(_Child(SERVER_ROLE, [py, "-m", "launch.engines.serve", *common, "--seed", str(seed),
+                                                     "--out", str(out), "--stall-timeout", repr(opt.stall_timeout_s),
+                                                     "--startup-timeout", repr(opt.startup_timeout_s), *net_server],
                                        env, log, lock, progress))
-            server = next(c for c in children if c.role == SERVER_ROLE)
+                server = children[-1]
+                for i in range(n):
+                    children.append(_Child(follower_name(i), [py, "-m", "agents", *common, "--follower",
+                                                              follower_name(i), "--timeout",
+                                                              repr(opt.follower_timeout_s), *net_follower,
+                                                              *per_follower[i]],
+                                           env, log, lock, progress))
             followers = [c for c in children if c.role not in (SERVER_ROLE, "router")]
+            started = time.monotonic()
             # a follower that dies or stalls is the server's to detect (liveliness, stall timeout): it
             # names the follower, saves the run and exits; the launcher follows the server. One that
             # fails before it joins holds no token yet: if the server has not stopped by itself soon
             # after, the launcher stops it (SIGINT: it saves what it has) and names the follower.
+            # The server itself is watched by its heartbeat; a stop signal is passed on to it.
             lost = None
-            while server.proc.poll() is None:
+            kill_at = None  # a silent server was told to stop; past this it is killed
+            while server is not None and server.proc.poll() is None:
+                if stop_asked() and interrupted is None:
+                    interrupted = stop.first
+                    server.signal(signal.SIGINT)
                 if lost is None:
                     dead = next((c for c in followers if c.proc.poll() not in (None, 0)), None)
                     if dead is not None:
@@ -252,17 +330,22 @@ def run_processes(sc, *, scenario_arg: str, seed: int, duration: float | None, o
                     early_error = (f"follower {lost[0].role} exited with code {lost[0].proc.returncode} "
                                    f"before the run ended (its output is in run.log)")
                     server.signal(signal.SIGINT)
+                if kill_at is None and (silence := _server_silence(server, opt, started)) is not None:
+                    early_error = early_error or silence
+                    server.signal(signal.SIGTERM)
+                    server.signal(signal.SIGCONT)  # a stopped server takes the SIGTERM and saves what it has
+                    kill_at = time.monotonic() + opt.grace_s
+                elif kill_at is not None and time.monotonic() > kill_at:
+                    server.signal(signal.SIGKILL)
                 time.sleep(0.02)
             # the followers leave when the server's token goes; give them a moment, then make sure
             _wait_all(followers, time.monotonic() + opt.grace_s)
-        except KeyboardInterrupt:
-            interrupted = True
-            for c in children:
-                c.signal(signal.SIGINT if c.role == SERVER_ROLE else signal.SIGTERM)  # the server saves what it has
-            _wait_all(children, time.monotonic() + opt.grace_s)
+        except RuntimeError as err:
+            early_error = str(err)
         finally:
             for c in children:
                 c.signal(signal.SIGTERM)
+                c.signal(signal.SIGCONT)
             _wait_all(children, time.monotonic() + 1.0)
             for c in children:
                 c.signal(signal.SIGKILL)
@@ -273,16 +356,13 @@ def run_processes(sc, *, scenario_arg: str, seed: int, duration: float | None, o
     wall = time.perf_counter() - t_start
     codes = {c.role: c.proc.returncode for c in children if c.role != "router"}
     summary_path = out / "summary.json"
-    try:
-        summary = json.loads(summary_path.read_text())
-    except (OSError, ValueError):
-        summary = {"engine": "processes", "status": "failed", "error": "the sim server wrote no summary",
-                   "seed": seed, "scenario": sc.name}
-    if interrupted:
-        summary["status"] = "failed"
-        summary["error"] = summary.get("error") or "interrupted"
+    summary = _server_summary(out, sc, seed, server)
+    if interrupted is None and stop_asked():
+        interrupted = stop.first
+    if interrupted is not None:
+        summary["error"] = (f"interrupted: the launcher got {interrupted}"
+                            + (f"; the sim server: {summary['error']}" if summary.get("error") else ""))
     elif early_error is not None:
-        summary["status"] = "failed"
         summary["error"] = early_error
     summary["processes"] = {c.role: c.pid for c in children}
     summary["exit_codes"] = codes
@@ -295,9 +375,8 @@ def run_processes(sc, *, scenario_arg: str, seed: int, duration: float | None, o
     summary["launcher_wall_s"] = wall
     summary["run_id"] = run_id
     bad = {r: c for r, c in codes.items() if c != 0}
-    if bad and summary.get("status") == "ok":
-        summary["status"] = "failed"
+    if bad and summary.get("error") is None:
         summary["error"] = "process(es) failed: " + ", ".join(f"{r} exit {c}" for r, c in bad.items())
-    summary_path.write_text(json.dumps(summary, indent=2) + "\n")
-    code = 0 if not bad and not interrupted and summary.get("status") == "ok" else (codes.get(SERVER_ROLE) or 1)
-    return code, summary
+    apply_verdict(summary, sc)
+    write_json_atomic(summary_path, summary)
+    return exit_code(summary["status"]), summary

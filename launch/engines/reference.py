@@ -384,7 +384,7 @@ class ReferenceModel:
 
 def run_reference(scenario, *, seed: int, progress=None, max_step: float = math.inf,
                   max_restarts: int = MAX_RESTARTS, max_rhs_evaluations: int = MAX_RHS_EVALUATIONS,
-                  ) -> tuple[Recorder, dict, float, str | None]:
+                  recorder: Recorder | None = None) -> tuple[Recorder, dict, float, str | None]:
     """Integrate ``scenario``'s continuous closed loop; returns (recorder, counters, wall seconds, error or None).
 
     Same contract as :func:`launch.engines.inprocess.run_inprocess`: an exception (or the
@@ -395,11 +395,12 @@ def run_reference(scenario, *, seed: int, progress=None, max_step: float = math.
     """
     sc = scenario
     steps, dt = sc.steps, sc.dt
-    rec = Recorder(sc, engine="reference", seed=seed, steps=steps, dt=dt)
+    rec = recorder or Recorder(sc, engine="reference", seed=seed, steps=steps, dt=dt)
     counters = {"consensus_breaches": 0, "distance_breaches": 0, "velocity_breaches": 0, "contacts": 0,
                 "nonfinite_commands": 0, "worst_consensus_ratio": 0.0, "worst_distance_ratio": 0.0,
                 "worst_velocity_ratio": 0.0, "restarts": 0, "rhs_evaluations": 0, "solver_steps": 0,
                 "peak_accel_solver_mps2": 0.0}
+    rec.counters_source = lambda: counters
     error = None
     t_wall0 = time.perf_counter()
     model = None

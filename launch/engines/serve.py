@@ -1,8 +1,12 @@
 """``corral sim-server``: the lockstep sim server process, recording the run like every engine.
 
 Wires sim_server.server.LockstepServer (the world over Zenoh) to the run's
-Recorder and outputs. Exit codes: 0 done, 2 refused input, 3 the run stopped
-(a follower died or stalled; the partial outputs are saved all the same).
+Recorder and outputs (streamed as the run goes: launch/analysis/outputs.py), and
+judges the run (launch/analysis/verdict.py: summary.json's status and verdict).
+SIGINT, SIGTERM and SIGHUP stop the run with its outputs saved. Exit codes (of
+this process: the run's outcome is summary.json's status): 0 served to the end,
+2 refused input, 3 the run stopped (a follower died or stalled, a stop signal;
+the partial outputs are saved all the same).
 """
 
 from __future__ import annotations
@@ -10,6 +14,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -46,24 +51,43 @@ def _parser() -> argparse.ArgumentParser:
 
 def serve(sc, *, seed: int, run_id: str, out: Path, zenoh_cfg, stall_timeout_s: float,
           startup_timeout_s: float, scenario_file: str, progress_out=None, rerun_dir=None,
-          rerun_url=None, scheduling: str = "normal") -> tuple[int, dict]:
-    """Run the server to the end (or to a fault); write the outputs; return (exit code, summary)."""
+          rerun_url=None, scheduling: str = "normal", stop=None, parent_pid: int | None = None) -> tuple[int, dict]:
+    """Run the server to the end (or to a fault); write the outputs; return (exit code, summary).
+
+    ``stop``: the process's StopSignals (None: no signal stops it early); ``progress_out`` also
+    gets the heartbeat line (protocol.wire.HEARTBEAT) every watchdog period.
+    """
     import zenoh
 
-    from launch.analysis.metrics import Recorder, _estimate_target, write_outputs
+    from launch.analysis.metrics import Recorder, _estimate_target
+    from launch.analysis.outputs import RunWriter
+    from launch.analysis.verdict import apply_verdict
     from launch.progress import StatusProgress
     from protocol import wire
     from protocol.keys import RunKeys
+    from protocol.plumbing.lifetime import Interrupted
     from protocol.plumbing.resources import peak_rss_mib
     from protocol.plumbing.scheduling import restore_serving_thread, schedule_server_threads
     from sim_server.server import LockstepServer, RunStopped
 
     keys = RunKeys(run_id)
-    rec = Recorder(sc, engine="processes", seed=seed, steps=sc.steps, dt=sc.dt)
+    rec = Recorder(sc, engine="processes", seed=seed, steps=sc.steps, dt=sc.dt, stop=stop)
+    writer = RunWriter(out, rec, extra={"scenario_file": scenario_file, "run_id": run_id, "server_pid": os.getpid()})
+    beat = emit = None
+    if progress_out is not None:
+        lock = threading.Lock()  # the heartbeat comes from the watchdog thread: whole lines only
+
+        def emit(line: str) -> None:
+            with lock:
+                progress_out.write(line + "\n")
+                progress_out.flush()
+
+        def beat() -> None:
+            emit(wire.HEARTBEAT)
     leader_sets = sc.leader_sets
     progress = None
     if progress_out is not None:
-        progress = StatusProgress(sc, lambda *a: print(wire.format_progress(*a), file=progress_out, flush=True))
+        progress = StatusProgress(sc, lambda *a: emit(wire.format_progress(*a)))
 
     world_log = stream = None
     if rerun_dir or rerun_url:
@@ -90,11 +114,13 @@ def serve(sc, *, seed: int, run_id: str, out: Path, zenoh_cfg, stall_timeout_s: 
     with zenoh.open(zenoh_cfg) as session:
         restore_serving_thread(scheduling, refused)
         server = LockstepServer(sc, seed=seed, session=session, keys=keys, stall_timeout_s=stall_timeout_s,
-                                startup_timeout_s=startup_timeout_s)
+                                startup_timeout_s=startup_timeout_s, stop=stop, on_tick=beat)
+        rec.counters_source = server.merged_counters
+        writer.extra["rejected_setpoints"] = server.stats.rejected  # counted on: each checkpoint has the count
         server.open()
         try:
             server.wait_for_followers()
-            print(f"all {sc.team.followers} followers joined; serving {sc.steps} steps", flush=True)
+            (emit or print)(f"all {sc.team.followers} followers joined; serving {sc.steps} steps")
             if progress is not None:
                 progress.t0 = time.perf_counter()
             t0 = time.perf_counter()
@@ -103,10 +129,8 @@ def serve(sc, *, seed: int, run_id: str, out: Path, zenoh_cfg, stall_timeout_s: 
                 server.run(on_sample)
             finally:
                 wall = time.perf_counter() - t0
-        except RunStopped as err:
+        except (RunStopped, Interrupted) as err:
             error = str(err)
-        except KeyboardInterrupt:
-            error = "interrupted (SIGINT): the run was stopped before its end"
         except Exception as err:  # noqa: BLE001 - whatever happens, the partial run is saved
             error = f"{type(err).__name__}: {err}"
         finally:
@@ -130,9 +154,11 @@ def serve(sc, *, seed: int, run_id: str, out: Path, zenoh_cfg, stall_timeout_s: 
         "server_loop_cpu_s": time.process_time() - cpu0 if cpu0 is not None else None,
         "server_peak_rss_mib": peak_rss_mib(),
     }
+    if error and parent_pid is not None and os.getppid() != parent_pid:
+        error = f"the launcher (pid {parent_pid}) died; {error}"
     summary = rec.summary(wall_s=wall, counters=server.merged_counters(), status="failed" if error else "ok",
                           error=error, extra=extra)
-    write_outputs(out, summary, rec.timeseries())
+    writer.finish(apply_verdict(summary, sc), rec.timeseries())
     return (3 if error else 0), summary
 
 
@@ -143,10 +169,15 @@ def main(argv: list[str] | None = None) -> int:
 
         return mavlink_main(argv)
     args = _parser().parse_args(argv)
-    from protocol.plumbing.lifetime import die_with_parent
+    from protocol.plumbing.lifetime import StopSignals, die_with_parent
 
     if args.parent_pid is not None:
         die_with_parent(args.parent_pid)
+    with StopSignals() as stop:
+        return _main(args, stop)
+
+
+def _main(args, stop) -> int:
     from protocol.keys import RunKeys
     from protocol.scenario import ScenarioError, load_scenario
     from protocol.transport import zenoh_config
@@ -164,11 +195,13 @@ def main(argv: list[str] | None = None) -> int:
     code, summary = serve(sc, seed=seed, run_id=args.run_id, out=args.out, zenoh_cfg=cfg,
                           stall_timeout_s=args.stall_timeout, startup_timeout_s=args.startup_timeout,
                           scenario_file=args.scenario, progress_out=sys.stdout, rerun_dir=args.rerun_dir,
-                          rerun_url=args.rerun_url, scheduling=args.scheduling)
+                          rerun_url=args.rerun_url, scheduling=args.scheduling, stop=stop,
+                          parent_pid=args.parent_pid)
     if code:
         print(f"stopped: {summary['error']}", file=sys.stderr, flush=True)
     else:
-        print(f"done: {summary['steps']} steps, digest {summary['trajectory_digest'][:16]}", flush=True)
+        print(f"done: {summary['steps']} steps, digest {summary['trajectory_digest'][:16]}, "
+              f"status {summary['status']}", flush=True)
     return code
 
 

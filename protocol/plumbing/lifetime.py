@@ -1,4 +1,4 @@
-"""Process lifetime: a child that dies with its parent."""
+"""Process lifetime: a child that dies with its parent; stop signals that end a run cleanly."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import ctypes
 import os
 import signal
 
-__all__ = ["die_with_parent"]
+__all__ = ["die_with_parent", "StopSignals", "Interrupted"]
 
 _PR_SET_PDEATHSIG = 1
 
@@ -24,3 +24,49 @@ def die_with_parent(expected_parent: int | None = None) -> None:
         return
     if expected_parent is not None and os.getppid() != expected_parent:
         os.kill(os.getpid(), signal.SIGTERM)
+
+
+class Interrupted(Exception):
+    """A stop signal ended the run between two samples; the message names the signal and the time."""
+
+
+class StopSignals:
+    """SIGINT, SIGTERM and SIGHUP ask the run to stop, all alike (what Ctrl-C, ``timeout``, systemd,
+    docker and a closed terminal send).
+
+    The handler only notes the signal (``received``: their names, in order): the run looks at it
+    between two whole samples (:meth:`raise_at`) and saves what it has. Later signals are noted too
+    and change nothing, so a second Ctrl-C never interrupts the saving. A context manager; the
+    previous handlers come back on exit. Outside the main thread (where Python cannot take
+    signals) it does nothing.
+    """
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+
+    def __init__(self):
+        self.received: list[str] = []
+        self._previous: dict = {}
+
+    def _note(self, signum, frame) -> None:
+        self.received.append(signal.Signals(signum).name)
+
+    def __enter__(self) -> "StopSignals":
+        try:
+            for sig in self.SIGNALS:
+                self._previous[sig] = signal.signal(sig, self._note)
+        except ValueError:  # not the main thread
+            pass
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+        self._previous.clear()
+
+    @property
+    def first(self) -> str | None:
+        return self.received[0] if self.received else None
+
+    def raise_at(self, t: float) -> None:
+        """Raise :class:`Interrupted` for the first signal, at sim time ``t`` [s]."""
+        raise Interrupted(f"{self.first} received at t = {t:.6g} s: the run was stopped before its end")
