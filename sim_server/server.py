@@ -14,8 +14,7 @@ token vanished (the process died), or no setpoint came within ``stall_timeout_s`
 (it stalled). Malformed setpoints are rejected and counted by reason, and the
 server goes on waiting for the real one. A stop signal (``stop``, noted by the
 process's handler) ends the run the same way, within a watchdog period even while
-it waits. The watchdog thread also calls ``on_tick`` every period: the process's
-heartbeat, so its launcher can tell a stopped or hung server from a slow one.
+it waits.
 """
 
 from __future__ import annotations
@@ -57,7 +56,7 @@ class LockstepServer:
     """Serve ``scenario``'s world with ``seed`` to its N followers over ``session``."""
 
     def __init__(self, scenario, *, seed: int, session: zenoh.Session, keys: RunKeys,
-                 stall_timeout_s: float, startup_timeout_s: float, stop=None, on_tick=None):
+                 stall_timeout_s: float, startup_timeout_s: float, stop=None):
         self.sc = scenario
         self.world = World(scenario, seed)
         self.n = scenario.team.followers
@@ -74,7 +73,6 @@ class LockstepServer:
         self._closing = threading.Event()
         self.stop = stop
         """A protocol.plumbing.lifetime.StopSignals (its ``received``), or None."""
-        self._on_tick = on_tick
         self._ep = wire.MavlinkEndpoint(system=wire.vehicle_system_id(0), component=wire.AUTOPILOT_COMPONENT)
         self._declared = []
 
@@ -106,8 +104,6 @@ class LockstepServer:
         # runs on the main thread only) then gets its turn, and a passed deadline is seen.
         period = min(0.25, self.stall_timeout_s / 4)
         while not self._closing.wait(period):
-            if self._on_tick is not None:
-                self._on_tick()
             if self._deadline is not None:
                 self._wake()
 

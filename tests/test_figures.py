@@ -50,9 +50,11 @@ def test_report_prints_the_summary_and_rebuilds_real_pictures(run, capsys):
     shutil.rmtree(run / "figures", ignore_errors=True)
     assert corral(["report", str(run)]) == 0
     text = capsys.readouterr().out
-    for start in ("status       ok", "scenario     paper-tuned   engine inprocess   seed 1", "duration     2 s simulated",
-                  "min distance", "collisions", "contained", "estimates", "breaches", "peak accel", "finite",
-                  "digest", "figures"):
+    for start in ("status       degraded", "scenario     paper-tuned   engine inprocess   seed 1",
+                  "duration     2 s simulated", "min distance", "collisions", "contained", "estimates", "breaches",
+                  "peak accel", "finite", "digest", "figures", "series       201 samples, t = 0 .. 2 s (timeseries.npz)",
+                  # 2 s: the team is inside from ~1.5 s, after the tail's start (1 s)
+                  "verdict   degraded (exit 4): claims not met: contained, estimate_error", "  pass  collision_free"):
         assert any(line.startswith(start) for line in text.splitlines()), start
     assert "vs 2R = 0.4 m" in text and "Theorem 1 bound" in text
     _assert_pictures([run / "figures" / name for name in FIGURES.values()])

@@ -27,6 +27,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from launch.analysis.verdict import completed
 from launch.engines.inprocess import run_inprocess
 from launch.engines.processes import TOPOLOGIES
 from protocol.scenario import load_scenario
@@ -83,7 +84,7 @@ def _follower_cpu_us(s: dict) -> float:
 
 
 def _describe(label: str, s: dict) -> str:
-    if s.get("status") != "ok":
+    if not completed(s):
         return f"{label}: FAILED ({s.get('error')})"
     lat = s.get("step_latency_us") or {}
     steps = s["steps"] + 1
@@ -107,7 +108,7 @@ def _runs(label: str, scenario_arg: str, *, duration: float, topology: str, seed
     """
     runs = [_processes_run(scenario_arg, duration=duration, topology=topology, seed=seed, out=out / f"run{r}")
             for r in range(repeats)]
-    ok = sorted((s for s in runs if s.get("status") == "ok"), key=lambda s: s["rtf"])
+    ok = sorted((s for s in runs if completed(s)), key=lambda s: s["rtf"])
     s = ok[len(ok) // 2] if ok else runs[0]
     text = _describe(label, s)
     if len(runs) > 1:
@@ -141,7 +142,7 @@ def _scheduling(duration: float, repeats: int, root: Path, *, seed: int) -> None
         for mode in SCHEDULING:
             s = _processes_run("paper-tuned", duration=duration, topology="graph", seed=seed,
                                out=root / f"scheduling-{mode}-{r}", scheduling=mode)
-            if s.get("status") != "ok":
+            if not completed(s):
                 print(f"processes  scheduling {mode}: run failed ({s.get('error')})")
                 return
             rtf[mode].append(s["rtf"])
@@ -159,7 +160,7 @@ def _floor(duration: float, root: Path) -> None:
     sc = load_scenario("paper-tuned", duration_s=duration)
     steps = sc.steps + 1
     real = _processes_run("paper-tuned", duration=duration, topology="graph", seed=sc.seed, out=root / "floor-real")
-    if real.get("status") != "ok":
+    if not completed(real):
         print(f"floor      the real run failed ({real.get('error')})")
         return
     real_srv = real["server_loop_cpu_s"] / steps * 1e6
@@ -203,9 +204,9 @@ def _rerun(duration: float, repeats: int, root: Path) -> None:
         rtf = {"off": [], "save": []}
         for r in range(repeats if engine == "inprocess" else 1):
             for mode in ("off", "save"):
-                code, _, s = execute(command="run", scenario="paper-tuned", engine=engine, duration=duration,
+                _, _, s = execute(command="run", scenario="paper-tuned", engine=engine, duration=duration,
                                      out=root / f"rerun-{engine}-{mode}-{r}", quiet=True, rerun=mode)
-                if code:
+                if not completed(s):
                     print(f"rerun      {engine}: run failed ({s.get('error')})")
                     return
                 rtf[mode].append(s["rtf"])

@@ -122,6 +122,8 @@ class _Child:
         self.first_line = _Lines()
         self.alive_at: float | None = None
         """When it last printed the heartbeat (or anything after it): the launcher's watchdog on the server."""
+        self.cpu_mark: int | None = None
+        """Its CPU time when a silence began to count (see _server_silence)."""
         self.peak_rss_mib: float | None = None
         self.cpu_s: float | None = None
         self._thread = threading.Thread(target=self._pump, args=(log, lock, progress), daemon=True)
@@ -177,8 +179,10 @@ def _wait_all(children: list[_Child], deadline: float) -> None:
 
 
 def _server_silence(server: _Child, opt: LaunchOptions, started: float) -> str | None:
-    """Why the sim server counts as stopped or hung (no heartbeat within the stall timeout, or none
-    since its start within the startup timeout), else None."""
+    """Why the sim server counts as stopped or hung, else None: no heartbeat for the stall timeout
+    (none since its start within the startup timeout), and either it is stopped (SIGSTOP) or it
+    used no CPU over the second half of that silence. A server that is silent but computing (one
+    long call holding the interpreter, on a loaded machine) is alive."""
     now = time.monotonic()
     if server.alive_at is None:
         if now - started <= opt.startup_timeout_s:
@@ -186,21 +190,31 @@ def _server_silence(server: _Child, opt: LaunchOptions, started: float) -> str |
         silent, limit = now - started, f"startup timeout {opt.startup_timeout_s:g} s"
     else:
         silent, limit = now - server.alive_at, f"stall timeout {opt.stall_timeout_s:g} s"
-        if silent <= opt.stall_timeout_s:
+        if silent <= opt.stall_timeout_s / 2:
+            server.cpu_mark = None
             return None
-    state = proc_state(server.pid)
+    state, cpu = _proc_stat(server.pid)
+    if server.cpu_mark is None:
+        server.cpu_mark = cpu
+    if server.alive_at is not None and silent <= opt.stall_timeout_s:
+        return None
+    stopped = state in ("T", "t")
+    if not stopped and cpu is not None and server.cpu_mark is not None and cpu > server.cpu_mark:
+        server.alive_at, server.cpu_mark = now, None  # silent but computing: alive
+        return None
     return (f"the sim server (pid {server.pid}) gave no sign of life for {silent:.1f} s ({limit})"
-            + (f": it is {state}" if state else "") + "; the run was stopped")
+            + (": it is stopped (SIGSTOP)" if state == "T" else ": it is stopped by a tracer" if stopped else "")
+            + "; the run was stopped")
 
 
-def proc_state(pid: int) -> str | None:
-    """Linux: 'stopped' (SIGSTOP, state T), 'traced' or None for any other state or no /proc."""
+def _proc_stat(pid: int) -> tuple[str | None, int | None]:
+    """Linux: (state letter, CPU time used in clock ticks) of ``pid`` from /proc; (None, None) elsewhere."""
     try:
         with open(f"/proc/{pid}/stat") as f:
-            state = f.read().rsplit(")", 1)[1].split()[0]
-    except (OSError, IndexError):
-        return None
-    return {"T": "stopped (SIGSTOP)", "t": "stopped by a tracer"}.get(state)
+            fields = f.read().rsplit(")", 1)[1].split()
+        return fields[0], int(fields[11]) + int(fields[12])
+    except (OSError, IndexError, ValueError):
+        return None, None
 
 
 def _server_summary(out: Path, sc, seed: int, server: _Child | None) -> dict:

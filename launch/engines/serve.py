@@ -20,16 +20,18 @@ from pathlib import Path
 
 import numpy as np
 
+from launch import flags
+
 __all__ = ["main", "serve"]
 
 
 def _parser() -> argparse.ArgumentParser:
     from protocol.plumbing.scheduling import SCHEDULING
 
-    ap = argparse.ArgumentParser(prog="corral sim-server", description="The lockstep sim server of a corral run.")
+    ap = flags.Parser(prog="corral sim-server", description="The lockstep sim server of a corral run.")
     ap.add_argument("--scenario", default="paper-tuned")
-    ap.add_argument("--duration", type=float, default=None)
-    ap.add_argument("--seed", type=int, default=None)
+    ap.add_argument("--duration", type=flags.seconds, default=None)
+    ap.add_argument("--seed", type=flags.seed, default=None)
     ap.add_argument("--run-id", required=True)
     ap.add_argument("--out", type=Path, required=True, help="where summary.json and timeseries.npz go")
     ap.add_argument("--listen", action="append", default=[], metavar="ENDPOINT", help="peer mode: listen here")
@@ -40,13 +42,31 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--scheduling", choices=SCHEDULING, default="normal",
                     help="batch or pinned: Zenoh's threads under SCHED_BATCH, the serving thread not "
                          "(protocol.plumbing.scheduling.SCHEDULING)")
-    ap.add_argument("--stall-timeout", type=float, default=2.0,
+    ap.add_argument("--stall-timeout", type=flags.seconds, default=2.0,
                     help="a follower with no setpoint for this long has stalled [s]")
-    ap.add_argument("--startup-timeout", type=float, default=60.0, help="all followers must join within this [s]")
+    ap.add_argument("--startup-timeout", type=flags.seconds, default=60.0, help="all followers must join within this [s]")
     ap.add_argument("--rerun-dir", default=None, metavar="DIR", help="log ground truth into DIR/rerun/world.rrd")
     ap.add_argument("--rerun-url", default=None, metavar="URL", help="stream it to a Rerun viewer at URL")
     ap.add_argument("--parent-pid", type=int, default=None, help=argparse.SUPPRESS)
     return ap
+
+
+_LINES = threading.Lock()  # stdout lines come from the main thread and the heartbeat's: whole lines only
+
+
+def _line(stream, text: str) -> None:
+    with _LINES:
+        stream.write(text + "\n")
+        stream.flush()
+
+
+def _heartbeat(stream, period_s: float, done: threading.Event) -> None:
+    """protocol.wire.HEARTBEAT every period until ``done``: from start-up to the last output written,
+    so the launcher can tell a stopped or hung server (SIGSTOP, a deadlock) from a slow one."""
+    from protocol import wire
+
+    while not done.wait(period_s):
+        _line(stream, wire.HEARTBEAT)
 
 
 def serve(sc, *, seed: int, run_id: str, out: Path, zenoh_cfg, stall_timeout_s: float,
@@ -54,8 +74,7 @@ def serve(sc, *, seed: int, run_id: str, out: Path, zenoh_cfg, stall_timeout_s: 
           rerun_url=None, scheduling: str = "normal", stop=None, parent_pid: int | None = None) -> tuple[int, dict]:
     """Run the server to the end (or to a fault); write the outputs; return (exit code, summary).
 
-    ``stop``: the process's StopSignals (None: no signal stops it early); ``progress_out`` also
-    gets the heartbeat line (protocol.wire.HEARTBEAT) every watchdog period.
+    ``stop``: the process's StopSignals (None: no signal stops it early).
     """
     import zenoh
 
@@ -71,23 +90,13 @@ def serve(sc, *, seed: int, run_id: str, out: Path, zenoh_cfg, stall_timeout_s: 
     from sim_server.server import LockstepServer, RunStopped
 
     keys = RunKeys(run_id)
+    beating = threading.Event()  # set: the heartbeat stops
     rec = Recorder(sc, engine="processes", seed=seed, steps=sc.steps, dt=sc.dt, stop=stop)
     writer = RunWriter(out, rec, extra={"scenario_file": scenario_file, "run_id": run_id, "server_pid": os.getpid()})
-    beat = emit = None
-    if progress_out is not None:
-        lock = threading.Lock()  # the heartbeat comes from the watchdog thread: whole lines only
-
-        def emit(line: str) -> None:
-            with lock:
-                progress_out.write(line + "\n")
-                progress_out.flush()
-
-        def beat() -> None:
-            emit(wire.HEARTBEAT)
     leader_sets = sc.leader_sets
     progress = None
     if progress_out is not None:
-        progress = StatusProgress(sc, lambda *a: emit(wire.format_progress(*a)))
+        progress = StatusProgress(sc, lambda *a: _line(progress_out, wire.format_progress(*a)))
 
     world_log = stream = None
     if rerun_dir or rerun_url:
@@ -110,17 +119,21 @@ def serve(sc, *, seed: int, run_id: str, out: Path, zenoh_cfg, stall_timeout_s: 
     cpu0 = None
     refused = schedule_server_threads(scheduling)  # Zenoh's threads, started by zenoh.open, inherit it
     for what in refused:
-        print(f"scheduling: {what} refused here, the server's threads keep the kernel's default", flush=True)
+        _line(sys.stdout, f"scheduling: {what} refused here, the server's threads keep the kernel's default")
     with zenoh.open(zenoh_cfg) as session:
         restore_serving_thread(scheduling, refused)
         server = LockstepServer(sc, seed=seed, session=session, keys=keys, stall_timeout_s=stall_timeout_s,
-                                startup_timeout_s=startup_timeout_s, stop=stop, on_tick=beat)
+                                startup_timeout_s=startup_timeout_s, stop=stop)
         rec.counters_source = server.merged_counters
         writer.extra["rejected_setpoints"] = server.stats.rejected  # counted on: each checkpoint has the count
         server.open()
+        # from here (the imports done: they hold the interpreter for seconds under load) to the last output
+        if progress_out is not None:
+            threading.Thread(target=_heartbeat, args=(progress_out, min(0.25, stall_timeout_s / 4), beating),
+                             name="heartbeat", daemon=True).start()
         try:
             server.wait_for_followers()
-            (emit or print)(f"all {sc.team.followers} followers joined; serving {sc.steps} steps")
+            _line(progress_out or sys.stdout, f"all {sc.team.followers} followers joined; serving {sc.steps} steps")
             if progress is not None:
                 progress.t0 = time.perf_counter()
             t0 = time.perf_counter()
@@ -159,6 +172,7 @@ def serve(sc, *, seed: int, run_id: str, out: Path, zenoh_cfg, stall_timeout_s: 
     summary = rec.summary(wall_s=wall, counters=server.merged_counters(), status="failed" if error else "ok",
                           error=error, extra=extra)
     writer.finish(apply_verdict(summary, sc), rec.timeseries())
+    beating.set()
     return (3 if error else 0), summary
 
 
