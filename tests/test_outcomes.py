@@ -233,6 +233,21 @@ def test_sigterm_to_the_launcher_halfway_saves_the_run(tmp_path):
     assert all(_gone(p) for p in pids.values())
 
 
+def test_kill_9_of_the_launcher_leaves_the_run_saved_by_its_server(tmp_path):
+    """The kernel sends every child SIGTERM when the launcher dies (PR_SET_PDEATHSIG): the server saves."""
+    out = tmp_path / "o"
+    proc = _launch(out, tmp_path, duration=10.0)
+    _wait_for(lambda: _server_time(out) >= 2.0, 300, "the server to pass t = 2 s")
+    pids = _pids(out)
+    proc.kill()
+    proc.communicate(timeout=30)
+    _wait_for(lambda: all(_gone(p) for p in pids.values()), 60, "every process to be gone")
+    summary = _report_covers(out, tmp_path, 2.0)
+    assert summary["status"] == "failed" and "checkpoint_pid" not in summary  # the server's final summary
+    assert summary["error"].startswith(f"the launcher (pid {proc.pid}) died; "), summary["error"]
+    assert (out / "timeseries.npz").exists()
+
+
 def test_a_stopped_sim_server_is_detected_within_the_stall_timeout(tmp_path):
     out = tmp_path / "o"
     proc = _launch(out, tmp_path, duration=20.0, extra=("--stall-timeout", "2"))

@@ -56,8 +56,11 @@ _LINES = threading.Lock()  # stdout lines come from the main thread and the hear
 
 def _line(stream, text: str) -> None:
     with _LINES:
-        stream.write(text + "\n")
-        stream.flush()
+        try:
+            stream.write(text + "\n")
+            stream.flush()
+        except OSError:  # the launcher is gone (a broken pipe): the run saves its outputs all the same
+            pass
 
 
 def _heartbeat(stream, period_s: float, done: threading.Event) -> None:
@@ -212,10 +215,10 @@ def _main(args, stop) -> int:
                           rerun_url=args.rerun_url, scheduling=args.scheduling, stop=stop,
                           parent_pid=args.parent_pid)
     if code:
-        print(f"stopped: {summary['error']}", file=sys.stderr, flush=True)
+        _line(sys.stderr, f"stopped: {summary['error']}")
     else:
-        print(f"done: {summary['steps']} steps, digest {summary['trajectory_digest'][:16]}, "
-              f"status {summary['status']}", flush=True)
+        _line(sys.stdout, f"done: {summary['steps']} steps, digest {summary['trajectory_digest'][:16]}, "
+                          f"status {summary['status']}")
     return code
 
 
