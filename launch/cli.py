@@ -18,9 +18,9 @@ from pathlib import Path
 
 from launch import flags
 from launch.analysis.verdict import EXIT_CODES, verdict_lines
-from launch.run import ENGINES, MAX_STEPS, execute
 from protocol.plumbing.lifetime import Interrupted
-from protocol.scenario import ScenarioError
+
+# launch.run (numpy, pydantic, the engines) is imported by main, where a Ctrl-C is caught
 
 __all__ = ["main"]
 
@@ -39,10 +39,13 @@ def _add_run_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--duration", type=flags.seconds, default=None, help="overrides run.duration_s [s]")
     p.add_argument("--out", type=Path, default=None, help="output folder (default: a fresh one under runs/)")
     p.add_argument("--quiet", action="store_true", help="no progress line")
+    from launch.run import MAX_STEPS
+
     p.add_argument("--force", action="store_true", help=f"run more than {MAX_STEPS:.0e} control steps")
 
 
 def _parser() -> argparse.ArgumentParser:
+    from launch.run import ENGINES
     from protocol.plumbing.scheduling import SCHEDULING
 
     ap = flags.Parser(prog="corral", description="Distributed containment control (Bechlioulis 2024).",
@@ -120,6 +123,9 @@ def _main(argv: list[str]) -> int:
 
         return run_bench(duration=args.duration, repeats=args.repeats, only=args.only,
                          scale_duration=args.scale_duration, keep=args.keep)
+    from launch.run import execute
+    from protocol.scenario import ScenarioError
+
     try:
         code, out, summary = execute(
             command=args.command, scenario=args.scenario, engine=getattr(args, "engine", "inprocess"),

@@ -228,7 +228,7 @@ def test_sigterm_to_the_launcher_halfway_saves_the_run(tmp_path):
     assert code == EXIT_CODES["failed"] and "Traceback" not in stderr, stderr[-3000:]
     summary = _report_covers(out, tmp_path, 5.0)
     assert summary["status"] == "failed"
-    assert summary["error"].startswith("interrupted: the launcher got SIGTERM; the sim server: SIGINT received")
+    assert summary["error"].startswith("interrupted: the launcher got SIGTERM; the sim server: SIGTERM received")
     assert (out / "timeseries.npz").exists()
     assert all(_gone(p) for p in pids.values())
 

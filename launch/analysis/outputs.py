@@ -123,6 +123,7 @@ class RunWriter:
     def __init__(self, out: Path, recorder, *, extra: dict | None = None):
         self.out = Path(out)
         self.out.mkdir(parents=True, exist_ok=True)
+        (self.out / "timeseries.npz").unlink(missing_ok=True)  # an earlier run's, in the same folder
         self.extra = dict(extra or {})
         self.t0 = time.perf_counter()
         self.written = 0

@@ -248,11 +248,13 @@ def run_processes(sc, *, scenario_arg: str, seed: int, duration: float | None, o
     """Run ``sc`` as 1 + N processes; returns (exit code, summary). Outputs land in ``out``.
 
     ``stop`` (a protocol.plumbing.lifetime.StopSignals, or None: the caller takes no signals) ends
-    the run at the first stop signal: the sim server is asked to stop (SIGINT) and saves what it has.
+    the run at the first stop signal: the sim server is asked to stop (SIGTERM) and saves what it has
+    (SIGTERM, not SIGINT: one that is still starting, before its handlers, ends quietly).
     """
     opt = options or LaunchOptions()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    (out / "summary.json").unlink(missing_ok=True)  # an earlier run's: never taken for this one's
     run_id = opt.run_id or new_run_id(sc.name)
     n = sc.team.followers
     py = sys.executable
@@ -328,14 +330,14 @@ def run_processes(sc, *, scenario_arg: str, seed: int, duration: float | None, o
             # a follower that dies or stalls is the server's to detect (liveliness, stall timeout): it
             # names the follower, saves the run and exits; the launcher follows the server. One that
             # fails before it joins holds no token yet: if the server has not stopped by itself soon
-            # after, the launcher stops it (SIGINT: it saves what it has) and names the follower.
+            # after, the launcher stops it (SIGTERM: it saves what it has) and names the follower.
             # The server itself is watched by its heartbeat; a stop signal is passed on to it.
             lost = None
             kill_at = None  # a silent server was told to stop; past this it is killed
             while server is not None and server.proc.poll() is None:
                 if stop_asked() and interrupted is None:
                     interrupted = stop.first
-                    server.signal(signal.SIGINT)
+                    server.signal(signal.SIGTERM)
                 if lost is None:
                     dead = next((c for c in followers if c.proc.poll() not in (None, 0)), None)
                     if dead is not None:
@@ -343,7 +345,7 @@ def run_processes(sc, *, scenario_arg: str, seed: int, duration: float | None, o
                 elif early_error is None and time.monotonic() > lost[1]:
                     early_error = (f"follower {lost[0].role} exited with code {lost[0].proc.returncode} "
                                    f"before the run ended (its output is in run.log)")
-                    server.signal(signal.SIGINT)
+                    server.signal(signal.SIGTERM)
                 if kill_at is None and (silence := _server_silence(server, opt, started)) is not None:
                     early_error = early_error or silence
                     server.signal(signal.SIGTERM)

@@ -77,7 +77,8 @@ def serve(sc, *, seed: int, run_id: str, out: Path, zenoh_cfg, stall_timeout_s: 
           rerun_url=None, scheduling: str = "normal", stop=None, parent_pid: int | None = None) -> tuple[int, dict]:
     """Run the server to the end (or to a fault); write the outputs; return (exit code, summary).
 
-    ``stop``: the process's StopSignals (None: no signal stops it early).
+    ``stop``: the process's StopSignals (None: no signal stops it early). ``parent_pid``: the
+    launcher's, which then gets the heartbeat on ``progress_out``.
     """
     import zenoh
 
@@ -130,8 +131,9 @@ def serve(sc, *, seed: int, run_id: str, out: Path, zenoh_cfg, stall_timeout_s: 
         rec.counters_source = server.merged_counters
         writer.extra["rejected_setpoints"] = server.stats.rejected  # counted on: each checkpoint has the count
         server.open()
-        # from here (the imports done: they hold the interpreter for seconds under load) to the last output
-        if progress_out is not None:
+        # for the launcher (a server started by hand has none), from here (the imports done: they hold the
+        # interpreter for seconds under load) to the last output
+        if progress_out is not None and parent_pid is not None:
             threading.Thread(target=_heartbeat, args=(progress_out, min(0.25, stall_timeout_s / 4), beating),
                              name="heartbeat", daemon=True).start()
         try:
