@@ -88,7 +88,7 @@ def serve(sc, *, seed: int, run_id: str, out: Path, zenoh_cfg, stall_timeout_s: 
     from launch.progress import StatusProgress
     from protocol import wire
     from protocol.keys import RunKeys
-    from protocol.plumbing.lifetime import Interrupted
+    from protocol.plumbing.lifetime import Interrupted, parent_gone
     from protocol.plumbing.resources import peak_rss_mib
     from protocol.plumbing.scheduling import restore_serving_thread, schedule_server_threads
     from sim_server.server import LockstepServer, RunStopped
@@ -172,7 +172,7 @@ def serve(sc, *, seed: int, run_id: str, out: Path, zenoh_cfg, stall_timeout_s: 
         "server_loop_cpu_s": time.process_time() - cpu0 if cpu0 is not None else None,
         "server_peak_rss_mib": peak_rss_mib(),
     }
-    if error and parent_pid is not None and os.getppid() != parent_pid:
+    if error and parent_pid is not None and parent_gone(parent_pid):
         error = f"the launcher (pid {parent_pid}) died; {error}"
     summary = rec.summary(wall_s=wall, counters=server.merged_counters(), status="failed" if error else "ok",
                           error=error, extra=extra)

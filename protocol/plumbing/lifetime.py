@@ -5,8 +5,9 @@ from __future__ import annotations
 import ctypes
 import os
 import signal
+import time
 
-__all__ = ["die_with_parent", "StopSignals", "Interrupted"]
+__all__ = ["die_with_parent", "parent_gone", "StopSignals", "Interrupted"]
 
 _PR_SET_PDEATHSIG = 1
 
@@ -24,6 +25,18 @@ def die_with_parent(expected_parent: int | None = None) -> None:
         return
     if expected_parent is not None and os.getppid() != expected_parent:
         os.kill(os.getpid(), signal.SIGTERM)
+
+
+def parent_gone(expected_parent: int, wait_s: float = 0.5) -> bool:
+    """Whether the parent ``expected_parent`` died (this process was re-parented). A parent killed
+    with its threads re-parents its children thread by thread, so its death signal can come first:
+    wait up to ``wait_s`` for it to be gone."""
+    deadline = time.monotonic() + wait_s
+    while os.getppid() == expected_parent:
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(0.01)
+    return True
 
 
 class Interrupted(Exception):
