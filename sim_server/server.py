@@ -12,7 +12,9 @@ order in which setpoints arrive or on the wall clock.
 Faults end the run with :class:`RunStopped` naming the follower: its liveliness
 token vanished (the process died), or no setpoint came within ``stall_timeout_s``
 (it stalled). Malformed setpoints and statuses are refused and counted by kind and
-reason, and the server goes on waiting for the real one.
+reason, and the server goes on waiting for the real one. A stop signal (``stop``,
+noted by the process's handler) ends the run the same way, within a watchdog period
+even while it waits.
 """
 
 from __future__ import annotations
@@ -74,7 +76,7 @@ class LockstepServer:
     """Serve ``scenario``'s world with ``seed`` to its N followers over ``session``."""
 
     def __init__(self, scenario, *, seed: int, session: zenoh.Session, keys: RunKeys,
-                 stall_timeout_s: float, startup_timeout_s: float):
+                 stall_timeout_s: float, startup_timeout_s: float, stop=None):
         self.sc = scenario
         self.world = World(scenario, seed)
         self.n = scenario.team.followers
@@ -91,6 +93,8 @@ class LockstepServer:
         self._lost: list[str] = []
         self._deadline: float | None = None
         self._closing = threading.Event()
+        self.stop = stop
+        """A protocol.plumbing.lifetime.StopSignals (its ``received``), or None."""
         self._ep = wire.MavlinkEndpoint(system=wire.vehicle_system_id(0), component=wire.AUTOPILOT_COMPONENT)
         self._declared = []
 
@@ -118,10 +122,16 @@ class LockstepServer:
             pass  # closing concurrently: nobody is waiting any more
 
     def _watch(self) -> None:
+        # While the main thread waits it is woken every period: a stop signal's handler (which
+        # runs on the main thread only) then gets its turn, and a passed deadline is seen.
         period = min(0.25, self.stall_timeout_s / 4)
         while not self._closing.wait(period):
-            if self._deadline is not None and time.monotonic() > self._deadline:
+            if self._deadline is not None:
                 self._wake()
+
+    def _check_stop(self, when: str) -> None:
+        if self.stop is not None and self.stop.received:
+            raise RunStopped(f"{self.stop.first} received {when}: the run was stopped before its end")
 
     def open(self) -> None:
         s, k = self.session, self.keys
@@ -170,6 +180,7 @@ class LockstepServer:
                 self._declared.append(self.session.liveliness().declare_token(self.keys.alive(SERVER_ROLE)))
                 self._lost.clear()
                 return
+            self._check_stop("while the followers were joining")
             if time.monotonic() > deadline:
                 missing = sorted(names - self._alive) or [follower_name(i) for i, p in enumerate(self._pubs)
                                                            if not p.matching_status.matching]
@@ -201,6 +212,7 @@ class LockstepServer:
             payload = smp.payload.to_bytes()
             key = str(smp.key_expr)
             if key == wake_key and payload == WAKE:
+                self._check_stop(f"at step {k}")
                 if self._lost:
                     role = self._lost[0]
                     raise RunStopped(f"follower {role} died: its liveliness token vanished at step {k}",

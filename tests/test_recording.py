@@ -15,6 +15,7 @@ import pyarrow as pa
 import pytest
 from rerun.chunk import RrdReader
 
+from launch.analysis.verdict import EXIT_CODES, completed
 from launch.engines.inprocess import run_inprocess
 from protocol.messages import FollowerObservation, FollowerStatus
 from protocol.plumbing.rerun_log import (FollowerLogger, RunLogger, WorldLogger, close_recording, log_timeseries,
@@ -221,7 +222,7 @@ def engine_runs(tmp_path_factory):
     for engine in ("processes", "inprocess"):
         code, out, summary = execute(command="run", scenario="paper-tuned", engine=engine, seed=1, duration=RUN_S,
                                      out=base / engine, quiet=True, rerun="save")
-        assert code == 0, summary.get("error")
+        assert completed(summary) and code == EXIT_CODES[summary["status"]], summary.get("error")
         made[engine] = out / "recording.rrd"
     return made
 

@@ -17,6 +17,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
+from launch.analysis.verdict import EXIT_CODES, completed
 from launch.engines.inprocess import run_inprocess
 from launch.secure import issue_identities
 from protocol import wire
@@ -71,6 +72,12 @@ def _start(tmp_path: Path, run_id: str, *, env: dict | None = None, duration: fl
                             stderr=subprocess.PIPE, text=True)
     _wait_for(lambda: _joined(out), 180, "the followers to join")
     return proc, out
+
+
+def _untouched(code: int, s: dict) -> bool:
+    """The run completed (a 2 s run is degraded: too short for the containment claims) and every
+    message was accepted, with the exit code its status gives."""
+    return completed(s) and code == EXIT_CODES[s["status"]] and s["verdict"]["no_refusals"]["pass"] is True
 
 
 def _summary(proc, out: Path) -> tuple[int, dict]:
@@ -156,7 +163,7 @@ def test_a_rogue_without_the_runs_identity_opens_no_link_and_the_run_is_clean(tm
         for s in [*rogues.values(), control]:
             s.close()
     code, s = _summary(proc, out)
-    assert code == 0 and s["status"] == "ok", s.get("error")
+    assert _untouched(code, s), (s.get("error"), s["verdict"]["no_refusals"])
     assert s["security"].startswith("mTLS") and s["trajectory_digest"] == clean_digest
     assert not any(s["refused"].values()) and s["refused_from"] == {}
     assert not any((out / "identities").glob("*.key"))  # the run's private keys are gone with the run
@@ -190,6 +197,7 @@ def test_f1s_identity_cannot_put_on_anyone_elses_keys(tmp_path, clean_digest):
     assert s["refused_from"] == {"f1": {"estimate": {"bad_magic": len(SC.neighbors[0])}}}
     assert {role for role, kinds in s["refused"].items() if kinds} == {f"f{j + 1}" for j in SC.neighbors[0]}
     assert s["status"] == "degraded" and code != 0 and s["tampering"]["followers"] == ["f1"]
+    assert s["verdict"]["no_refusals"]["pass"] is False
 
 
 # ---- a follower of the run that misbehaves ---------------------------------------------------
@@ -197,7 +205,8 @@ def test_a_follower_sending_a_nan_estimate_is_refused_by_its_neighbours_and_name
     proc, out = _start(tmp_path, "nan", env={"CORRAL_TEST_FAULT": "f1:nan_estimate@100"})
     code, s = _summary(proc, out)
     assert code != 0 and s["status"] == "degraded", s.get("error")
-    assert s["tampering"]["followers"] == ["f1"] and "f1" in s["error"]
+    assert s["tampering"]["followers"] == ["f1"] and "f1" in s["verdict"]["no_refusals"]["why"]
+    assert s["verdict"]["no_refusals"]["pass"] is False and s["verdict"]["no_refusals"]["senders"] == ["f1"]
     assert s["refused_from"] == {"f1": {"estimate": {"nonfinite": len(SC.neighbors[0])}}}
     for j in SC.neighbors[0]:
         assert s["refused"][f"f{j + 1}"] == {"estimate": {"nonfinite": 1}}
@@ -311,7 +320,7 @@ def test_a_second_run_with_the_same_id_on_one_router_is_refused_at_start(tmp_pat
         router.wait(timeout=30)
     assert code_b != 0 and b["status"] == "failed" and b["duplicate_run_id"], b.get("error")
     assert "already in use" in b["error"] and "twice" in b["error"]
-    assert code_a == 0 and a["status"] == "ok" and a["trajectory_digest"] == clean_digest, a.get("error")
+    assert _untouched(code_a, a) and a["trajectory_digest"] == clean_digest, a.get("error")
 
 
 def test_flag_combinations_that_cannot_be_secure_are_refused_in_one_line(tmp_path):
@@ -343,7 +352,7 @@ def test_user_password_over_a_router_authenticates_and_confines_too(tmp_path):
                                                               "off", "--no-figures"))
     code, _, stderr = _finish(proc, 300)
     s = json.loads((out / "summary.json").read_text())
-    assert code == 0 and s["status"] == "ok", stderr[-2000:]
+    assert _untouched(code, s), stderr[-2000:]
     assert s["security"].startswith("usrpwd") and not any(s["refused"].values())
     assert s["trajectory_digest"] == run_inprocess(SC.replace(**{"run.duration_s": 0.3}), seed=1)[0].digest
     ep = free_loopback_endpoint()
@@ -362,7 +371,8 @@ def test_user_password_over_a_router_authenticates_and_confines_too(tmp_path):
 
 
 def test_refusals_are_kept_by_receiver_and_by_sender_and_decide_the_status():
-    from launch.analysis.tampering import merge_refusals, tampering_status
+    from launch.analysis.tampering import merge_refusals, tampering
+    from launch.analysis.verdict import judge
 
     received, sent = merge_refusals({"f2": {"f1": {"estimate": {"nonfinite": 1}}},
                                      "f5": {"f1": {"estimate": {"nonfinite": 1}}, "server": {"sensors": {"stale_step": 2}}},
@@ -371,8 +381,18 @@ def test_refusals_are_kept_by_receiver_and_by_sender_and_decide_the_status():
                         "server": {"status": {"future_step": 4}}}
     assert sent == {"f1": {"estimate": {"nonfinite": 2}}, "server": {"sensors": {"stale_step": 2}},
                     "f3": {"status": {"future_step": 4}}}
-    status, cause, followers = tampering_status({"status": "ok", "finite": True, "refused_from": sent})
-    assert status == "degraded" and followers == ["f1", "f3"] and "nonfinite x2" in cause
-    assert tampering_status({"status": "ok", "finite": True, "refused_from": {}}) == ("ok", None, [])
-    assert tampering_status({"status": "ok", "finite": False})[0] == "failed"
-    assert tampering_status({"status": "failed", "finite": True, "refused_from": sent})[0] == "failed"
+    named = tampering({"refused_from": sent})
+    assert named["followers"] == ["f1", "f3"] and "nonfinite x2" in named["cause"]
+    assert tampering({"refused_from": {}}) is None
+    # the verdict: a run passing every other claim is degraded by refusals alone, and names the senders
+    clean = {"steps": SC.steps, "finite": True, "error": None, "samples": SC.steps + 1, "min_distance_m": 1.0,
+             "collisions": 0, "contained_from_s": 0.5, "tail_from_s": SC.run.duration_s / 2,
+             "estimate_error_tail_m": 0.0, "theorem1_bound_m": 0.01, "consensus_breaches": 0,
+             "distance_breaches": 0, "velocity_breaches": 0, "peak_accel_mps2": 0.1, "refused": {}}
+    assert judge(clean, SC)[0] == "ok"
+    status, verdict, cause = judge({**clean, "refused": received, "refused_from": sent}, SC)
+    assert status == "degraded" and cause is None and verdict["no_refusals"]["senders"] == ["f1", "f3"]
+    assert verdict["no_refusals"]["refused"] == 8 and "f3 (status: future_step x4)" in verdict["no_refusals"]["why"]
+    assert judge({**clean, "finite": False}, SC)[0] == "failed"
+    assert judge({**clean, "duplicate_run_id": True}, SC)[:3:2] == ("failed", "another run holds this run id")
+    assert judge({**clean, "error": "lost f2", "refused": received, "refused_from": sent}, SC)[0] == "failed"

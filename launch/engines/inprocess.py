@@ -38,11 +38,13 @@ class _Board:
         self.u[controller.i] = u
 
 
-def run_inprocess(scenario, *, seed: int, progress=None, logger=None) -> tuple[Recorder, dict, float, str | None]:
+def run_inprocess(scenario, *, seed: int, progress=None, logger=None,
+                  recorder: Recorder | None = None) -> tuple[Recorder, dict, float, str | None]:
     """Run ``scenario`` to its end; returns (recorder, counters, wall seconds, error or None).
 
     ``logger`` (optional, e.g. protocol.recording.RunLogger) gets
     ``step(k, t, positions, leaders, observations, statuses, counters)`` every step; it only reads.
+    ``recorder``: one made by the caller (with its stop signals and streamed outputs), else a plain one.
 
     An exception inside the loop ends the run early: what was recorded so far is
     kept and the error is returned, so the caller can save it and exit non-zero.
@@ -53,7 +55,8 @@ def run_inprocess(scenario, *, seed: int, progress=None, logger=None) -> tuple[R
     followers = [make_controller(scenario=sc, follower=i) for i in range(n)]
     board = _Board(sc.neighbors)
     steps = sc.steps
-    rec = Recorder(sc, engine="inprocess", seed=seed, steps=steps, dt=sc.dt)
+    rec = recorder or Recorder(sc, engine="inprocess", seed=seed, steps=steps, dt=sc.dt)
+    rec.counters_source = lambda: merge_counters(f.report() for f in followers)
     error = None
     t0 = time.perf_counter()
     try:

@@ -23,6 +23,8 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from launch.analysis.outputs import write_json_atomic
+from launch.analysis.verdict import apply_verdict, exit_code
 from launch.progress import ProgressBar
 from protocol import wire
 from protocol.keys import SERVER_ROLE, follower_name
@@ -151,6 +153,10 @@ class _Child:
         """Set once it printed ``ready`` (the router, when it listens)."""
         self.refused: dict | None = None
         """What this process refused, {sender: {kind: {reason: n}}}, from its ``@refused`` line."""
+        self.alive_at: float | None = None
+        """When it last printed the heartbeat (or anything after it): the launcher's watchdog on the server."""
+        self.cpu_mark: int | None = None
+        """Its CPU time when a silence began to count (see _server_silence)."""
         self._threads = [threading.Thread(target=self._pump, args=(stream, urgent, log, lock, progress), daemon=True)
                          for stream, urgent in ((self.proc.stdout, False), (self.proc.stderr, True))]
         for t in self._threads:
@@ -159,6 +165,10 @@ class _Child:
     def _pump(self, stream, urgent: bool, log, lock, progress: ProgressBar) -> None:
         for line in stream:
             line = line.rstrip("\n")
+            if line == wire.HEARTBEAT or self.alive_at is not None:
+                self.alive_at = time.monotonic()
+                if line == wire.HEARTBEAT:
+                    continue
             if not urgent and self.role == SERVER_ROLE:
                 p = wire.parse_progress(line)
                 if p is not None:
@@ -196,22 +206,16 @@ class _Child:
                 pass
 
 
-def _refusals_and_tampering(summary: dict, children: list) -> None:
-    """Every process's refusals into summary.json (launch.analysis.tampering's two views), and the
-    status they imply: a tampered run says so (issue 15; issue 17's verdict folds this in)."""
-    from launch.analysis.tampering import merge_refusals, tampering_status
+def _refusals(summary: dict, children: list) -> None:
+    """Every process's refusals into summary.json by sender (launch.analysis.tampering's two views);
+    ``refused`` by receiver is the reports'. The verdict's ``no_refusals`` claim judges them."""
+    from launch.analysis.tampering import merge_refusals
 
     by_receiver = {c.role: c.refused for c in children if c.refused}
     server = summary.pop("server_refused", None)
     if server:
         by_receiver[SERVER_ROLE] = server
-    _, summary["refused_from"] = merge_refusals(by_receiver)  # summary["refused"]: the reports' (by kind)
-    status, cause, followers = tampering_status(summary)
-    if status != summary.get("status"):
-        summary["status"] = status
-        summary["error"] = summary.get("error") or cause
-    if cause:
-        summary["tampering"] = {"cause": cause, "followers": followers}
+    _, summary["refused_from"] = merge_refusals(by_receiver)
 
 
 def _wait_all(children: list[_Child], deadline: float) -> None:
@@ -223,12 +227,83 @@ def _wait_all(children: list[_Child], deadline: float) -> None:
             pass
 
 
+def _server_silence(server: _Child, opt: LaunchOptions, started: float) -> str | None:
+    """Why the sim server counts as stopped or hung, else None: no heartbeat for the stall timeout
+    (none since its start within the startup timeout), and either it is stopped (SIGSTOP) or it
+    used no CPU over the second half of that silence. A server that is silent but computing (one
+    long call holding the interpreter, on a loaded machine) is alive."""
+    now = time.monotonic()
+    if server.alive_at is None:
+        if now - started <= opt.startup_timeout_s:
+            return None
+        silent, limit = now - started, f"startup timeout {opt.startup_timeout_s:g} s"
+    else:
+        silent, limit = now - server.alive_at, f"stall timeout {opt.stall_timeout_s:g} s"
+        if silent <= opt.stall_timeout_s / 2:
+            server.cpu_mark = None
+            return None
+    state, cpu = _proc_stat(server.pid)
+    if server.cpu_mark is None:
+        server.cpu_mark = cpu
+    if server.alive_at is not None and silent <= opt.stall_timeout_s:
+        return None
+    stopped = state in ("T", "t")
+    if not stopped and cpu is not None and server.cpu_mark is not None and cpu > server.cpu_mark:
+        server.alive_at, server.cpu_mark = now, None  # silent but computing: alive
+        return None
+    return (f"the sim server (pid {server.pid}) gave no sign of life for {silent:.1f} s ({limit})"
+            + (": it is stopped (SIGSTOP)" if state == "T" else ": it is stopped by a tracer" if stopped else "")
+            + "; the run was stopped")
+
+
+def _proc_stat(pid: int) -> tuple[str | None, int | None]:
+    """Linux: (state letter, CPU time used in clock ticks) of ``pid`` from /proc; (None, None) elsewhere."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        return fields[0], int(fields[11]) + int(fields[12])
+    except (OSError, IndexError, ValueError):
+        return None, None
+
+
+def _server_summary(out: Path, sc, seed: int, server: _Child | None) -> dict:
+    """The sim server's summary.json (final, or its last checkpoint if it died), else one with no
+    samples, every metric null with its reason."""
+    try:
+        summary = json.loads((out / "summary.json").read_text())
+        if isinstance(summary, dict):
+            if summary.pop("checkpoint_pid", None) is not None:  # it died before its final summary
+                summary["error"] = _death(server) + (f" at t = {summary.get('duration_s') or 0:.6g} s (its last "
+                                                     "checkpoint: the data up to there is saved)")
+            return summary
+    except (OSError, ValueError):
+        pass
+    from launch.analysis.metrics import Recorder
+
+    return Recorder(sc, engine="processes", seed=seed, steps=sc.steps, dt=sc.dt).summary(
+        wall_s=0.0, counters={}, status="failed",
+        error=(_death(server) + " before its first checkpoint") if server else "no sim server was started")
+
+
+def _death(server: _Child | None) -> str:
+    code = server.proc.returncode if server else None
+    how = (f"was killed by {signal.Signals(-code).name}" if code is not None and code < 0
+           else f"exited with code {code}")
+    return f"the sim server (pid {server.pid if server else '?'}) {how} without its final summary"
+
+
 def run_processes(sc, *, scenario_arg: str, seed: int, duration: float | None, out: Path, quiet: bool,
-                  options: LaunchOptions | None = None) -> tuple[int, dict]:
-    """Run ``sc`` as 1 + N processes; returns (exit code, summary). Outputs land in ``out``."""
+                  options: LaunchOptions | None = None, stop=None) -> tuple[int, dict]:
+    """Run ``sc`` as 1 + N processes; returns (exit code, summary). Outputs land in ``out``.
+
+    ``stop`` (a protocol.plumbing.lifetime.StopSignals, or None: the caller takes no signals) ends
+    the run at the first stop signal: the sim server is asked to stop (SIGTERM) and saves what it has
+    (SIGTERM, not SIGINT: one that is still starting, before its handlers, ends quietly).
+    """
     opt = options or LaunchOptions()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    (out / "summary.json").unlink(missing_ok=True)  # an earlier run's: never taken for this one's
     run_id = opt.run_id or new_run_id(sc.name)
     n = sc.team.followers
     py = sys.executable
@@ -280,34 +355,47 @@ def run_processes(sc, *, scenario_arg: str, seed: int, duration: float | None, o
         old.unlink()
     lock = threading.Lock()
     children: list[_Child] = []
-    interrupted = False
+    interrupted = None  # the stop signal the launcher got, if any
     early_error = None
+    server = None
     t_start = time.perf_counter()
+
+    def stop_asked() -> bool:
+        return stop is not None and bool(stop.received)
+
     with open(out / "run.log", "w") as log:
         try:
             if router_cmd is not None:
                 children.append(_Child("router", router_cmd, router_env, log, lock, progress))
                 deadline = time.monotonic() + opt.startup_timeout_s
                 while not children[-1].ready.wait(0.05):
-                    if children[-1].proc.poll() is not None or time.monotonic() > deadline:
+                    if children[-1].proc.poll() is not None or time.monotonic() > deadline or stop_asked():
                         raise RuntimeError("the Zenoh router did not start")
-            children.append(_Child(SERVER_ROLE, [py, "-m", "launch.engines.serve", *common, "--seed", str(seed),
-                                                 "--out", str(out), "--stall-timeout", repr(opt.stall_timeout_s),
-                                                 "--startup-timeout", repr(opt.startup_timeout_s), *net_server],
-                                   env, log, lock, progress, reports / f"{SERVER_ROLE}.json"))
-            for i in range(n):
-                children.append(_Child(follower_name(i), [py, "-m", "agents", *common, "--follower", follower_name(i),
-                                                          "--timeout", repr(opt.follower_timeout_s), *net_follower,
-                                                          *per_follower[i]],
-                                       env, log, lock, progress, reports / f"{follower_name(i)}.json"))
-            server = next(c for c in children if c.role == SERVER_ROLE)
+            if not stop_asked():
+                children.append(_Child(SERVER_ROLE, [py, "-m", "launch.engines.serve", *common, "--seed", str(seed),
+                                                     "--out", str(out), "--stall-timeout", repr(opt.stall_timeout_s),
+                                                     "--startup-timeout", repr(opt.startup_timeout_s), *net_server],
+                                       env, log, lock, progress, reports / f"{SERVER_ROLE}.json"))
+                server = children[-1]
+                for i in range(n):
+                    children.append(_Child(follower_name(i), [py, "-m", "agents", *common, "--follower",
+                                                              follower_name(i), "--timeout",
+                                                              repr(opt.follower_timeout_s), *net_follower,
+                                                              *per_follower[i]],
+                                           env, log, lock, progress, reports / f"{follower_name(i)}.json"))
             followers = [c for c in children if c.role not in (SERVER_ROLE, "router")]
+            started = time.monotonic()
             # a follower that dies or stalls is the server's to detect (liveliness, stall timeout): it
             # names the follower, saves the run and exits; the launcher follows the server. One that
             # fails before it joins holds no token yet: if the server has not stopped by itself soon
-            # after, the launcher stops it (SIGINT: it saves what it has) and names the follower.
+            # after, the launcher stops it (SIGTERM: it saves what it has) and names the follower.
+            # The server itself is watched by its heartbeat; a stop signal is passed on to it.
             lost = None
-            while server.proc.poll() is None:
+            kill_at = None  # a silent server was told to stop; past this it is killed
+            while server is not None and server.proc.poll() is None:
+                if stop_asked() and interrupted is None:
+                    interrupted = stop.first
+                    server.signal(signal.SIGTERM)
                 if lost is None:
                     dead = next((c for c in followers if c.proc.poll() not in (None, 0)), None)
                     if dead is not None:
@@ -315,18 +403,23 @@ def run_processes(sc, *, scenario_arg: str, seed: int, duration: float | None, o
                 elif early_error is None and time.monotonic() > lost[1]:
                     early_error = (f"follower {lost[0].role} exited with code {lost[0].proc.returncode} "
                                    f"before the run ended (its output is in run.log)")
-                    server.signal(signal.SIGINT)
+                    server.signal(signal.SIGTERM)
+                if kill_at is None and (silence := _server_silence(server, opt, started)) is not None:
+                    early_error = early_error or silence
+                    server.signal(signal.SIGTERM)
+                    server.signal(signal.SIGCONT)  # a stopped server takes the SIGTERM and saves what it has
+                    kill_at = time.monotonic() + opt.grace_s
+                elif kill_at is not None and time.monotonic() > kill_at:
+                    server.signal(signal.SIGKILL)
                 time.sleep(0.02)
             # the followers leave when the server's token goes; give them a moment, then make sure
             _wait_all(followers, time.monotonic() + opt.grace_s)
-        except KeyboardInterrupt:
-            interrupted = True
-            for c in children:
-                c.signal(signal.SIGINT if c.role == SERVER_ROLE else signal.SIGTERM)  # the server saves what it has
-            _wait_all(children, time.monotonic() + opt.grace_s)
+        except RuntimeError as err:
+            early_error = str(err)
         finally:
             for c in children:
                 c.signal(signal.SIGTERM)
+                c.signal(signal.SIGCONT)
             _wait_all(children, time.monotonic() + 1.0)
             for c in children:
                 c.signal(signal.SIGKILL)
@@ -338,16 +431,13 @@ def run_processes(sc, *, scenario_arg: str, seed: int, duration: float | None, o
     wall = time.perf_counter() - t_start
     codes = {c.role: c.proc.returncode for c in children if c.role != "router"}
     summary_path = out / "summary.json"
-    try:
-        summary = json.loads(summary_path.read_text())
-    except (OSError, ValueError):
-        summary = {"engine": "processes", "status": "failed", "error": "the sim server wrote no summary",
-                   "seed": seed, "scenario": sc.name}
-    if interrupted:
-        summary["status"] = "failed"
-        summary["error"] = summary.get("error") or "interrupted"
+    summary = _server_summary(out, sc, seed, server)
+    if interrupted is None and stop_asked():
+        interrupted = stop.first
+    if interrupted is not None:
+        summary["error"] = (f"interrupted: the launcher got {interrupted}"
+                            + (f"; the sim server: {summary['error']}" if summary.get("error") else ""))
     elif early_error is not None:
-        summary["status"] = "failed"
         summary["error"] = early_error
     summary["processes"] = {c.role: c.pid for c in children}
     summary["exit_codes"] = codes
@@ -362,10 +452,14 @@ def run_processes(sc, *, scenario_arg: str, seed: int, duration: float | None, o
     summary["run_id"] = run_id
     summary["security"] = security
     bad = {r: c for r, c in codes.items() if c != 0}
-    if bad and summary.get("status") == "ok":
-        summary["status"] = "failed"
+    if bad and summary.get("error") is None:
         summary["error"] = "process(es) failed: " + ", ".join(f"{r} exit {c}" for r, c in bad.items())
-    _refusals_and_tampering(summary, children)
-    summary_path.write_text(json.dumps(summary, indent=2) + "\n")
-    code = 0 if not bad and not interrupted and summary.get("status") == "ok" else (codes.get(SERVER_ROLE) or 1)
-    return code, summary
+    _refusals(summary, children)
+    apply_verdict(summary, sc)
+    from launch.analysis.tampering import tampering
+
+    named = tampering(summary)
+    if named:
+        summary["tampering"] = named
+    write_json_atomic(summary_path, summary)
+    return exit_code(summary["status"]), summary

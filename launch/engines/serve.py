@@ -1,8 +1,12 @@
 """``corral sim-server``: the lockstep sim server process, recording the run like every engine.
 
 Wires sim_server.server.LockstepServer (the world over Zenoh) to the run's
-Recorder and outputs. Exit codes: 0 done, 2 refused input, 3 the run stopped
-(a follower died or stalled; the partial outputs are saved all the same).
+Recorder and outputs (streamed as the run goes: launch/analysis/outputs.py), and
+judges the run (launch/analysis/verdict.py: summary.json's status and verdict).
+SIGINT, SIGTERM and SIGHUP stop the run with its outputs saved. Exit codes (of
+this process: the run's outcome is summary.json's status): 0 served to the end,
+2 refused input, 3 the run stopped (a follower died or stalled, a stop signal;
+the partial outputs are saved all the same).
 """
 
 from __future__ import annotations
@@ -10,10 +14,13 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import threading
 import time
 from pathlib import Path
 
 import numpy as np
+
+from launch import flags
 
 __all__ = ["main", "serve"]
 
@@ -21,10 +28,10 @@ __all__ = ["main", "serve"]
 def _parser() -> argparse.ArgumentParser:
     from protocol.plumbing.scheduling import SCHEDULING
 
-    ap = argparse.ArgumentParser(prog="corral sim-server", description="The lockstep sim server of a corral run.")
+    ap = flags.Parser(prog="corral sim-server", description="The lockstep sim server of a corral run.")
     ap.add_argument("--scenario", default="paper-tuned")
-    ap.add_argument("--duration", type=float, default=None)
-    ap.add_argument("--seed", type=int, default=None)
+    ap.add_argument("--duration", type=flags.seconds, default=None)
+    ap.add_argument("--seed", type=flags.seed, default=None)
     ap.add_argument("--run-id", required=True)
     ap.add_argument("--out", type=Path, required=True, help="where summary.json and timeseries.npz go")
     ap.add_argument("--listen", action="append", default=[], metavar="ENDPOINT", help="peer mode: listen here")
@@ -39,9 +46,9 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--scheduling", choices=SCHEDULING, default="normal",
                     help="batch or pinned: Zenoh's threads under SCHED_BATCH, the serving thread not "
                          "(protocol.plumbing.scheduling.SCHEDULING)")
-    ap.add_argument("--stall-timeout", type=float, default=2.0,
+    ap.add_argument("--stall-timeout", type=flags.seconds, default=2.0,
                     help="a follower with no setpoint for this long has stalled [s]")
-    ap.add_argument("--startup-timeout", type=float, default=60.0, help="all followers must join within this [s]")
+    ap.add_argument("--startup-timeout", type=flags.seconds, default=60.0, help="all followers must join within this [s]")
     ap.add_argument("--rerun-dir", default=None, metavar="DIR", help="log ground truth into DIR/rerun/world.rrd")
     ap.add_argument("--rerun-url", default=None, metavar="URL", help="stream it to a Rerun viewer at URL")
     ap.add_argument("--report", default=None, metavar="FILE",
@@ -50,27 +57,58 @@ def _parser() -> argparse.ArgumentParser:
     return ap
 
 
+_LINES = threading.Lock()  # stdout lines come from the main thread and the heartbeat's: whole lines only
+
+
+def _line(stream, text: str) -> None:
+    with _LINES:
+        try:
+            stream.write(text + "\n")
+            stream.flush()
+        except OSError:  # the launcher is gone (a broken pipe): the run saves its outputs all the same
+            pass
+
+
+def _heartbeat(stream, period_s: float, done: threading.Event) -> None:
+    """protocol.wire.HEARTBEAT every period until ``done``: from start-up to the last output written,
+    so the launcher can tell a stopped or hung server (SIGSTOP, a deadlock) from a slow one."""
+    from protocol import wire
+
+    while not done.wait(period_s):
+        _line(stream, wire.HEARTBEAT)
+
+
 def serve(sc, *, seed: int, run_id: str, out: Path, zenoh_cfg, stall_timeout_s: float,
           startup_timeout_s: float, scenario_file: str, progress_out=None, rerun_dir=None,
-          rerun_url=None, scheduling: str = "normal", report=None) -> tuple[int, dict]:
+          rerun_url=None, scheduling: str = "normal", report=None, stop=None,
+          parent_pid: int | None = None) -> tuple[int, dict]:
     """Run the server to the end (or to a fault); write the outputs (and the end-of-run report to
-    ``report``, a path); return (exit code, summary)."""
+    ``report``, a path); return (exit code, summary).
+
+    ``stop``: the process's StopSignals (None: no signal stops it early). ``parent_pid``: the
+    launcher's, which then gets the heartbeat on ``progress_out``.
+    """
     import zenoh
 
-    from launch.analysis.metrics import Recorder, write_outputs
+    from launch.analysis.metrics import Recorder
+    from launch.analysis.outputs import RunWriter
+    from launch.analysis.verdict import apply_verdict
     from launch.progress import StatusProgress
     from protocol import wire
     from protocol.keys import SERVER_ROLE, RunKeys
+    from protocol.plumbing.lifetime import Interrupted, parent_gone
     from protocol.plumbing.resources import peak_rss_mib
     from protocol.plumbing.scheduling import restore_serving_thread, schedule_server_threads
     from protocol.reports import ProcessReport
     from sim_server.server import LockstepServer, RunStopped
 
     keys = RunKeys(run_id)
-    rec = Recorder(sc, engine="processes", seed=seed, steps=sc.steps, dt=sc.dt)
+    beating = threading.Event()  # set: the heartbeat stops
+    rec = Recorder(sc, engine="processes", seed=seed, steps=sc.steps, dt=sc.dt, stop=stop)
+    writer = RunWriter(out, rec, extra={"scenario_file": scenario_file, "run_id": run_id, "server_pid": os.getpid()})
     progress = None
     if progress_out is not None:
-        progress = StatusProgress(sc, lambda *a: print(wire.format_progress(*a), file=progress_out, flush=True))
+        progress = StatusProgress(sc, lambda *a: _line(progress_out, wire.format_progress(*a)))
 
     world_log = stream = None
     if rerun_dir or rerun_url:
@@ -91,16 +129,23 @@ def serve(sc, *, seed: int, run_id: str, out: Path, zenoh_cfg, stall_timeout_s: 
     cpu0 = None
     refused = schedule_server_threads(scheduling)  # Zenoh's threads, started by zenoh.open, inherit it
     for what in refused:
-        print(f"scheduling: {what} refused here, the server's threads keep the kernel's default", flush=True)
+        _line(sys.stdout, f"scheduling: {what} refused here, the server's threads keep the kernel's default")
     with zenoh.open(zenoh_cfg) as session:
         restore_serving_thread(scheduling, refused)
         server = LockstepServer(sc, seed=seed, session=session, keys=keys, stall_timeout_s=stall_timeout_s,
-                                startup_timeout_s=startup_timeout_s)
+                                startup_timeout_s=startup_timeout_s, stop=stop)
         stopped = None
+        rec.counters_source = server.merged_counters
+        writer.extra["rejected_setpoints"] = server.stats.rejected  # counted on: each checkpoint has the count
+        # for the launcher (a server started by hand has none), from here (the imports done: they hold the
+        # interpreter for seconds under load) to the last output
+        if progress_out is not None and parent_pid is not None:
+            threading.Thread(target=_heartbeat, args=(progress_out, min(0.25, stall_timeout_s / 4), beating),
+                             name="heartbeat", daemon=True).start()
         try:
             server.open()
             server.wait_for_followers()
-            print(f"all {sc.team.followers} followers joined; serving {sc.steps} steps", flush=True)
+            _line(progress_out or sys.stdout, f"all {sc.team.followers} followers joined; serving {sc.steps} steps")
             if progress is not None:
                 progress.t0 = time.perf_counter()
             t0 = time.perf_counter()
@@ -109,11 +154,9 @@ def serve(sc, *, seed: int, run_id: str, out: Path, zenoh_cfg, stall_timeout_s: 
                 server.run(on_sample)
             finally:
                 wall = time.perf_counter() - t0
-        except RunStopped as err:
+        except (RunStopped, Interrupted) as err:
             error = str(err)
-            stopped = err
-        except KeyboardInterrupt:
-            error = "interrupted (SIGINT): the run was stopped before its end"
+            stopped = err if isinstance(err, RunStopped) else None
         except Exception as err:  # noqa: BLE001 - whatever happens, the partial run is saved
             error = f"{type(err).__name__}: {err}"
         finally:
@@ -138,10 +181,13 @@ def serve(sc, *, seed: int, run_id: str, out: Path, zenoh_cfg, stall_timeout_s: 
                              "p99": float(np.percentile(lat, 99)), "max": float(lat.max())} if lat.size else None),
         "server_loop_cpu_s": time.process_time() - cpu0 if cpu0 is not None else None,
     }
+    if error and parent_pid is not None and parent_gone(parent_pid):
+        error = f"the launcher (pid {parent_pid}) died; {error}"
     counters = server.merged_counters()
     summary = rec.summary(wall_s=wall, counters=counters, status="failed" if error else "ok",
                           error=error, extra=extra)
-    write_outputs(out, summary, rec.timeseries())
+    writer.finish(apply_verdict(summary, sc), rec.timeseries())
+    beating.set()
     if report is not None:
         ProcessReport(role=SERVER_ROLE, steps=rec.samples, peak_rss_mib=peak_rss_mib(),
                       loop_cpu_s=extra["server_loop_cpu_s"], counters=counters,
@@ -156,10 +202,15 @@ def main(argv: list[str] | None = None) -> int:
 
         return mavlink_main(argv)
     args = _parser().parse_args(argv)
-    from protocol.plumbing.lifetime import die_with_parent
+    from protocol.plumbing.lifetime import StopSignals, die_with_parent
 
     if args.parent_pid is not None:
         die_with_parent(args.parent_pid)
+    with StopSignals() as stop:
+        return _main(args, stop)
+
+
+def _main(args, stop) -> int:
     from protocol.keys import RunKeys
     from protocol.reports import ProcessReport
     from protocol.scenario import ScenarioError, load_scenario
@@ -185,11 +236,13 @@ def main(argv: list[str] | None = None) -> int:
     code, summary = serve(sc, seed=seed, run_id=args.run_id, out=args.out, zenoh_cfg=cfg,
                           stall_timeout_s=args.stall_timeout, startup_timeout_s=args.startup_timeout,
                           scenario_file=args.scenario, progress_out=sys.stdout, rerun_dir=args.rerun_dir,
-                          rerun_url=args.rerun_url, scheduling=args.scheduling, report=args.report)
+                          rerun_url=args.rerun_url, scheduling=args.scheduling, report=args.report, stop=stop,
+                          parent_pid=args.parent_pid)
     if code:
-        print(f"stopped: {summary['error']}", file=sys.stderr, flush=True)
+        _line(sys.stderr, f"stopped: {summary['error']}")
     else:
-        print(f"done: {summary['steps']} steps, digest {summary['trajectory_digest'][:16]}", flush=True)
+        _line(sys.stdout, f"done: {summary['steps']} steps, digest {summary['trajectory_digest'][:16]}, "
+                          f"status {summary['status']}")
     return code
 
 
