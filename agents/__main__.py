@@ -17,40 +17,30 @@ __all__ = ["main"]
 
 
 def _parser() -> argparse.ArgumentParser:
+    from protocol.plumbing import flags
     from protocol.plumbing.scheduling import SCHEDULING
 
-    ap = argparse.ArgumentParser(prog="corral agent", description="One follower of a corral run, over Zenoh.")
+    ap = flags.Parser(prog="corral agent", description="One follower of a corral run, over Zenoh.")
     ap.add_argument("--scenario", default="paper-tuned", help="a TOML path or a bundled name")
-    ap.add_argument("--duration", type=float, default=None, help="overrides run.duration_s [s]")
+    ap.add_argument("--duration", type=flags.seconds, default=None, help="overrides run.duration_s [s]")
     ap.add_argument("--follower", required=True, help="which follower: f1 .. fN (the paper's 1-based ids)")
     ap.add_argument("--run-id", required=True, help="the run's namespace: corral/<run-id>/...")
     ap.add_argument("--server", action="append", default=[], metavar="ENDPOINT",
                     help="peer mode: the sim server's endpoint (this process listens on an ephemeral loopback port)")
-    ap.add_argument("--listen", default=None, metavar="ENDPOINT",
-                    help="peer mode: listen here (default: an ephemeral loopback port)")
     ap.add_argument("--peer", action="append", default=[], metavar="ENDPOINT",
                     help="peer mode: also link to this G^f neighbour's endpoint (repeatable)")
-    ap.add_argument("--no-gossip", action="store_true",
-                    help="peer mode: no gossip scouting; the links are exactly --server and --peer")
-    ap.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
-                    help="client mode: a Zenoh router's endpoint (repeatable)")
-    ap.add_argument("--zenoh-config", default=None, metavar="FILE", help="a full Zenoh configuration (JSON5)")
-    ap.add_argument("--secure", default=None, metavar="DIR",
-                    help="authenticate as this follower with DIR's identity and enforce the run's access rules "
-                         "(docs/security.md); without it the links are open")
-    ap.add_argument("--auth", choices=("tls", "usrpwd"), default="tls", help="with --secure: mTLS or user/password")
+    flags.add_zenoh(ap, listen="one")
+    flags.add_secure(ap, "this follower")
     ap.add_argument("--scheduling", choices=SCHEDULING, default="normal",
                     help="batch: this process under SCHED_BATCH (its wake-ups never preempt); pinned: that, on one "
                          "CPU (protocol.plumbing.scheduling.SCHEDULING)")
-    ap.add_argument("--timeout", type=float, default=30.0,
+    ap.add_argument("--timeout", type=flags.seconds, default=30.0,
                     help="give up after this long with nothing from the network [s]")
-    ap.add_argument("--hello-period", type=float, default=0.02, help="join handshake repeat period [s]")
+    ap.add_argument("--hello-period", type=flags.seconds, default=0.02, help="join handshake repeat period [s]")
     ap.add_argument("--rerun-dir", default=None, metavar="DIR",
                     help="log this follower's internals into DIR/rerun/follower<i>.rrd (part of the run's recording)")
     ap.add_argument("--rerun-url", default=None, metavar="URL", help="stream them to a Rerun viewer at URL")
-    ap.add_argument("--report", default=None, metavar="FILE",
-                    help="write the end-of-run report here (JSON, protocol/reports.py), however the run ends")
-    ap.add_argument("--parent-pid", type=int, default=None, help=argparse.SUPPRESS)
+    flags.add_supervision(ap)
     return ap
 
 
@@ -71,10 +61,9 @@ def main(argv: list[str] | None = None) -> int:
         return flight.main(argv)
     argv = flight.without_zenoh_link(argv)
     args = _parser().parse_args(argv)
-    from protocol.plumbing.lifetime import die_with_parent
+    from protocol.plumbing.flags import supervise
 
-    if args.parent_pid is not None:
-        die_with_parent(args.parent_pid)
+    supervise(args)
     from protocol.keys import RunKeys, parse_follower_name
     from protocol.reports import ProcessReport
     from protocol.scenario import ScenarioError, load_scenario

@@ -702,9 +702,10 @@ class FlightFollower:
 
 
 def _parser() -> argparse.ArgumentParser:
+    from protocol.plumbing import flags
     from protocol.vehicles import DETECTION_SOURCES
 
-    ap = argparse.ArgumentParser(prog="corral agent --link mavlink:URL",
+    ap = flags.Parser(prog="corral agent --link mavlink:URL",
                                  description="One follower in real time on a MAVLink vehicle (docs/flight.md).")
     ap.add_argument("--scenario", default="flight", help="a TOML path or a bundled name")
     ap.add_argument("--vehicles", default=None, metavar="FILE",
@@ -727,20 +728,20 @@ def _parser() -> argparse.ArgumentParser:
                     help="detections and leader observations: the sim server's sensors, or the vehicles' "
                          "reported states filtered by d_r (default: the table's)")
     ap.add_argument("--server", action="append", default=[], metavar="ENDPOINT", help="Zenoh peer to connect to")
-    ap.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help="Zenoh router (client mode)")
-    ap.add_argument("--zenoh-config", default=None, metavar="FILE")
-    ap.add_argument("--duration", type=float, default=None, help="stop after this many seconds (default: on SIGTERM)")
-    ap.add_argument("--vehicle-timeout", type=float, default=30.0, help="give up if no vehicle heartbeat by then [s]")
-    ap.add_argument("--parent-pid", type=int, default=None, help=argparse.SUPPRESS)
+    flags.add_zenoh(ap, listen="", gossip=False)
+    ap.add_argument("--duration", type=flags.seconds, default=None,
+                    help="stop after this many seconds (default: on SIGTERM)")
+    ap.add_argument("--vehicle-timeout", type=flags.seconds, default=30.0,
+                    help="give up if no vehicle heartbeat by then [s]")
+    flags.add_supervision(ap, report=False)
     return ap
 
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(sys.argv[1:] if argv is None else argv)
-    from protocol.plumbing.lifetime import die_with_parent
+    from protocol.plumbing.flags import supervise
 
-    if args.parent_pid is not None:
-        die_with_parent(args.parent_pid)
+    supervise(args)
     from protocol.keys import RunKeys, parse_follower_name
     from protocol.mavlink_link import MavlinkLink, SigningError, read_key_file
     from protocol.scenario import ScenarioError, load_scenario

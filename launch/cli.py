@@ -17,7 +17,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from launch import flags
+from protocol.plumbing import flags
 from launch.analysis.verdict import EXIT_CODES, verdict_lines
 from protocol.plumbing.lifetime import Interrupted
 

@@ -19,14 +19,17 @@ __all__ = ["main"]
 
 
 def _parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="corral sim-server --mavlink",
+    from protocol.plumbing import flags
+
+    ap = flags.Parser(prog="corral sim-server --mavlink",
                                  description="The real-time MAVLink vehicle simulator of a corral flight run.")
     ap.add_argument("--mavlink", action="store_true", help="this mode (always on here)")
     ap.add_argument("--scenario", default="flight")
     ap.add_argument("--vehicles", default=None, metavar="FILE",
                     help="the [vehicles] table (default: the scenario's, or scenarios/vehicles/<name>.toml)")
-    ap.add_argument("--duration", type=float, default=None, help="wall-clock seconds to serve (default run.duration_s)")
-    ap.add_argument("--seed", type=int, default=None)
+    ap.add_argument("--duration", type=flags.seconds, default=None,
+                    help="wall-clock seconds to serve (default run.duration_s)")
+    ap.add_argument("--seed", type=flags.seed, default=None)
     ap.add_argument("--run-id", required=True)
     ap.add_argument("--out", type=Path, required=True, help="where summary.json and timeseries.npz go")
     ap.add_argument("--host", default="127.0.0.1", help="address the vehicles' UDP ports bind to")
@@ -36,10 +39,8 @@ def _parser() -> argparse.ArgumentParser:
                     help="a TOML file of [[faults]] to inject (default: the scenario's own list; docs/flight.md)")
     ap.add_argument("--signing-key-file", default=None, metavar="FILE",
                     help="sign every vehicle link with the key in FILE (else each link's from the table)")
-    ap.add_argument("--listen", action="append", default=[], metavar="ENDPOINT", help="Zenoh peer mode: listen here")
-    ap.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help="Zenoh client of a router")
-    ap.add_argument("--zenoh-config", default=None, metavar="FILE")
-    ap.add_argument("--parent-pid", type=int, default=None, help=argparse.SUPPRESS)
+    flags.add_zenoh(ap, gossip=False)
+    flags.add_supervision(ap, report=False)
     return ap
 
 
@@ -63,10 +64,9 @@ def _ports(args, vehicles, n: int) -> list[int]:
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(sys.argv[1:] if argv is None else argv)
-    from protocol.plumbing.lifetime import die_with_parent
+    from protocol.plumbing.flags import supervise
 
-    if args.parent_pid is not None:
-        die_with_parent(args.parent_pid)
+    supervise(args)
     from protocol.keys import RunKeys
     from protocol.mavlink_link import SigningError, read_key_file
     from protocol.scenario import ScenarioError, load_scenario

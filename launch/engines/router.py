@@ -9,7 +9,6 @@ Runs until SIGTERM or Ctrl-C; prints ``ready`` once it listens.
 
 from __future__ import annotations
 
-import argparse
 import signal
 import sys
 import threading
@@ -18,22 +17,18 @@ __all__ = ["main"]
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="corral router", description="A Zenoh router for corral runs across machines.")
+    from protocol.plumbing import flags
+
+    ap = flags.Parser(prog="corral router", description="A Zenoh router for corral runs across machines.")
     ap.add_argument("--listen", action="append", required=True, metavar="ENDPOINT",
                     help="an endpoint to listen on (repeatable); name interfaces explicitly, never 0.0.0.0 by accident")
     ap.add_argument("--zenoh-config", default=None, metavar="FILE", help="a full Zenoh configuration instead")
-    ap.add_argument("--secure", default=None, metavar="DIR",
-                    help="authenticate as the router with DIR's identity and enforce the access rules of --scenario's "
-                         "team on every run (or only --run-id) it routes (docs/security.md)")
-    ap.add_argument("--auth", choices=("tls", "usrpwd"), default="tls", help="with --secure: mTLS or user/password")
+    flags.add_secure(ap, "the router")
     ap.add_argument("--scenario", default="paper-tuned", help="with --secure: the team whose access rules apply")
     ap.add_argument("--run-id", default=None, help="with --secure: confine the rules to this run (default: any run)")
-    ap.add_argument("--parent-pid", type=int, default=None, help=argparse.SUPPRESS)
+    flags.add_supervision(ap, report=False)
     args = ap.parse_args(argv)
-    if args.parent_pid is not None:
-        from protocol.plumbing.lifetime import die_with_parent
-
-        die_with_parent(args.parent_pid)
+    flags.supervise(args)
     import zenoh
 
     from protocol.keys import RunKeys

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from launch import flags
+from protocol.plumbing import flags
 
 __all__ = ["main", "serve"]
 
@@ -34,15 +34,8 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--seed", type=flags.seed, default=None)
     ap.add_argument("--run-id", required=True)
     ap.add_argument("--out", type=Path, required=True, help="where summary.json and timeseries.npz go")
-    ap.add_argument("--listen", action="append", default=[], metavar="ENDPOINT", help="peer mode: listen here")
-    ap.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help="client of a Zenoh router")
-    ap.add_argument("--no-gossip", action="store_true",
-                    help="peer mode: no gossip scouting (the followers link to their G^f neighbours themselves)")
-    ap.add_argument("--zenoh-config", default=None, metavar="FILE")
-    ap.add_argument("--secure", default=None, metavar="DIR",
-                    help="authenticate as the server with DIR's identity and enforce the run's access rules "
-                         "(docs/security.md); without it the links are open")
-    ap.add_argument("--auth", choices=("tls", "usrpwd"), default="tls", help="with --secure: mTLS or user/password")
+    flags.add_zenoh(ap)
+    flags.add_secure(ap, "the server")
     ap.add_argument("--scheduling", choices=SCHEDULING, default="normal",
                     help="batch or pinned: Zenoh's threads under SCHED_BATCH, the serving thread not "
                          "(protocol.plumbing.scheduling.SCHEDULING)")
@@ -51,9 +44,7 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--startup-timeout", type=flags.seconds, default=60.0, help="all followers must join within this [s]")
     ap.add_argument("--rerun-dir", default=None, metavar="DIR", help="log ground truth into DIR/rerun/world.rrd")
     ap.add_argument("--rerun-url", default=None, metavar="URL", help="stream it to a Rerun viewer at URL")
-    ap.add_argument("--report", default=None, metavar="FILE",
-                    help="write the end-of-run report here (JSON, protocol/reports.py), however the run ends")
-    ap.add_argument("--parent-pid", type=int, default=None, help=argparse.SUPPRESS)
+    flags.add_supervision(ap)
     return ap
 
 
@@ -202,10 +193,9 @@ def main(argv: list[str] | None = None) -> int:
 
         return mavlink_main(argv)
     args = _parser().parse_args(argv)
-    from protocol.plumbing.lifetime import StopSignals, die_with_parent
+    from protocol.plumbing.lifetime import StopSignals
 
-    if args.parent_pid is not None:
-        die_with_parent(args.parent_pid)
+    flags.supervise(args)
     with StopSignals() as stop:
         return _main(args, stop)
 

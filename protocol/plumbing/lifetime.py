@@ -50,7 +50,8 @@ class StopSignals:
     The handler only notes the signal (``received``: their names, in order): the run looks at it
     between two whole samples (:meth:`raise_at`) and saves what it has. Later signals are noted too
     and change nothing, so a second Ctrl-C never interrupts the saving. A context manager; the
-    previous handlers come back on exit. Outside the main thread (where Python cannot take
+    previous handlers come back on exit, unless a signal came: then the process is stopping, and
+    later signals stay noted until it exits (a Ctrl-C during the exit would end it with -SIGINT). Outside the main thread (where Python cannot take
     signals) it does nothing.
     """
 
@@ -72,6 +73,8 @@ class StopSignals:
         return self
 
     def __exit__(self, *exc) -> None:
+        if self.received:  # stopping: a signal after the outputs are saved must not kill the exit (exit -2)
+            return
         for sig, handler in self._previous.items():
             signal.signal(sig, handler)
         self._previous.clear()
