@@ -38,6 +38,7 @@ import select
 import socket
 import stat
 import struct
+import sys
 import time
 from collections import Counter
 from dataclasses import dataclass
@@ -156,6 +157,20 @@ def guard_signature_check(mav, counters: Counter) -> None:
     mav.signing.allow_unsigned_callback = allow_unsigned
 
 
+_STAMP_SPACE = socket.CMSG_SPACE(16)  # one struct timespec
+_SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35 if sys.platform == "linux" else None)
+"""Python's socket module lacks the constant; 35 is Linux's asm-generic value (x86-64, arm64)."""
+
+
+def _arrival(ancillary, to_monotonic: float) -> float | None:
+    """The kernel's arrival stamp of a datagram (SO_TIMESTAMPNS) on the time.monotonic() clock, or None."""
+    for level, kind, data in ancillary:
+        if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(data) >= 16:
+            sec, nsec = struct.unpack("qq", data[:16])
+            return sec + nsec * 1e-9 + to_monotonic
+    return None
+
+
 def wait_any(links, timeout: float) -> bool:
     """Block until one of ``links`` has bytes to read or ``timeout`` [s] passes."""
     fds = [fd for fd in (getattr(link.conn, "fd", None) for link in links) if fd is not None]
@@ -224,6 +239,13 @@ class MavlinkLink:
         self.endpoint = wire.MavlinkEndpoint(system=system, component=component)
         self.endpoint.mav = self.mav
         self._udp = url.startswith(("udpin:", "udpout:"))
+        self._stamped = False
+        if self._udp and _SO_TIMESTAMPNS is not None:
+            try:  # the kernel stamps each datagram as it arrives: arrival times free of this process's stalls
+                self.conn.port.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+                self._stamped = True
+            except (AttributeError, OSError):
+                pass
         if url.startswith("udpout:"):
             host, port = url.split(":")[1:]
             self.peer = (socket.gethostbyname(host), int(port))
@@ -279,9 +301,15 @@ class MavlinkLink:
     def _poll_udp(self, limit: int) -> list:
         """:meth:`poll` on a UDP link: one datagram at a time, so each message's sender is known."""
         sock, mav, out = self.conn.port, self.mav, []
+        # SO_TIMESTAMPNS stamps are CLOCK_REALTIME: mapped onto time.monotonic() once per poll
+        to_monotonic = time.monotonic() - time.time()
         for _ in range(limit):
             try:
-                data, addr = sock.recvfrom(65535)
+                if self._stamped:
+                    data, ancillary, _flags, addr = sock.recvmsg(65535, _STAMP_SPACE)
+                else:
+                    data, addr = sock.recvfrom(65535)
+                    ancillary = ()
             except OSError as err:
                 if err.errno in (errno.EAGAIN, errno.EWOULDBLOCK):
                     break
@@ -294,9 +322,11 @@ class MavlinkLink:
             except mav2.MAVError:
                 self.rejected["bad_data"] += 1
                 continue
+            arrived = _arrival(ancillary, to_monotonic)
             for msg in msgs:
                 if not self._accept(msg):
                     continue
+                msg.arrived_monotonic = arrived
                 if self.peer is None and self.lock_to is not None:
                     if msg.get_type() != "HEARTBEAT" or (msg.get_srcSystem(), msg.get_srcComponent()) != self.lock_to:
                         self.rejected["before_lock"] += 1

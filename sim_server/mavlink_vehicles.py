@@ -219,6 +219,9 @@ class SimVehicle:
         self.accepted = 0
         self.first_setpoint_t: float | None = None
         self.setpoint_times: list[float] = []
+        """When each accepted setpoint arrived [s of the run]: the kernel's stamp where the link has one."""
+        self.clock_origin: float | None = None
+        """time.monotonic() at the run's t = 0 (set by MavlinkServer.run): maps arrival stamps onto t."""
         self.rejected: Counter = Counter()
         self.ignored: Counter = Counter()
         self.acks: Counter = Counter()
@@ -275,12 +278,14 @@ class SimVehicle:
                 except wire.WireError as err:
                     self.rejected[err.reason] += 1
                     continue
-                if self.last_setpoint_t is None or t - self.last_setpoint_t >= 0.5:
-                    self._stream_since = t
-                self.last_setpoint_t = t
+                arrived = getattr(msg, "arrived_monotonic", None)
+                ts = t if arrived is None or self.clock_origin is None else arrived - self.clock_origin
+                if self.last_setpoint_t is None or ts - self.last_setpoint_t >= 0.5:
+                    self._stream_since = ts
+                self.last_setpoint_t = ts
                 if self.first_setpoint_t is None:
-                    self.first_setpoint_t = t
-                self.setpoint_times.append(t)
+                    self.first_setpoint_t = ts
+                self.setpoint_times.append(ts)
                 self.accepted += 1
                 self.setpoint = u
                 n = float(np.linalg.norm(u))
@@ -632,6 +637,8 @@ class MavlinkServer:
         world, dt = self.world, self.dt
         steps = int(round(duration_s / dt))
         t0 = time.monotonic()
+        for v in self.vehicles:
+            v.clock_origin = t0
         for k in range(steps + 1):
             due = t0 + k * dt
             while True:

@@ -715,8 +715,9 @@ def test_sim_vehicle_refuses_offboard_before_the_stream_accepts_after_and_fails_
 LIMIT = 8.0
 SETTLE_S = 5.0  # the simulator measures a fault's effects until this long after it ended
 FAULT_BOX_M = 2.0  # stated safety box: while a fault lasts the vehicle stays this close to where it began
-RATE_HZ = 49.0  # the target setpoint rate in every 1 s window after a stream's first second (printed)
-RATE_SANITY_HZ = 15.0  # the asserted bound: far above the 2 Hz PX4 needs
+RATE_HZ = 49.0  # the setpoint rate in every 1 s window after a stream's first second (issue 16)
+RATE_LOAD_MAX = 4.0  # ... asserted up to this load average (issue 16's condition)
+RATE_SANITY_HZ = 15.0  # the bound above it: far above the 2 Hz PX4 needs
 
 
 def _drop_none(x):
@@ -830,27 +831,30 @@ class _FlightRun:
         return "\n".join(self.done[name]["safety"]["transitions"])
 
 
-def _safe_stream(run: _FlightRun, numbers: dict) -> None:
+def _safe_stream(run: _FlightRun, numbers: dict, *, relayed: tuple[int, ...] = ()) -> None:
     """What every fault run must show: only accel-only setpoints within the limit, never a non-finite
     one or a zero at speed to an armed vehicle in OFFBOARD; a setpoint stream in every 1 s window.
 
-    The rate target (49 Hz in every 1 s window) is a real-time number that a shared machine cannot
-    promise (measured on 2 shared cores: 48 and 43 Hz windows with other suites running, 49-50 Hz at
-    other times), so it is measured and printed against the target, not asserted: what is asserted is
-    the sanity bound, far above the 2 Hz PX4 needs to stay in OFFBOARD."""
+    The rate: at least RATE_HZ in every 1 s window after a stream's first second, as the vehicle's
+    kernel stamped their arrival (protocol.mavlink_link: the simulator's own stalls do not count),
+    asserted at a load average <= RATE_LOAD_MAX (the 1- and 5-minute ones at the run's start and end)
+    on the vehicles linked straight to their follower. ``relayed``: vehicles whose setpoints pass the
+    test's relays (MAVProxy, the muting relay), processes of their own on these shared cores: their
+    rate is printed. Above that load, or relayed, the asserted bound is RATE_SANITY_HZ."""
     load = max(*getattr(run, "load_start", (0.0, 0.0))[:2], *os.getloadavg()[:2])
     rates = [v["setpoint_rate_min_1s_hz"] for v in run.summary["vehicles"]]
     numbers.update(load_average=load, rate_target_hz=RATE_HZ, rate_bound_hz=RATE_SANITY_HZ,
-                   setpoint_rate_min_1s_hz=rates,
+                   setpoint_rate_min_1s_hz=rates, relayed=list(relayed),
                    peak_setpoint_mps2=[v["peak_setpoint_mps2"] for v in run.summary["vehicles"]])
-    for v in run.summary["vehicles"]:
+    for k, v in enumerate(run.summary["vehicles"]):
         assert v["setpoints_rejected"] == {}, v  # no NaN/inf (wire.decode_setpoint refuses them), no other mask
         assert v["over_accel_limit"] == 0 and v["peak_setpoint_mps2"] <= LIMIT * (1 + 1e-6), v
         assert v["zero_setpoints_at_speed"] == 0, v
-        assert v["setpoint_rate_min_1s_hz"] is None or v["setpoint_rate_min_1s_hz"] >= RATE_SANITY_HZ, (v, load)
+        bound = RATE_HZ if load <= RATE_LOAD_MAX and k not in relayed else RATE_SANITY_HZ
+        assert v["setpoint_rate_min_1s_hz"] is None or v["setpoint_rate_min_1s_hz"] >= bound, (v, load)
     assert run.summary["finite"] and run.summary["collisions"] == 0, _closest(run)
-    print(f"setpoint rate, worst 1 s window per vehicle: {rates} Hz (target {RATE_HZ:g} Hz; asserted "
-          f">= {RATE_SANITY_HZ:g} Hz), load average up to {load:.1f}")
+    print(f"setpoint rate, worst 1 s window per vehicle: {rates} Hz (target {RATE_HZ:g} Hz at load <= "
+          f"{RATE_LOAD_MAX:g}, relayed {list(relayed)}), load average up to {load:.1f}")
 
 
 def _closest(run: _FlightRun) -> str:
@@ -926,7 +930,7 @@ def test_three_followers_over_signed_mavlink_contain_and_ride_out_input_faults(t
                "episodes": {n: d["safety"]["episodes"] for n, d in run.done.items()},
                "state_rejected": {n: d["state_rejected"] for n, d in run.done.items()},
                "state_replaced": {n: d["state_replaced"] for n, d in run.done.items()}}
-    _safe_stream(run, numbers)
+    _safe_stream(run, numbers, relayed=(0, 1))  # f1 via MAVProxy, f2 via the relay
     (tmp_path / "flight_numbers.json").write_text(json.dumps(numbers, indent=2))
     print("flight numbers:", json.dumps(numbers))
     assert all(run.codes[f.name] == 0 for f in run.followers), (run.codes, [f.text()[-2000:] for f in run.followers])

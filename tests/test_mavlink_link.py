@@ -349,3 +349,24 @@ def test_udpout_takes_datagrams_only_from_its_destination():
         raw.close()
         follower.close()
         vehicle.close()
+
+
+def test_a_udp_link_stamps_each_message_with_its_kernel_arrival_time():
+    """A datagram read 0.3 s after it arrived carries its arrival time, not the read's: the vehicle
+    simulator's setpoint rate is the stream's, not its own loop's stalls."""
+    port = _free_udp_port()
+    rx = MavlinkLink(f"udpin:127.0.0.1:{port}", system=1, component=1)
+    try:
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
+            sent = time.monotonic()
+            tx.sendto(_heartbeat(mav2.MAVLink(None, srcSystem=2, srcComponent=191)), ("127.0.0.1", port))
+            after = time.monotonic()
+            time.sleep(0.3)
+            read_at = time.monotonic()
+            msgs = _collect(rx, {"HEARTBEAT"})
+        assert [m.get_type() for m in msgs] == ["HEARTBEAT"]
+        arrived = msgs[0].arrived_monotonic
+        # stamped inside sendto on loopback; the two clocks are mapped to within a few ms
+        assert sent - 0.01 <= arrived <= after + 0.01 and arrived < read_at - 0.2, (sent, arrived, read_at)
+    finally:
+        rx.close()
