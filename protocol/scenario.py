@@ -324,6 +324,12 @@ class Scenario(_Section):
         if self.numerics.recovery_ratio >= self.numerics.funnel_ratio_max:
             raise ValueError("numerics.recovery_ratio: must be below numerics.funnel_ratio_max")
         steps = self.run.duration_s * self.run.control_rate_hz
+        if not math.isfinite(steps):
+            raise ValueError(f"run.duration_s: {self.run.duration_s:g} s at {self.run.control_rate_hz:g} Hz "
+                             "is more control steps than a float holds")
+        if steps < 1.0 - 1e-6:
+            raise ValueError(f"run.duration_s: {self.run.duration_s:g} s is shorter than one control period "
+                             f"(run.control_rate_hz {self.run.control_rate_hz:g})")
         if abs(steps - round(steps)) > 1e-6 * max(1.0, steps):
             raise ValueError("run.duration_s: must be a whole number of control periods")
         if self.run.record_rate_hz > self.run.control_rate_hz:
