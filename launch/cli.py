@@ -9,6 +9,7 @@
     corral bench [--duration S]
     corral report OUT                (launch/analysis/report.py)
     corral compare [SCENARIO] ...    (launch/analysis/compare.py)
+    corral sweep SPEC.toml --out DIR (launch/sweep/: seeds x scenario fields, local workers or a Dask cluster)
 """
 
 from __future__ import annotations
@@ -101,7 +102,7 @@ def _parser() -> argparse.ArgumentParser:
 
 
 # subcommands whose module owns its own argument parser: ``corral NAME ...`` -> module.main(rest)
-_DELEGATED = {"report": "launch.analysis.report", "compare": "launch.analysis.compare", "view": "launch.analysis.view", "sim-server": "launch.engines.serve",
+_DELEGATED = {"report": "launch.analysis.report", "compare": "launch.analysis.compare", "sweep": "launch.sweep", "view": "launch.analysis.view", "sim-server": "launch.engines.serve",
               "agent": "agents.__main__", "router": "launch.engines.router",
               "secure": "launch.secure"}
 
