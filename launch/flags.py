@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import math
 
-__all__ = ["Parser", "seed", "seconds"]
+__all__ = ["Parser", "seed", "seconds", "workers"]
 
 
 class Parser(argparse.ArgumentParser):
@@ -15,15 +15,24 @@ class Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: {message} (see {self.prog} --help)\n")
 
 
-def seed(text: str) -> int:
-    """--seed: an integer >= 0 (numpy's SeedSequence takes no negative seed)."""
+def _integer(text: str, *, least: int, what: str) -> int:
     try:
         value = int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"{value} is not a seed (an integer >= 0)")
+    if value < least:
+        raise argparse.ArgumentTypeError(f"{value} is not {what} (an integer >= {least})")
     return value
+
+
+def seed(text: str) -> int:
+    """--seed: an integer >= 0 (numpy's SeedSequence takes no negative seed)."""
+    return _integer(text, least=0, what="a seed")
+
+
+def workers(text: str) -> int:
+    """--jobs: a number of worker processes, >= 1."""
+    return _integer(text, least=1, what="a number of workers")
 
 
 def seconds(text: str) -> float:

@@ -42,17 +42,6 @@ class _Stopped(Exception):
     pass
 
 
-def _jobs(text: str) -> int:
-    """--jobs: an integer >= 1."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"{value}: needs at least 1 worker")
-    return value
-
-
 def _log(out: Path, line: str) -> None:
     stamp = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="milliseconds")
     with open(out / "sweep.log", "a", encoding="utf-8") as f:
@@ -270,7 +259,7 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("spec", type=Path, help="the SPEC (TOML; docs/sweep.md)")
     ap.add_argument("--out", type=Path, required=True, help="output folder; the same one again resumes the sweep")
     where = ap.add_mutually_exclusive_group()
-    where.add_argument("--jobs", type=_jobs, default=os.cpu_count() or 1,
+    where.add_argument("--jobs", type=flags.workers, default=None,
                        help="local worker processes (default: the CPU count)")
     where.add_argument("--cluster", default=None, metavar="ADDRESS",
                        help="a Dask scheduler, e.g. tcp://10.0.0.5:8786 (its workers need corral installed)")
@@ -282,7 +271,7 @@ def _parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(sys.argv[1:] if argv is None else argv)
     try:
-        code, rep = sweep(args.spec, args.out, jobs=args.jobs, cluster=args.cluster, quiet=args.quiet,
+        code, rep = sweep(args.spec, args.out, jobs=args.jobs or os.cpu_count() or 1, cluster=args.cluster, quiet=args.quiet,
                           figures=not args.no_figures)
     except ScenarioError as err:
         print(f"corral sweep: refused: {err}", file=sys.stderr)

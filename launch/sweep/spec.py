@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Discriminator, Field, Tag, ValidationError, model_validator
 
 from protocol.scenario import Scenario, ScenarioError, bundled_scenarios, load_scenario
 
@@ -99,7 +99,10 @@ class SweepSpec(_Model):
     """An engine of launch.run.ENGINES."""
     duration_s: Annotated[float, Field(gt=0, allow_inf_nan=False)] | None = None
     """Overrides run.duration_s of every cell [s]."""
-    seeds: Annotated[list[Annotated[int, Field(ge=0)]], Field(min_length=1)] | SeedRange
+    seeds: Annotated[Annotated[list[Annotated[int, Field(ge=0)]], Field(min_length=1), Tag("list")]
+                     | Annotated[SeedRange, Tag("range")],
+                     Discriminator(lambda v: "list" if isinstance(v, list) else "range")]
+    """A list, or {first, last} (inclusive)."""
     grid: dict[str, Annotated[list[Any], Field(min_length=1)]] = {}
     """Field -> its values; the cells are their product (in the order written)."""
     sample: Sample | None = None
@@ -160,7 +163,7 @@ class Cell:
 
 def _one_line(err: ValidationError) -> str:
     e = err.errors()[0]
-    loc = ".".join(str(x) for x in e["loc"] if not str(x).startswith("function-after"))
+    loc = ".".join(str(x) for x in e["loc"] if not str(x).startswith("function-after") and x not in ("list", "range"))
     msg = "unknown key" if e["type"] == "extra_forbidden" else e["msg"].removeprefix("Value error, ")
     more = f" (and {len(err.errors()) - 1} more)" if len(err.errors()) > 1 else ""
     return (f"{loc}: {msg}" if loc and not msg.startswith(loc) else msg) + more
