@@ -149,6 +149,10 @@ def test_the_table_has_every_summary_field_the_verdict_and_the_cell(tmp_path):
     csv = pacsv.read_csv(out / "sweep.csv")
     assert csv.num_rows == t.num_rows == 2 and csv.column_names == t.column_names
     assert claims["cell"] in t.column("cell").to_pylist()
+    md = (out / "sweep.md").read_text().splitlines()  # grouped by the one swept field
+    assert any(ln.startswith("| -1 | 1 | 0 / 0 / 0 / 1 |") for ln in md), md
+    assert any(ln.startswith(f"| 10 | 1 | {int(run['status'] == 'ok')} / {int(run['status'] == 'degraded')} / 0 / 0 |")
+               for ln in md), md
     assert sorted(p.name for p in (out / "figures").iterdir()) == ["breaches.png", "distributions.png"]
     assert all(p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for p in (out / "figures").iterdir())
 

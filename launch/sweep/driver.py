@@ -5,6 +5,7 @@ finished cell, then the table and the figures (docs/sweep.md).
     OUT/cells/<id>.json   one per finished cell, written atomically when it finishes (the resume point)
     OUT/sweep.log         one line per invocation and per finished cell, appended
     OUT/sweep.parquet     the table (and OUT/sweep.csv), rebuilt from the cell files at every end
+    OUT/sweep.md          the cells grouped by the heatmap's axes: what they measured, which claims failed
     OUT/figures/          distributions.png, breaches.png
 
 Exit codes: 0 every cell has its result (whatever the cells' verdicts: they are in the table), 2 a
@@ -231,9 +232,10 @@ def sweep(spec_file: Path, out: Path, *, jobs: int = 1, cluster: str | None = No
               "counts": _counts(records.values())}
     _log(out, f"end pid {os.getpid()}: ran {ran} in {wall:.1f} s, {len(records)} of {len(cells)} done"
          + (f", stopped by {stopped}" if stopped else "") + (f", {len(lost)} lost" if lost else ""))
-    if figures and rows:
-        from launch.sweep.figures import sweep_figures
+    from launch.sweep.figures import sweep_figures, sweep_markdown
 
+    (out / "sweep.md").write_text(sweep_markdown(rows, spec, base, command=f"corral sweep {spec_file} --out DIR"))
+    if figures and rows:
         try:
             report["figures"] = [str(p) for p in sweep_figures(out, rows, spec, base)]
         except Exception as err:  # noqa: BLE001 - the figures are a view of the table, not the table
