@@ -268,3 +268,19 @@ def test_a_dask_cluster_gives_the_same_table_as_local_workers(tmp_path):
     assert len(set(dask.column("trajectory_digest").to_pylist())) == 4
     workers = {json.loads(p.read_text())["worker"] for p in (tmp_path / "dask" / "cells").glob("*.json")}
     assert all(w.split(":")[1] != str(os.getpid()) for w in workers)  # run on the cluster's processes
+
+
+def test_a_cell_file_that_is_not_its_cells_is_run_again(tmp_path):
+    spec = _spec(tmp_path, 'duration_s = 0.05\nseeds = [1, 2, 3]\n')
+    out = tmp_path / "out"
+    assert sweep(spec, out, jobs=1, figures=False)[0] == 0
+    files = sorted((out / "cells").glob("*.json"))
+    good = files[0].read_bytes()
+    forged = json.loads(files[1].read_text())
+    forged["seed"] += 10  # another cell's result under this cell's name
+    files[1].write_text(json.dumps(forged))
+    files[2].write_text('{"cell": ')  # truncated by hand (the driver writes whole files)
+    code, rep = sweep(spec, out, jobs=1, figures=False)
+    assert code == 0 and rep["ran"] == 2 and files[0].read_bytes() == good
+    assert json.loads(files[1].read_text())["seed"] == forged["seed"] - 10
+    assert "(2 unreadable cell files)" in (out / "sweep.log").read_text()

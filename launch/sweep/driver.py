@@ -21,6 +21,7 @@ import json
 import os
 import sys
 import time
+from collections import Counter
 from pathlib import Path
 
 from launch import flags
@@ -73,6 +74,16 @@ def _claim_out(out: Path, spec_file: Path, spec, digest: str, n_cells: int) -> N
                              "cells": n_cells, "spec": spec.model_dump(by_alias=True)})
 
 
+def _of_cell(rec, cell: Cell) -> bool:
+    """A cell file as the driver writes it, of this cell (the file is input: check it before use)."""
+    if not (isinstance(rec, dict) and rec.get("cell") == cell.id and rec.get("status") in _STATUSES):
+        return False
+    summary = rec.get("summary")
+    return (rec.get("seed") == cell.seed and rec.get("params") == json.loads(json.dumps(dict(cell.params)))
+            and (summary is None or isinstance(summary, dict) and isinstance(summary.get("verdict", {}), dict)
+                 and all(isinstance(c, dict) for c in summary.get("verdict", {}).values())))
+
+
 def read_records(out: Path, cells: list[Cell]) -> tuple[dict[str, dict], int]:
     """({cell id: record} of the finished cells in OUT/cells/, files unreadable or not of their cell)."""
     records, bad = {}, 0
@@ -82,10 +93,9 @@ def read_records(out: Path, cells: list[Cell]) -> tuple[dict[str, dict], int]:
             continue
         try:
             rec = json.loads(path.read_text())
-            ok = isinstance(rec, dict) and rec.get("cell") == cell.id and rec.get("status") in _STATUSES
         except (OSError, ValueError):
-            ok = False
-        if ok:
+            rec = None
+        if _of_cell(rec, cell):
             records[cell.id] = rec
         else:
             bad += 1  # run again: its record is rewritten whole
@@ -118,8 +128,11 @@ def write_table(out: Path, cells: list[Cell], records: dict[str, dict]) -> list[
     return rows
 
 
-def _results(tasks: list[dict], *, jobs: int, cluster: str | None, stop: StopSignals):
-    """Yield (task, record or the exception that lost it) as cells finish; _Stopped on a stop signal."""
+def _results(tasks, *, jobs: int, cluster: str | None, stop: StopSignals):
+    """Yield (task, record or the exception that lost it) as cells finish; _Stopped on a stop signal.
+
+    ``tasks``: an iterator, drawn from as workers free up (a window of twice the workers in flight),
+    so a large sweep holds few scenarios in memory and a stop has few cells to cancel."""
     if jobs == 1 and cluster is None:
         for task in tasks:
             if stop.received:
@@ -134,27 +147,32 @@ def _results(tasks: list[dict], *, jobs: int, cluster: str | None, stop: StopSig
         except (OSError, TimeoutError, ValueError) as err:
             raise ScenarioError(f"--cluster {cluster}: cannot reach the scheduler: {err}") from None
         pool, fn = client.get_executor(pure=False), run_cell
+        window = max(8, 2 * sum(client.nthreads().values()))
     else:
         import multiprocessing as mp
 
         pool = cf.ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn"),
                                       initializer=_worker_init, initargs=(os.getpid(),))
-        fn, client = run_cell_in_thread, None
-    futures = {}
+        fn, client, window = run_cell_in_thread, None, 2 * jobs
+    futures: dict = {}
     try:
-        futures = {pool.submit(fn, t): t for t in tasks}
-        pending = set(futures)
-        while pending:
+        while True:
+            while len(futures) < window and (task := next(tasks, None)) is not None:
+                futures[pool.submit(fn, task)] = task
+            if not futures:
+                return
             if stop.received:
                 raise _Stopped
-            done, pending = cf.wait(pending, timeout=POLL_S, return_when=cf.FIRST_COMPLETED)
+            done, _ = cf.wait(futures, timeout=POLL_S, return_when=cf.FIRST_COMPLETED)
             for f in done:
+                task = futures.pop(f)
                 try:
-                    yield futures[f], f.result()
+                    result = f.result()
                 except Exception as err:  # noqa: BLE001 - a lost worker: the cell stays pending
-                    yield futures[f], err
+                    result = err
+                yield task, result
     finally:
-        _close(pool, client, futures)
+        _close(pool, client, list(futures))
 
 
 def _close(pool, client, futures) -> None:
@@ -198,17 +216,29 @@ def sweep(spec_file: Path, out: Path, *, jobs: int = 1, cluster: str | None = No
         backend = f"cluster {cluster}" if cluster else f"{jobs} local worker(s)"
         _log(out, f"start pid {os.getpid()}: {len(cells)} cells, {len(records)} done, {len(todo)} to run on {backend}"
              + (f" ({bad} unreadable cell files)" if bad else ""))
-        tasks, ran, lost = [], 0, []
-        for cell in todo:
-            task, refused = make_task(cell, base, engine=spec.engine, scenario_file=spec.scenario)
-            if refused is not None:
-                _store(out, refused, records)
-            else:
-                tasks.append(task)
         bar = tqdm(total=len(cells), initial=len(records), unit="cell", dynamic_ncols=True,
                    disable=quiet or not sys.stderr.isatty())
+        counts = Counter(r["status"] for r in records.values())
+
+        def keep(record: dict) -> None:
+            write_json_atomic(out / "cells" / f"{record['cell']}.json", record)
+            records[record["cell"]] = record
+            counts[record["status"]] += 1
+            _log(out, f"done {record['cell']} {record['status']}")
+            bar.update(1)
+            bar.set_postfix_str(_counts(counts), refresh=False)
+
+        def tasks():
+            for cell in todo:
+                task, refused = make_task(cell, base, engine=spec.engine, scenario_file=spec.scenario)
+                if refused is None:
+                    yield task
+                else:
+                    keep(refused)
+
+        ran, lost, stopped = 0, [], None
         t0 = time.perf_counter()
-        stopped, results = None, _results(tasks, jobs=jobs, cluster=cluster, stop=stop)
+        results = _results(tasks(), jobs=jobs, cluster=cluster, stop=stop)
         try:
             for task, result in results:
                 if isinstance(result, BaseException):
@@ -216,10 +246,8 @@ def sweep(spec_file: Path, out: Path, *, jobs: int = 1, cluster: str | None = No
                     continue
                 if result.pop("interrupted", False):
                     raise _Stopped
-                _store(out, result, records)
+                keep(result)
                 ran += 1
-                bar.update(1)
-                bar.set_postfix_str(_counts(records.values()), refresh=False)
         except _Stopped:
             stopped = stop.first or "a stop signal"
         finally:
@@ -229,7 +257,7 @@ def sweep(spec_file: Path, out: Path, *, jobs: int = 1, cluster: str | None = No
         rows = write_table(out, cells, records)
     report = {"cells": len(cells), "done": len(records), "ran": ran, "wall_s": wall, "backend": backend,
               "cells_per_s": ran / wall if ran and wall > 0 else None, "lost": lost, "stopped": stopped,
-              "counts": _counts(records.values())}
+              "counts": _counts(counts)}
     _log(out, f"end pid {os.getpid()}: ran {ran} in {wall:.1f} s, {len(records)} of {len(cells)} done"
          + (f", stopped by {stopped}" if stopped else "") + (f", {len(lost)} lost" if lost else ""))
     from launch.sweep.figures import sweep_figures, sweep_markdown
@@ -243,17 +271,8 @@ def sweep(spec_file: Path, out: Path, *, jobs: int = 1, cluster: str | None = No
     return (EXIT_CODES["ok"] if len(records) == len(cells) else EXIT_CODES["failed"]), report
 
 
-def _store(out: Path, record: dict, records: dict) -> None:
-    write_json_atomic(out / "cells" / f"{record['cell']}.json", record)
-    records[record["cell"]] = record
-    _log(out, f"done {record['cell']} {record['status']}")
-
-
-def _counts(records) -> str:
-    n = {s: 0 for s in _STATUSES}
-    for r in records:
-        n[r["status"]] += 1
-    return ", ".join(f"{v} {k}" for k, v in n.items() if v)
+def _counts(counts: Counter) -> str:
+    return ", ".join(f"{counts[k]} {k}" for k in _STATUSES if counts[k])
 
 
 def _parser() -> argparse.ArgumentParser:
