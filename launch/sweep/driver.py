@@ -262,7 +262,7 @@ def sweep(spec_file: Path, out: Path, *, jobs: int = 1, cluster: str | None = No
          + (f", stopped by {stopped}" if stopped else "") + (f", {len(lost)} lost" if lost else ""))
     from launch.sweep.figures import sweep_figures, sweep_markdown
 
-    (out / "sweep.md").write_text(sweep_markdown(rows, spec, base, command=f"corral sweep {spec_file} --out DIR"))
+    (out / "sweep.md").write_text(sweep_markdown(rows, spec, base, command=f"corral sweep {spec_file} --out {out}"))
     if figures and rows:
         try:
             report["figures"] = [str(p) for p in sweep_figures(out, rows, spec, base)]
@@ -292,8 +292,8 @@ def _parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(sys.argv[1:] if argv is None else argv)
     try:
-        code, rep = sweep(args.spec, args.out, jobs=args.jobs or os.cpu_count() or 1, cluster=args.cluster, quiet=args.quiet,
-                          figures=not args.no_figures)
+        code, rep = sweep(args.spec, args.out, jobs=args.jobs or os.cpu_count() or 1, cluster=args.cluster,
+                          quiet=args.quiet, figures=not args.no_figures)
     except ScenarioError as err:
         print(f"corral sweep: refused: {err}", file=sys.stderr)
         return EXIT_CODES["refused"]
@@ -303,9 +303,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"table: {args.out / 'sweep.parquet'} (and sweep.csv)")
     if rep.get("figures"):
         print(f"figures: {args.out / 'figures'}/")
-    for key in ("figures_error",):
-        if rep.get(key):
-            print(f"warning: {key.replace('_', ' ')}: {rep[key]}", file=sys.stderr)
+    if rep.get("figures_error"):
+        print(f"warning: figures: {rep['figures_error']}", file=sys.stderr)
     for line in rep["lost"]:
         print(f"corral sweep: lost (left pending): {line}", file=sys.stderr)
     if rep["stopped"]:
