@@ -284,3 +284,35 @@ def test_a_cell_file_that_is_not_its_cells_is_run_again(tmp_path):
     assert code == 0 and rep["ran"] == 2 and files[0].read_bytes() == good
     assert json.loads(files[1].read_text())["seed"] == forged["seed"] - 10
     assert "(2 unreadable cell files)" in (out / "sweep.log").read_text()
+
+
+def test_the_progress_bar_shows_an_eta_on_a_terminal_and_nothing_under_quiet(tmp_path):
+    import fcntl
+    import pty
+    import struct
+    import termios
+
+    spec = _spec(tmp_path, 'duration_s = 0.05\nseeds = [1, 2, 3]\n')
+    for quiet, out in ((False, tmp_path / "tty"), (True, tmp_path / "quiet")):
+        leader, follower = pty.openpty()
+        fcntl.ioctl(follower, termios.TIOCSWINSZ, struct.pack("HHHH", 24, 100, 0, 0))  # a terminal's size
+        proc = subprocess.Popen([sys.executable, "-m", "launch.cli", "sweep", str(spec), "--out", str(out),
+                                 "--jobs", "1"] + (["--quiet"] if quiet else []), cwd=ROOT,
+                                stdout=subprocess.DEVNULL, stderr=follower)
+        os.close(follower)
+        seen = b""
+        while True:  # until the child closes the terminal (bounded by its run: 3 cells of 50 ms)
+            try:
+                chunk = os.read(leader, 4096)
+            except OSError:
+                break
+            if not chunk:
+                break
+            seen += chunk
+        os.close(leader)
+        assert proc.wait(timeout=120) == 0
+        text = seen.decode(errors="replace")
+        if quiet:
+            assert "cell" not in text, text
+        else:  # tqdm's line: n/total, elapsed<remaining (the ETA), the rate
+            assert "3/3" in text and "<" in text and ("cell/s" in text or "s/cell" in text), text
