@@ -21,7 +21,7 @@ from scipy.linalg import expm
 from agents.jit import kernel, record
 
 __all__ = ["LeaderFilter", "TrackingDifferentiator", "ComplementaryFilter", "make_leader_filter",
-           "tracking_differentiator", "complementary_filter", "mean_rows", "DIFFERENTIATOR", "COMPLEMENTARY"]
+           "tracking_differentiator", "complementary_filter", "filter_start", "mean_rows", "DIFFERENTIATOR", "COMPLEMENTARY"]
 
 DIFFERENTIATOR = np.dtype([*((name, "f8") for name in ("a11", "a12", "b1", "a21", "a22", "b2")),
                            ("measured", "?")], align=True)
@@ -87,6 +87,17 @@ def _averages(x1, x2, v, measured):
 
 
 @kernel
+def filter_start(y, v, x1, x2, measured):
+    """A filter's state from its first samples, in place on the flat x1, x2 (3 L,): x1 = y (L, 3) [m],
+    x2 = v (L, 3) [m/s], or 0 if v is empty (the sensor sends none); returns (z_i, z_dot_i) as _averages."""
+    for r in range(y.shape[0]):
+        for m in range(3):
+            x1[3 * r + m] = y[r, m]
+            x2[3 * r + m] = v[r, m] if v.shape[0] else 0.0
+    return _averages(x1, x2, v, measured)
+
+
+@kernel
 def _differentiated_average(y, v, x1, x2, gains):
     tracking_differentiator(y, x1, x2, gains[0])
     return _averages(x1, x2, v, gains[0].measured)
@@ -107,10 +118,10 @@ class LeaderFilter:
     def reset(self, y, v) -> tuple:
         """Start from the samples y (L, 3) [m] and velocities v (L, 3) [m/s], or zero velocities if v is
         empty (the sensor sends none); returns (z_i, z_dot_i) as :meth:`average` does."""
-        v = np.asarray(v, dtype=np.float64)
-        self.x1 = np.array(y, dtype=np.float64).reshape(-1)
-        self.x2 = v.reshape(-1).copy() if v.size else np.zeros_like(self.x1)
-        return _averages(self.x1, self.x2, v, self.gains["measured"][0])
+        y = np.asarray(y, dtype=np.float64).reshape(-1, 3)
+        self.x1, self.x2 = np.empty(y.size), np.empty(y.size)
+        return filter_start(y, np.asarray(v, dtype=np.float64).reshape(-1, 3), self.x1, self.x2,
+                            self.gains["measured"][0])
 
     def average(self, y, v) -> tuple:
         """One step with y, v (L, 3) held; returns (z_i, z_dot_i), 3-tuples [m], [m/s]."""
