@@ -1,6 +1,6 @@
 """The ``corral`` command line: run, reference, bench.
 
-    corral run [--scenario PATH|NAME] [--engine processes|inprocess] [--seed N] [--duration S] [--out DIR]
+    corral run [--scenario PATH|NAME] [--engine processes|inprocess|team] [--seed N] [--duration S] [--out DIR]
     corral sim-server ...            (launch/engines/serve.py: the lockstep server process)
     corral agent ...                 (agents/__main__.py: one follower process)
     corral router --listen EP ...    (launch/engines/router.py: a Zenoh router, for runs across machines)
@@ -57,7 +57,8 @@ def _parser() -> argparse.ArgumentParser:
     run = sub.add_parser("run", help="the sampled closed loop: each follower's own step code")
     _add_run_flags(run)
     run.add_argument("--engine", choices=ENGINES, default="processes",
-                     help="processes: 1 sim server + N follower processes over Zenoh; inprocess: one process")
+                     help="processes: 1 sim server + N follower processes over Zenoh; inprocess: one process, "
+                          "one follower at a time; team: one process, every follower in one compiled pass")
     run.add_argument("--stall-timeout", type=flags.seconds, default=2.0,
                      help="processes: a follower silent this long has stalled and the run stops [s]")
     run.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",

@@ -19,7 +19,7 @@ from protocol.scenario import ScenarioError, load_scenario
 
 __all__ = ["execute", "check_run", "ENGINES", "MAX_STEPS"]
 
-ENGINES = ("processes", "inprocess")
+ENGINES = ("processes", "inprocess", "team")
 
 MAX_STEPS = 10_000_000
 """Control steps a run may take without ``force``: about 25 min in-process and 3 h with processes at
@@ -127,6 +127,10 @@ def execute(*, command: str, scenario: str, engine: str = "inprocess", seed: int
         seed = sc.seed if seed is None else seed
         check_run(sc, seed=seed, out=Path(out) if out else None, force=force)
         engine_name = "reference" if command == "reference" else engine
+        if engine_name == "team":
+            from launch.engines.team import check_team
+
+            check_team(sc)
         out = Path(out or _fresh_out(sc.name, engine_name, seed))
         if command == "reference":
             rerun = "off"  # the reference engine has no per-follower step to log
@@ -147,16 +151,16 @@ def execute(*, command: str, scenario: str, engine: str = "inprocess", seed: int
             code, summary = run_processes(sc, scenario_arg=scenario, seed=seed, duration=duration, out=out,
                                           quiet=quiet, options=opt, stop=stop)
         else:
-            summary = _run_here(sc, command=command, scenario=scenario, seed=seed, out=out, quiet=quiet,
-                                rerun=rerun, url=url, stop=stop)
+            summary = _run_here(sc, command=command, engine=engine_name, scenario=scenario, seed=seed, out=out,
+                                quiet=quiet, rerun=rerun, url=url, stop=stop)
             code = exit_code(summary["status"])
         # a second stop signal: the data is saved, leave the figures (corral report OUT draws them)
         return code, out, _finish_outputs(out, summary, rerun=rerun, figures=figures and len(stop.received) < 2)
 
 
-def _run_here(sc, *, command: str, scenario: str, seed: int, out: Path, quiet: bool, rerun: str, url,
+def _run_here(sc, *, command: str, engine: str, scenario: str, seed: int, out: Path, quiet: bool, rerun: str, url,
               stop: StopSignals) -> dict:
-    """The in-process or reference engine in this process, its outputs streamed to ``out``; the summary."""
+    """The in-process, team or reference engine in this process, its outputs streamed to ``out``; the summary."""
     from launch.analysis.metrics import Recorder
     from launch.analysis.outputs import RunWriter
 
@@ -171,7 +175,6 @@ def _run_here(sc, *, command: str, scenario: str, seed: int, out: Path, quiet: b
         run_id = new_run_id(sc.name)
         stream = open_recording(run_id, "inprocess", out if rerun == "save" else None, url=url)
         logger = RunLogger(stream, sc)
-    engine = "reference" if command == "reference" else "inprocess"
     rec = Recorder(sc, engine=engine, seed=seed, steps=sc.steps, dt=sc.dt, stop=stop)
     extra = {"scenario_file": scenario, "run_id": run_id}
     writer = RunWriter(out, rec, extra=extra)
@@ -181,8 +184,10 @@ def _run_here(sc, *, command: str, scenario: str, seed: int, out: Path, quiet: b
         rec, counters, wall, error = run_reference(sc, seed=seed, progress=progress, recorder=rec)
     else:
         from launch.engines.inprocess import run_inprocess
+        from launch.engines.team import run_team
 
-        rec, counters, wall, error = run_inprocess(sc, seed=seed, progress=progress, logger=logger, recorder=rec)
+        run = run_team if engine == "team" else run_inprocess
+        rec, counters, wall, error = run(sc, seed=seed, progress=progress, logger=logger, recorder=rec)
     bar.close()
     if logger is not None:
         from protocol.plumbing.rerun_log import close_recording

@@ -1,0 +1,97 @@
+"""The team engine (every follower's step kernels in one compiled pass) against the in-process engine
+(one follower at a time through agents/driver.py): the same trajectory bit for bit, the same counters,
+the same outputs; a controller it does not run is refused before anything runs."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from launch.bench.teams import generated_team, write_scenario
+from launch.engines.inprocess import run_inprocess
+from launch.engines.team import run_team
+from launch.run import execute
+from protocol.scenario import load_scenario
+
+
+def _both(sc, seed: int = 1) -> tuple:
+    """(inprocess, team) runs of ``sc``: each (digest, counters, recorder)."""
+    runs = []
+    for run in (run_inprocess, run_team):
+        rec, counters, _, error = run(sc, seed=seed)
+        assert error is None, error
+        runs.append((rec.digest, counters, rec))
+    return tuple(runs)
+
+
+def _assert_same(sc, seed: int = 1) -> None:
+    (d_in, c_in, r_in), (d_team, c_team, r_team) = _both(sc, seed)
+    assert d_team == d_in
+    assert c_team == c_in  # every counter and worst ratio, merged over the team
+    for key in ("estimates", "distance_error", "velocity_funnel", "consensus_ratio"):
+        np.testing.assert_array_equal(np.array(r_team.series[key]), np.array(r_in.series[key]), err_msg=key)
+
+
+@pytest.mark.parametrize("overrides", [
+    {},  # complementary leader filter, measured velocities
+    {"physical.gamma": 0.0},  # the ablation of eq. (9)'s adaptation
+    {"sensing.leader_filter.kind": "none"},  # raw leader averages
+    {"sensing.leader_filter.kind": "tracking_differentiator", "sensing.leader_velocity": "differentiator"},
+], ids=["paper-tuned", "gamma0", "raw-leaders", "differentiator"])
+def test_team_engine_gives_the_inprocess_trajectory_bit_for_bit(overrides):
+    _assert_same(load_scenario("paper-tuned").replace(**{"run.duration_s": 3.0, **overrides}))
+
+
+def test_team_engine_on_the_paper_as_printed_with_its_breaches():
+    """Section 4 as printed breaches its funnels (recoveries, eq. 2's re-sized edges): still bit for bit."""
+    sc = load_scenario("paper").replace(**{"run.duration_s": 2.0})
+    (_, c_in, _), (_, c_team, _) = _both(sc)
+    assert c_in["consensus_breaches"] + c_in["distance_breaches"] + c_in["velocity_breaches"] > 0
+    _assert_same(sc)
+
+
+def test_team_engine_on_twenty_followers():
+    """A generated 20-follower team (ring plus chords, 1-2 observed leaders each): G^f neighbours read
+    in neighbour order, degrees differing across edges."""
+    sc = generated_team(load_scenario("paper-tuned"), followers=20, seed=20).replace(**{"run.duration_s": 2.0})
+    assert len({len(nb) for nb in sc.neighbors}) > 1
+    _assert_same(sc, seed=3)
+
+
+@pytest.mark.slow
+def test_team_engine_full_paper_tuned_run():
+    _assert_same(load_scenario("paper-tuned").replace(**{"run.duration_s": 20.0}))
+
+
+def test_team_run_writes_the_inprocess_outputs(tmp_path):
+    outs = {}
+    for engine in ("inprocess", "team"):
+        code, out, summary = execute(command="run", scenario="paper-tuned", engine=engine, duration=0.5,
+                                     out=tmp_path / engine)
+        saved = json.loads((out / "summary.json").read_text())
+        assert saved["engine"] == engine and "verdict" in saved
+        outs[engine] = (code, saved, np.load(out / "timeseries.npz"))
+    (c_in, s_in, ts_in), (c_team, s_team, ts_team) = outs["inprocess"], outs["team"]
+    assert c_team == c_in
+    assert s_team["trajectory_digest"] == s_in["trajectory_digest"]
+    assert s_team["verdict"] == s_in["verdict"]
+    assert sorted(ts_team.files) == sorted(ts_in.files)
+    for key in ts_in.files:
+        np.testing.assert_array_equal(ts_team[key], ts_in[key], err_msg=key)
+
+
+@pytest.mark.parametrize("kind", ["prescribed_time", "prescribed_time_repulsive"])
+def test_team_engine_refuses_a_baseline_controller_naming_the_field(tmp_path, kind):
+    scenario = write_scenario(load_scenario("paper-tuned").replace(**{"controller.kind": kind}),
+                              tmp_path / "baseline.toml")
+    r = subprocess.run([sys.executable, "-m", "launch.cli", "run", "--engine", "team", "--scenario", str(scenario),
+                        "--duration", "0.1", "--out", str(tmp_path / "out")], capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 2, r.stderr
+    lines = [line for line in r.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].count("controller.kind") == 1, r.stderr
+    assert not (tmp_path / "out").exists()
