@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 
+import numba
 import numpy as np
 from scipy.interpolate import CubicSpline
 
@@ -158,6 +159,27 @@ def _x_minus_sin(x: np.ndarray) -> np.ndarray:
     return np.where(np.abs(x) < 1.0, x * x2 * acc, x - np.sin(x))
 
 
+@numba.njit(cache=True, nogil=True)
+def _detections(pos, centres, d_r, counts, columns) -> int:
+    """Which centres (N + M, 3) follower i (``pos`` (N, 3)) detects: those other than its own within d_r [m].
+
+    Row by row, each row's centres in id order, the columns go to ``columns`` and each row's count to
+    ``counts``; returns how many. |p_i - c_j| is sqrt((d0^2 + d2^2) + d1^2): the order numpy's einsum
+    ("ijk,ijk->ij", two SIMD lanes) sums it in, which the digests were pinned with (tests/test_team_engine.py holds
+    the two equal). Compiled: the (N, N + M, 3) differences of a vectorised test cost more than the test.
+    """
+    found = 0
+    for i in range(pos.shape[0]):
+        row = found
+        for j in range(centres.shape[0]):
+            d0, d1, d2 = pos[i, 0] - centres[j, 0], pos[i, 1] - centres[j, 1], pos[i, 2] - centres[j, 2]
+            if j != i and math.sqrt((d0 * d0 + d2 * d2) + d1 * d1) <= d_r:
+                columns[found] = j
+                found += 1
+        counts[i] = found - row
+    return found
+
+
 def initial_follower_positions(
     scenario: Scenario, rng: np.random.Generator, leader_positions_t0: np.ndarray
 ) -> np.ndarray:
@@ -262,7 +284,7 @@ class World:
         self._noise_block_idx = [-1] * self.n
         self._team_rows_init()
 
-        self._not_self = ~np.eye(self.n, self.n + self.m, dtype=bool)  # follower i never detects itself
+        self._detected = np.empty(self.n * (self.n + self.m), dtype=np.int64)  # _detections' columns
         self._leader_blk = -1
 
         self._cache_step = -1
@@ -367,11 +389,10 @@ class World:
         centres = np.empty((n + self.m, 3))  # followers by id, then leaders by id
         centres[:n] = self._pos
         centres[n:] = self._lp
-        self._centres = centres
-        diff = self._pos[:, None, :] - centres[None, :, :]
-        within = np.sqrt(np.einsum("ijk,ijk->ij", diff, diff)) <= self._d_r
-        within &= self._not_self
-        self._within = within
+        counts = np.empty(n, dtype=np.int64)
+        found = _detections(self._pos, centres, self._d_r, counts, self._detected)
+        self._detections = centres[self._detected[:found]]
+        self._detection_counts = counts.tolist()
         self._sensor_s = self._sensor_sample(t)
         self._cache_step = self._step
 
@@ -458,12 +479,9 @@ class World:
         else:
             rows = np.concatenate((now, cv[None]))[self._team_pick]
             counts = self._team_counts
-        # np.nonzero walks the rows in order, each row's columns in id order: the order of centres[within[i]]
-        hit, col = np.nonzero(self._within)
         return TeamObservation(
-            step=self._step, t=self._t, position=self._pos32, velocity=self._vel32, detections=self._centres[col],
-            detection_counts=np.bincount(hit, minlength=self.n).tolist(), leader_rows=rows, leader_counts=counts,
-            ahead_t=t1)
+            step=self._step, t=self._t, position=self._pos32, velocity=self._vel32, detections=self._detections,
+            detection_counts=self._detection_counts, leader_rows=rows, leader_counts=counts, ahead_t=t1)
 
     def leader_positions_true(self) -> np.ndarray:
         """True leader positions at the current t, (M, 3) [m; world]."""

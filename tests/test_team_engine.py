@@ -95,3 +95,42 @@ def test_team_engine_refuses_a_baseline_controller_naming_the_field(tmp_path, ki
     lines = [line for line in r.stderr.splitlines() if line.strip()]
     assert len(lines) == 1 and lines[0].count("controller.kind") == 1, r.stderr
     assert not (tmp_path / "out").exists()
+
+
+def test_the_world_detects_as_its_vectorised_test_did():
+    """sim_server.world._detections against the vectorised test it replaced (numpy's einsum distances),
+    with d_r exactly at a pair's distance and one ulp below: the same rows, columns and counts."""
+    from sim_server.world import _detections
+
+    rng = np.random.default_rng(1)
+    for trial in range(300):
+        n, m = int(rng.integers(1, 40)), 4
+        pos = rng.normal(size=(n, 3)) * 10 ** rng.uniform(-2, 2)
+        centres = np.vstack([pos, rng.normal(size=(m, 3))])
+        diff = pos[:, None, :] - centres[None, :, :]
+        dist = np.sqrt(np.einsum("ijk,ijk->ij", diff, diff))
+        at = float(rng.choice(dist[dist > 0]))
+        for d_r in (at, float(np.nextafter(at, 0.0))):
+            hit, col = np.nonzero((dist <= d_r) & ~np.eye(n, n + m, dtype=bool))
+            counts, columns = np.empty(n, dtype=np.int64), np.empty(n * (n + m), dtype=np.int64)
+            found = _detections(pos, centres, d_r, counts, columns)
+            assert np.array_equal(columns[:found], col), trial
+            assert np.array_equal(counts, np.bincount(hit, minlength=n)), trial
+
+
+def test_the_recorders_least_distances_are_the_vectorised_ones():
+    """launch.analysis.metrics._min_distances (compiled, no (B, N^2) temporary) against numpy over every pair."""
+    from launch.analysis.metrics import _min_distances
+
+    def least(d):  # sqrt of the least (d0^2 + d1^2) + d2^2 over the pairs, per sample
+        q = d * d
+        s2 = (q[..., 0] + q[..., 1] + q[..., 2]).reshape(d.shape[0], -1)
+        return np.sqrt(s2.min(axis=1)) if s2.shape[1] else np.full(d.shape[0], np.inf)
+
+    rng = np.random.default_rng(2)
+    for n in (5, 20, 1, 0):
+        P, L = rng.normal(size=(64, n, 3)), rng.normal(size=(64, 4, 3))
+        a, b = np.triu_indices(n, 1)
+        ff, fl = _min_distances(P, L)
+        np.testing.assert_array_equal(ff, least(P[:, a] - P[:, b]))
+        np.testing.assert_array_equal(fl, least(P[:, :, None, :] - L[:, None, :, :]))

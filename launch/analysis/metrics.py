@@ -11,6 +11,7 @@ import math
 
 import numpy as np
 
+from agents.jit import kernel
 from protocol.messages import TeamStatus
 from sim_server.world import hull_centre, hull_inradius, inside_hull
 
@@ -45,30 +46,43 @@ def _max_rows(a: np.ndarray) -> np.ndarray:
     return a.max(axis=1)
 
 
-def _pairs(n: int, m: int) -> tuple[np.ndarray, np.ndarray, int]:
-    """Rows (I, J) into [followers; leaders] of every follower-follower pair a < b, then every
-    follower-leader pair, and the number of follower-follower pairs."""
-    a, b = np.triu_indices(n, 1)
-    I = np.concatenate((a, np.repeat(np.arange(n), m))).astype(np.intp)
-    J = np.concatenate((b, n + np.tile(np.arange(m), n))).astype(np.intp)
-    return I, J, a.size
+@kernel
+def _least_squared_distances(P, L, ff, fl) -> None:
+    """Per sample b (P (B, N, 3), L (B, M, 3)): the least squared centre distance over follower pairs
+    a < c into ``ff[b]`` and over follower-leader pairs into ``fl[b]`` (inf where there is no such pair).
+
+    Each square summed as (d0^2 + d1^2) + d2^2, numpy's order; the least of them is exact whatever the
+    order of the pairs. For finite samples only: a NaN square is skipped (the caller redoes those).
+    """
+    n, m = P.shape[1], L.shape[1]
+    for b in range(P.shape[0]):
+        least_ff = least_fl = math.inf
+        for a in range(n):
+            p0, p1, p2 = P[b, a, 0], P[b, a, 1], P[b, a, 2]
+            for c in range(a + 1, n):
+                d0, d1, d2 = p0 - P[b, c, 0], p1 - P[b, c, 1], p2 - P[b, c, 2]
+                q = d0 * d0 + d1 * d1 + d2 * d2
+                if q < least_ff:
+                    least_ff = q
+            for j in range(m):
+                d0, d1, d2 = p0 - L[b, j, 0], p1 - L[b, j, 1], p2 - L[b, j, 2]
+                q = d0 * d0 + d1 * d1 + d2 * d2
+                if q < least_fl:
+                    least_fl = q
+        ff[b] = least_ff
+        fl[b] = least_fl
 
 
-def _min_distances(P: np.ndarray, L: np.ndarray, pairs: tuple) -> tuple[np.ndarray, np.ndarray]:
+def _min_distances(P: np.ndarray, L: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per sample (P (B, N, 3), L (B, M, 3)): min follower-follower and follower-leader centre distance.
 
     sqrt of the least squared distance (sqrt is monotone and correctly rounded: the same as the
-    least distance); inf where there is no such pair. ``pairs``: _pairs(N, M).
+    least distance); inf where there is no such pair. Finite samples only (see _min_distances_np).
+    Compiled: O(N^2) pairs per sample without an (B, N^2) temporary (at N = 1000, gigabytes).
     """
-    I, J, n_ff = pairs
-    C = np.concatenate((P, L), axis=1)
-    d = C[:, I] - C[:, J]
-    q = d * d
-    s2 = q[..., 0] + q[..., 1] + q[..., 2]  # (B, pairs)
-    inf = np.full(P.shape[0], math.inf)
-    ff = np.sqrt(s2[:, :n_ff].min(axis=1)) if n_ff else inf
-    fl = np.sqrt(s2[:, n_ff:].min(axis=1)) if s2.shape[1] > n_ff else inf
-    return ff, fl
+    ff, fl = np.empty(P.shape[0]), np.empty(P.shape[0])
+    _least_squared_distances(np.ascontiguousarray(P), np.ascontiguousarray(L), ff, fl)
+    return np.sqrt(ff), np.sqrt(fl)
 
 
 def _min_distances_np(positions: np.ndarray, leaders: np.ndarray) -> tuple[float, float]:
@@ -112,25 +126,41 @@ def true_estimate_target(scenario, leaders: np.ndarray) -> np.ndarray:
     On Python floats, summed in numpy's order (from 0, rows in turn, then divided by the count),
     so it equals ``np.mean([leaders[s].mean(axis=0) for s in leader_sets], axis=0)`` bit for bit.
     """
-    return estimate_target(scenario.leader_sets, np.asarray(leaders, dtype=np.float64).tolist())
+    return estimate_target(scenario.leader_sets, leaders)
 
 
-def estimate_target(leader_sets: list[list[int]], rows: list) -> np.ndarray:
-    """:func:`true_estimate_target` from the 0-based leader sets and the leaders as lists of rows."""
+def estimate_target(leader_sets: list[list[int]], rows) -> np.ndarray:
+    """:func:`true_estimate_target` from the 0-based leader sets and the leaders' rows (M, 3)."""
+    return _estimate_target(*_flat_sets(leader_sets), np.asarray(rows, dtype=np.float64))
+
+
+def _flat_sets(leader_sets: list[list[int]]) -> tuple[np.ndarray, np.ndarray]:
+    """The leader sets as (members, starts): set i is members[starts[i]:starts[i + 1]]."""
+    members = np.array([j for s in leader_sets for j in s], dtype=np.int64)
+    return members, np.cumsum([0] + [len(s) for s in leader_sets], dtype=np.int64)
+
+
+@kernel
+def _estimate_target(members, starts, leaders) -> np.ndarray:
+    """:func:`estimate_target` over :func:`_flat_sets`: each set summed from 0 in order, / its size, then the
+    sets' means summed in order, / their number (an empty set's mean is NaN, as numpy's)."""
     a0 = a1 = a2 = 0.0
-    for s in leader_sets:
+    n = starts.shape[0] - 1
+    for i in range(n):
         x = y = z = 0.0
-        for j in s:
-            r = rows[j]
-            x += r[0]
-            y += r[1]
-            z += r[2]
-        k = len(s) or math.nan  # an empty set has no mean (numpy: NaN)
-        a0 += x / k
-        a1 += y / k
-        a2 += z / k
-    n = len(leader_sets)
-    return np.array([a0 / n, a1 / n, a2 / n], dtype=np.float64)
+        for r in range(starts[i], starts[i + 1]):
+            j = members[r]
+            x += leaders[j, 0]
+            y += leaders[j, 1]
+            z += leaders[j, 2]
+        k = starts[i + 1] - starts[i]
+        size = float(k) if k else math.nan
+        a0 += x / size
+        a1 += y / size
+        a2 += z / size
+    out = np.empty(3)
+    out[0], out[1], out[2] = a0 / n, a1 / n, a2 / n
+    return out
 
 
 class Recorder:
@@ -154,7 +184,7 @@ class Recorder:
         self.dt = dt
         self.n = n = scenario.team.followers
         self.two_r = 2.0 * scenario.team.radius_m
-        self._leader_sets = scenario.leader_sets
+        self._target_sets = _flat_sets(scenario.leader_sets)
         self.record_every = scenario.run.decimation()
         self._batch = max(1, min(_BATCH, int(CHUNK_S * scenario.run.control_rate_hz)))
         self.stop = stop
@@ -178,7 +208,6 @@ class Recorder:
             "velocity_error", "velocity_funnel", "accel_norm", "consensus_ratio", "min_distance",
             "max_centre_distance", "inside")}
         m = scenario.team.leaders
-        self._pairs = _pairs(n, m)
         self._pos = np.empty((_BATCH, n, 3))
         self._lead = np.empty((_BATCH, m, 3))
         self._est = np.zeros((_BATCH, n, 3))
@@ -209,7 +238,7 @@ class Recorder:
         if self.stop is not None and self.stop.received:
             self.stop.raise_at(t)
         if target is None and estimates is not None and self.uses_target(k):
-            target = estimate_target(self._leader_sets, leaders.tolist())
+            target = _estimate_target(*self._target_sets, np.asarray(leaders, dtype=np.float64))
         self.samples += 1
         self.t_last = t
         b = len(self._t)
@@ -258,7 +287,7 @@ class Recorder:
         with np.errstate(all="ignore"):  # non-finite samples are redone below, one by one
             pos_ok = np.isfinite(P).all(axis=(1, 2))
             ok = pos_ok & np.isfinite(L).all(axis=(1, 2))
-            mff, mfl = _min_distances(P, L, self._pairs)
+            mff, mfl = _min_distances(P, L)
             if L.shape[1] == 4:
                 inside, det = _inside_tetrahedra(P, L)
                 redo = np.flatnonzero(~ok | (det == 0.0))
