@@ -21,7 +21,8 @@ from scipy.linalg import expm
 from agents.jit import kernel, record
 
 __all__ = ["LeaderFilter", "TrackingDifferentiator", "ComplementaryFilter", "make_leader_filter",
-           "tracking_differentiator", "complementary_filter", "filter_start", "mean_rows", "DIFFERENTIATOR", "COMPLEMENTARY"]
+           "tracking_differentiator", "complementary_filter", "filter_start", "mean_rows", "DIFFERENTIATOR",
+           "COMPLEMENTARY"]
 
 DIFFERENTIATOR = np.dtype([*((name, "f8") for name in ("a11", "a12", "b1", "a21", "a22", "b2")),
                            ("measured", "?")], align=True)

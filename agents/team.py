@@ -32,13 +32,13 @@ _OWN_NONFINITE, _FIRST_LEADERS_NONFINITE, _FAULTS = 0, 1, 2
 
 
 @kernel
-def team_step(step, t, pos, vel, det, det_start, lead, lead_start, n_lp, n_lv, nb, nb_start, nb_est, nb_drift,
+def team_step(step, t, pos, vel, det, det_count, det_start, lead, lead_start, n_lp, n_lv, nb, nb_start, nb_est, nb_drift,
               nb_degree, layers, edges, cgains, h, drift_decay, kind, td_gains, cf_gains, x1, x2, x_start, p, msg_est,
               msg_drift, z, zdot, flags, counts, ratios, out) -> int:
     """Step k of every follower: Follower.sense, prepare (all), then exchange and command (each).
 
-    Per step: ``pos``, ``vel`` (N, 3) own states, ``det`` stacked detections, follower i's rows
-    ``det_start[i]:det_start[i + 1]``; ``lead`` stacked observed leaders (positions then, if measured,
+    Per step: ``pos``, ``vel`` (N, 3) own states, ``det`` stacked detections, ``det_count[i]`` of them
+    follower i's (their offsets go to the scratch ``det_start`` (N + 1,)); ``lead`` stacked observed leaders (positions then, if measured,
     velocities: ``n_lp[i]``, ``n_lv[i]`` rows from ``lead_start[i]``). Constant: ``nb`` the G^f
     neighbours flat, follower i's at ``nb_start[i]:nb_start[i + 1]`` (``edges``' records at 3 times
     that), ``nb_*`` scratch rows of that length; ``layers`` (N,) PHYSICAL; ``cgains`` CONSENSUS;
@@ -50,6 +50,9 @@ def team_step(step, t, pos, vel, det, det_start, lead, lead_start, n_lp, n_lv, n
     Returns -1, or follower * 2 + fault for an observation the run cannot go on from.
     """
     n = pos.shape[0]
+    det_start[0] = 0
+    for i in range(n):
+        det_start[i + 1] = det_start[i] + det_count[i]
     for i in range(n):  # sense and prepare: every message of the step is out before any is read
         if not _all_finite(pos[i], vel[i], det[det_start[i]:det_start[i + 1]]):
             return i * _FAULTS + _OWN_NONFINITE
@@ -109,7 +112,7 @@ def _starts(counts) -> np.ndarray:
 
 
 class Team:
-    """Every follower of ``scenario`` (``controller.kind = "proposed"``) as stacked records, stepped by :func:`team_step`.
+    """Every follower of ``scenario`` (``controller.kind = "proposed"``) as stacked records, for :func:`team_step`.
 
     Built from the followers' own constructors (agents.follower.Follower), so every record starts as a
     Follower's does; :meth:`step` is :func:`agents.driver.begin` for every follower then
@@ -146,13 +149,14 @@ class Team:
         self.counts = np.zeros((n, 2), dtype=np.int64)
         self.ratios = np.zeros((n, 2))
         self.out = np.zeros((n, _N_OUT))
+        self.det_start = np.zeros(n + 1, dtype=np.int64)
 
     def step(self, obs) -> np.ndarray:
         """Every follower's step k from the world's TeamObservation (no look-ahead); u_k (N, 3), overwritten
         by the next step. A follower whose own observation is not finite, or whose first leader observation
         is not, stops the run (ValueError naming it)."""
-        fault = team_step(obs.step, obs.t, obs.position, obs.velocity, obs.detections, _starts(obs.detection_counts),
-                          obs.leader_rows, self.lead_start, self.n_lp, self.n_lv, self.nb, self.nb_start,
+        fault = team_step(obs.step, obs.t, obs.position, obs.velocity, obs.detections,
+                          np.array(obs.detection_counts, dtype=np.int64), self.det_start, obs.leader_rows, self.lead_start, self.n_lp, self.n_lv, self.nb, self.nb_start,
                           self.nb_est, self.nb_drift, self.nb_degree, self.layers, self.edges, self.cgains,
                           self.h, self.drift_decay, self.kind, self.td_gains, self.cf_gains, self.x1, self.x2,
                           self.x_start, self.p, self.msg_est, self.msg_drift, self.z, self.zdot, self.flags,
@@ -174,8 +178,9 @@ class Team:
     def reports(self) -> list[dict]:
         """Every follower's ``Follower.report()``, in id order."""
         s = self.layers["state"]
-        return [{"distance_breaches": int(s["distance_breaches"][i]), "velocity_breaches": int(s["velocity_breaches"][i]),
-                 "contacts": int(s["contacts"][i]), "nonfinite_commands": int(s["nonfinite_commands"][i]),
-                 "rejected_observations": int(self.counts[i, 1]), "consensus_breaches": int(self.counts[i, 0]),
-                 "worst_consensus_ratio": float(self.ratios[i, 1]), "worst_distance_ratio": float(s["peak_d"][i]),
-                 "worst_velocity_ratio": float(s["peak_v"][i])} for i in range(self.n)]
+        rows = zip(*(s[k].tolist() for k in ("distance_breaches", "velocity_breaches", "contacts", "nonfinite_commands",
+                                             "peak_d", "peak_v")), self.counts.tolist(), self.ratios[:, 1].tolist())
+        return [{"distance_breaches": d, "velocity_breaches": v, "contacts": c, "nonfinite_commands": nf,
+                 "rejected_observations": rejected, "consensus_breaches": breaches, "worst_consensus_ratio": worst,
+                 "worst_distance_ratio": peak_d, "worst_velocity_ratio": peak_v}
+                for d, v, c, nf, peak_d, peak_v, (breaches, rejected), worst in rows]

@@ -10,8 +10,10 @@ Sections (``--only`` picks some):
   floor      the transport floor: the processes run's messages with no control math (launch/bench/floor.py), then
              with synthetic work per step at fractions of what the real run spends above that floor:
              how much CPU per step the control step may cost for RTF 1 on this machine;
-  scale      N = 20 and N = 50 followers (generated connected G^f, leaders as in the paper) at 100 Hz:
-             RTF, latency and peak RSS per process (N = 20 graph ``repeats`` times, as above);
+  scale      the team engine against the in-process one at N = 5, 20, 100 and 1000 followers (generated
+             connected G^f, leaders as in the paper) at 1 kHz: follower-steps/s, RTF, peak RSS, digests equal;
+             then N = 20 and N = 50 with processes at 100 Hz: RTF, latency and peak RSS per process (N = 20
+             graph ``repeats`` times, as above);
   rerun      RTF with the Rerun recording saved and off, both engines, back to back (target: the
              recording costs at most 25 % of RTF at 1 kHz);
   security   the processes engine on paper-tuned at 1 kHz, graph, secure (mTLS + access rules, the
@@ -186,9 +188,29 @@ def _floor(duration: float, root: Path) -> None:
               f"{frac * above_fol:.0f} us per step): RTF {r['rtf']:.2f} ({r['us_per_step']:.0f} us/step)")
 
 
+def _engines_at_scale(duration: float) -> None:
+    """Team against in-process engine on generated teams at 1 kHz, each run in a fresh process (its peak RSS)."""
+    from launch.bench.teams import engine_rate
+
+    for n, d in ((5, duration), (20, duration), (100, duration), (1000, min(duration, 0.2))):
+        r = {e: engine_rate(n, e, d) for e in ("team", "inprocess")}
+        failed = [f"{e} FAILED ({v['error']})" for e, v in r.items() if v.get("error")]
+        if failed:
+            print(f"scale      N={n} 1 kHz: " + ", ".join(failed))
+            continue
+        t, i = r["team"], r["inprocess"]
+        same = "digest = inprocess" if t["digest"] == i["digest"] else "DIGEST DIFFERS from inprocess"
+        print(f"scale      N={n} 1 kHz {d:g} s: " + ", ".join(
+            f"{e} {v['rate']:,.0f} follower-steps/s ({v['cpu_rate']:,.0f} per CPU second), RTF {v['rtf']:.2f}, "
+            f"peak RSS {v['peak_rss_mib']:.0f} MiB" for e, v in r.items())
+              + f"; team x{t['rate'] / i['rate']:.1f}, {same}")
+    print("  targets: team >= 200,000 follower-steps/s at N = 100; peak RSS <= 500 MiB at N = 1000")
+
+
 def _scale(duration: float, repeats: int, root: Path) -> None:
     from launch.bench.teams import generated_team, write_scenario
 
+    _engines_at_scale(duration)
     base = load_scenario("paper-tuned")
     for n in (20, 50):
         sc = generated_team(base, followers=n, seed=n, control_rate_hz=100.0)

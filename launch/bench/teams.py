@@ -1,11 +1,17 @@
 """Generated teams for scaling studies: N followers on a random connected G^f, leaders as in the paper.
 
 A generated scenario is written out as TOML (tomli-w) so that every process of a
-distributed run loads the very same file.
+distributed run loads the very same file. ``python -m launch.bench.teams N ENGINE DURATION`` runs one
+in-process engine on the generated team of N followers in a fresh process and prints its rate and peak
+RSS as one JSON line (corral bench's scale section: the process holds nothing but that run).
 """
 
 from __future__ import annotations
 
+import json
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -13,7 +19,7 @@ import tomli_w
 
 from protocol.scenario import Scenario, parse_scenario
 
-__all__ = ["generated_team", "write_scenario"]
+__all__ = ["generated_team", "write_scenario", "engine_rate"]
 
 
 def _drop_none(x):
@@ -60,3 +66,37 @@ def write_scenario(sc: Scenario, path: Path) -> Path:
     path = Path(path)
     path.write_text(tomli_w.dumps(_drop_none(sc.model_dump(by_alias=True))))
     return path
+
+
+def _measure(followers: int, engine: str, duration: float) -> dict:
+    """One run of ``engine`` (inprocess | team) on the generated team of ``followers`` at 1 kHz, in this process."""
+    from launch.engines.inprocess import run_inprocess
+    from launch.engines.team import run_team
+    from protocol.plumbing.resources import peak_rss_mib
+    from protocol.scenario import load_scenario
+
+    run = run_team if engine == "team" else run_inprocess
+    sc = generated_team(load_scenario("paper-tuned"), followers=followers, seed=followers)
+    run(sc.replace(**{"run.duration_s": 0.002}), seed=sc.seed)  # kernels loaded (or compiled) before the clock
+    sc = sc.replace(**{"run.duration_s": duration})
+    cpu0 = time.process_time()
+    rec, _, wall, error = run(sc, seed=sc.seed)
+    cpu = time.process_time() - cpu0
+    steps = (sc.steps + 1) * followers
+    return {"engine": engine, "followers": followers, "error": error, "rate": steps / wall, "cpu_rate": steps / cpu,
+            "rtf": duration / wall, "peak_rss_mib": peak_rss_mib(), "digest": rec.digest}
+
+
+def engine_rate(followers: int, engine: str, duration: float, timeout_s: float = 3600.0) -> dict:
+    """:func:`_measure` in a fresh Python process (its peak RSS is that run's): follower-steps/s over wall and
+    over CPU time (``rate``, ``cpu_rate``), RTF, peak RSS [MiB], the trajectory digest; ``error`` if it failed."""
+    r = subprocess.run([sys.executable, "-m", "launch.bench.teams", str(followers), engine, repr(duration)],
+                       capture_output=True, text=True, timeout=timeout_s)
+    lines = r.stdout.strip().splitlines()
+    if r.returncode or not lines:
+        return {"engine": engine, "followers": followers, "error": (r.stderr.strip().splitlines() or ["?"])[-1]}
+    return json.loads(lines[-1])
+
+
+if __name__ == "__main__":
+    print(json.dumps(_measure(int(sys.argv[1]), sys.argv[2], float(sys.argv[3]))))
