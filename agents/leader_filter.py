@@ -16,7 +16,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.linalg import expm
 
 from agents.jit import kernel, record
 
@@ -135,6 +134,8 @@ class TrackingDifferentiator(LeaderFilter):
     _step_average = staticmethod(_differentiated_average)
 
     def __init__(self, *, bandwidth: float, dt: float, measured: bool):
+        from scipy.linalg import expm  # here, not at import: scipy is ~13 MiB of every follower process's RSS
+
         r = bandwidth
         a = np.array([[0.0, 1.0, 0.0], [-r * r, -2.0 * r, r * r], [0.0, 0.0, 0.0]])
         phi = expm(a * dt)
