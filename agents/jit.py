@@ -16,14 +16,14 @@ typing one costs a call from Python ~0.2 us, a typing.NamedTuple ~2 us (measured
 from __future__ import annotations
 
 import hashlib
+import importlib.util
 import os
 import shutil
 from pathlib import Path
 
-import numba
 import numpy as np
 
-__all__ = ["kernel", "record", "records", "kernel_sources_key"]
+__all__ = ["kernel", "record", "records", "kernel_sources_key", "AOT_FOLDER", "compiled_ahead"]
 
 
 def kernel_sources_key(folder: Path) -> str:
@@ -35,15 +35,51 @@ def kernel_sources_key(folder: Path) -> str:
 # numba's cache checks the stamp of the file a kernel is in, not of the kernels it calls (the step kernels
 # inline the equations of agents/tracking.py, funnels.py, ...): in a folder named for all the kernel sources
 # together, editing one equation recompiles every kernel that uses it (an older version's folder is removed).
-_CACHE = Path(__file__).parent / "__pycache__" / f"kernels-{kernel_sources_key(Path(__file__).parent)}"
-if not os.environ.get("NUMBA_CACHE_DIR"):
-    for _old in set(_CACHE.parent.glob("kernels-*")) - {_CACHE}:
-        shutil.rmtree(_old, ignore_errors=True)
-    numba.config.CACHE_DIR = str(_CACHE)
+_SOURCES = kernel_sources_key(Path(__file__).parent)
+_CACHE = Path(__file__).parent / "__pycache__" / f"kernels-{_SOURCES}"
+AOT_FOLDER = Path(__file__).parent / "__pycache__" / f"aot-{_SOURCES}"
+"""Where agents.aot builds the ahead-of-time module of the current kernel sources."""
+
+
+def _ahead_of_time():
+    """The ahead-of-time module (agents.aot) if ``CORRAL_AOT=1`` and it was built from the current sources."""
+    if os.environ.get("CORRAL_AOT") != "1" or not AOT_FOLDER.is_dir():
+        return None
+    from agents.aot import MODULE
+
+    found = sorted(AOT_FOLDER.glob(f"{MODULE}*.so"))
+    spec = importlib.util.spec_from_file_location(MODULE, found[0]) if found else None
+    if spec is None:
+        return None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+_AOT = _ahead_of_time()
+if _AOT is None:
+    import numba
+
+    if not os.environ.get("NUMBA_CACHE_DIR"):
+        for _old in set(_CACHE.parent.glob("kernels-*")) - {_CACHE}:
+            shutil.rmtree(_old, ignore_errors=True)
+        numba.config.CACHE_DIR = str(_CACHE)
+
+
+def compiled_ahead() -> bool:
+    """Whether this process runs the ahead-of-time kernels (agents.aot) rather than numba's JIT."""
+    return _AOT is not None
 
 
 def kernel(fn):
-    """``fn`` compiled to machine code on first call (and cached in __pycache__ for the next process)."""
+    """``fn`` compiled to machine code on first call (and cached in __pycache__ for the next process).
+
+    Under the ahead-of-time module, a kernel it exports is its compiled function; any other stays Python
+    (the exported kernels have it compiled in; called from Python it runs on recarray records)."""
+    if _AOT is not None:
+        from agents.aot import export_name
+
+        return getattr(_AOT, export_name(fn.__module__, fn.__name__), fn)
     return numba.njit(cache=True, nogil=True, error_model="python")(fn)
 
 
@@ -54,7 +90,7 @@ def records(dtype: np.dtype, n: int = 1) -> np.ndarray:
     disabled (compiled, a recarray costs ~4 us a call to type, a plain structured array ~0.2 us).
     """
     a = np.zeros(n, dtype=dtype)
-    return a.view(np.recarray) if numba.config.DISABLE_JIT else a
+    return a.view(np.recarray) if _AOT is not None or numba.config.DISABLE_JIT else a
 
 
 def record(dtype: np.dtype, **values) -> np.ndarray:

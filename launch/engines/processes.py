@@ -348,6 +348,11 @@ def run_processes(sc, *, scenario_arg: str, seed: int, duration: float | None, o
     base = dict(os.environ if opt.env is None else opt.env, PYTHONUNBUFFERED="1")
     router_env = child_env(base, lockstep=False)
     env = child_env(base, lockstep=True)
+    follower_env = env
+    if base.get("CORRAL_AOT", "1") == "1":  # the followers load the kernels compiled ahead, without numba (agents.aot)
+        from agents.aot import ensure
+
+        follower_env = dict(env, CORRAL_AOT="1") if ensure() else env
     progress = ProgressBar(sc.run.duration_s if duration is None else duration, quiet)
     reports = out / "reports"
     reports.mkdir(exist_ok=True)
@@ -382,7 +387,7 @@ def run_processes(sc, *, scenario_arg: str, seed: int, duration: float | None, o
                                                               follower_name(i), "--timeout",
                                                               repr(opt.follower_timeout_s), *net_follower,
                                                               *per_follower[i]],
-                                           env, log, lock, progress, reports / f"{follower_name(i)}.json"))
+                                           follower_env, log, lock, progress, reports / f"{follower_name(i)}.json"))
             followers = [c for c in children if c.role not in (SERVER_ROLE, "router")]
             started = time.monotonic()
             # a follower that dies or stalls is the server's to detect (liveliness, stall timeout): it

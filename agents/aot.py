@@ -1,0 +1,118 @@
+"""The follower's step kernels compiled ahead of time (numba.pycc) into one extension module, for follower processes.
+
+A follower process that JIT-loads its kernels holds numba, llvmlite and numba's target context: ~100 of its
+~175 MiB peak RSS (docs/performance.md). The same kernels (agents.jit's, the same source and numba's same
+code generation, no fastmath) compiled once into an extension module load as plain machine code: with
+``CORRAL_AOT`` naming the module's folder, agents.jit hands out the module's functions and never imports
+numba. Only the kernels a follower calls from Python are exported (the ones they call are compiled into
+them); the signatures take arrays of any layout.
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+from pathlib import Path
+
+__all__ = ["EXPORTS", "MODULE", "export_name", "build", "ensure"]
+
+MODULE = "corral_kernels"
+
+EXPORTS = (
+    ("agents.follower", "_all_finite"),
+    ("agents.follower", "_all_finite_rows"),
+    ("agents.follower", "physical_step"),
+    ("agents.consensus", "consensus_step"),
+    ("agents.leader_filter", "mean_rows"),
+    ("agents.leader_filter", "filter_start"),
+    ("agents.leader_filter", "_differentiated_average"),
+    ("agents.leader_filter", "_complementary_average"),
+)
+"""(module, kernel) of every kernel a follower process calls from Python."""
+
+
+def export_name(module: str, name: str) -> str:
+    """The kernel's name in the compiled module (module-qualified: two modules may share a kernel name)."""
+    return f"{module.rsplit('.', 1)[-1]}__{name}"
+
+
+def _signatures() -> dict:
+    """Each export's numba signature: the types the follower passes, arrays of any layout."""
+    import numba
+    from numba import types as nt
+
+    from agents.consensus import CONSENSUS, EDGE
+    from agents.follower import PHYSICAL
+    from agents.leader_filter import COMPLEMENTARY, DIFFERENTIATOR
+
+    f8 = nt.float64
+    a1, a2 = nt.Array(f8, 1, "A"), nt.Array(f8, 2, "A")
+
+    def recs(dtype):
+        return nt.Array(numba.from_dtype(dtype), 1, "A")
+
+    v3 = nt.UniTuple(f8, 3)
+    averages = nt.UniTuple(v3, 2)
+    return {
+        "_all_finite": nt.boolean(a1, a1, a2),
+        "_all_finite_rows": nt.boolean(a2, a2),
+        "physical_step": nt.none(nt.int64, f8, a1, a1, a1, a1, a2, recs(PHYSICAL), a1),
+        "consensus_step": nt.Tuple((f8, f8, f8, nt.int64, f8))(f8, a1, a1, a2, a2, a1, recs(EDGE), nt.boolean,
+                                                               recs(CONSENSUS)),
+        "mean_rows": v3(a1),
+        "filter_start": averages(a2, a2, a1, a1, nt.boolean),
+        "_differentiated_average": averages(a2, a2, a1, a1, recs(DIFFERENTIATOR)),
+        "_complementary_average": averages(a2, a2, a1, a1, recs(COMPLEMENTARY)),
+    }
+
+
+def build(out: Path) -> Path:
+    """Compile :data:`EXPORTS` into ``out``/corral_kernels*.so (numba.pycc; a C compiler links it); returns ``out``.
+
+    Run with the JIT kernels (not under ``CORRAL_AOT``): the exports are compiled from their source."""
+    from numba.pycc import CC
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    cc = CC(MODULE)
+    cc.output_dir = str(out)
+    cc.verbose = False
+    sigs = _signatures()
+    for module, name in EXPORTS:
+        fn = getattr(importlib.import_module(module), name)
+        cc.export(export_name(module, name), sigs[name])(fn.py_func)
+    cc.compile()
+    return out
+
+
+def ensure() -> bool:
+    """The module of the current kernel sources built (agents.jit.AOT_FOLDER), unless it is already; False if it
+    cannot be (no C compiler, say: followers then JIT-load their kernels). Built aside and renamed into place,
+    so a launcher never sees half a module; the modules of older sources are removed."""
+    import shutil
+    import tempfile
+
+    from agents.jit import AOT_FOLDER
+
+    if any(AOT_FOLDER.glob(f"{MODULE}*.so")):
+        return True
+    AOT_FOLDER.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        with tempfile.TemporaryDirectory(dir=AOT_FOLDER.parent, prefix="aot-building-") as tmp:
+            build(Path(tmp) / "module")
+            (Path(tmp) / "module").rename(AOT_FOLDER)
+    except OSError:
+        if not any(AOT_FOLDER.glob(f"{MODULE}*.so")):  # another launcher renamed its build into place first
+            return False
+    except Exception:  # noqa: BLE001 - numba.pycc or the compiler failed: the JIT kernels still run
+        return False
+    for old in AOT_FOLDER.parent.glob("aot-*"):
+        if old != AOT_FOLDER and not old.name.startswith("aot-building-"):
+            shutil.rmtree(old, ignore_errors=True)
+    return True
+
+
+if __name__ == "__main__":  # python -m agents.aot: build the module of the current sources, print its folder
+    from agents.jit import AOT_FOLDER
+
+    print(build(AOT_FOLDER))
