@@ -14,26 +14,21 @@ import importlib
 import sys
 from pathlib import Path
 
-__all__ = ["EXPORTS", "MODULE", "export_name", "build", "ensure"]
+from agents.jit import AOT_FOLDER, MODULE, export_name
 
-MODULE = "corral_kernels"
+__all__ = ["EXPORTS", "build", "ensure"]
 
 EXPORTS = (
-    ("agents.follower", "_all_finite"),
-    ("agents.follower", "_all_finite_rows"),
+    ("agents.follower", "all_finite"),
+    ("agents.follower", "all_finite_rows"),
     ("agents.follower", "physical_step"),
     ("agents.consensus", "consensus_step"),
     ("agents.leader_filter", "mean_rows"),
     ("agents.leader_filter", "filter_start"),
-    ("agents.leader_filter", "_differentiated_average"),
-    ("agents.leader_filter", "_complementary_average"),
+    ("agents.leader_filter", "differentiated_average"),
+    ("agents.leader_filter", "complementary_average"),
 )
 """(module, kernel) of every kernel a follower process calls from Python."""
-
-
-def export_name(module: str, name: str) -> str:
-    """The kernel's name in the compiled module (module-qualified: two modules may share a kernel name)."""
-    return f"{module.rsplit('.', 1)[-1]}__{name}"
 
 
 def _signatures() -> dict:
@@ -54,15 +49,15 @@ def _signatures() -> dict:
     v3 = nt.UniTuple(f8, 3)
     averages = nt.UniTuple(v3, 2)
     return {
-        "_all_finite": nt.boolean(a1, a1, a2),
-        "_all_finite_rows": nt.boolean(a2, a2),
+        "all_finite": nt.boolean(a1, a1, a2),
+        "all_finite_rows": nt.boolean(a2, a2),
         "physical_step": nt.none(nt.int64, f8, a1, a1, a1, a1, a2, recs(PHYSICAL), a1),
         "consensus_step": nt.Tuple((f8, f8, f8, nt.int64, f8))(f8, a1, a1, a2, a2, a1, recs(EDGE), nt.boolean,
                                                                recs(CONSENSUS)),
         "mean_rows": v3(a1),
         "filter_start": averages(a2, a2, a1, a1, nt.boolean),
-        "_differentiated_average": averages(a2, a2, a1, a1, recs(DIFFERENTIATOR)),
-        "_complementary_average": averages(a2, a2, a1, a1, recs(COMPLEMENTARY)),
+        "differentiated_average": averages(a2, a2, a1, a1, recs(DIFFERENTIATOR)),
+        "complementary_average": averages(a2, a2, a1, a1, recs(COMPLEMENTARY)),
     }
 
 
@@ -92,8 +87,6 @@ def ensure() -> bool:
     import shutil
     import tempfile
 
-    from agents.jit import AOT_FOLDER
-
     if any(AOT_FOLDER.glob(f"{MODULE}*.so")):
         return True
     AOT_FOLDER.parent.mkdir(parents=True, exist_ok=True)
@@ -113,6 +106,4 @@ def ensure() -> bool:
 
 
 if __name__ == "__main__":  # python -m agents.aot: build the module of the current sources, print its folder
-    from agents.jit import AOT_FOLDER
-
     print(build(AOT_FOLDER))

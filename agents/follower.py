@@ -24,7 +24,8 @@ from agents.tracking import (TRACKING, distance_funnel_step, end_of_hold_command
                              repulsive_velocity, tracking_gains, unit)
 from protocol.messages import ConsensusMessage, FollowerStatus
 
-__all__ = ["Follower", "FollowerStatus", "PHYSICAL", "PHYSICAL_STATE", "physical_step"]
+__all__ = ["Follower", "FollowerStatus", "PHYSICAL", "PHYSICAL_STATE", "N_OUT", "physical_step", "all_finite",
+           "all_finite_rows"]
 
 PHYSICAL_STATE = np.dtype([
     ("rho_d", "f8"),  # rho_i^d over the coming step [m] (eq. 9)
@@ -47,7 +48,7 @@ call from Python pays ~0.2 us per record it is given)."""
 
 # what a sample reports (physical_step's ``out``, (10,)): u (3), e_d, rho_d, e_v, rho_v, v_col (3)
 _O_U, _O_E_D, _O_RHO_D, _O_E_V, _O_RHO_V, _O_VCOL = 0, 3, 4, 5, 6, 7
-_N_OUT = 10
+N_OUT = 10
 
 
 @kernel
@@ -61,7 +62,7 @@ def _finite_rows(a) -> bool:
 
 
 @kernel
-def _all_finite(pos, vel, det) -> bool:
+def all_finite(pos, vel, det) -> bool:
     """Own state (3,) (3,) and detections (K, 3) all finite."""
     for m in range(3):
         if not (math.isfinite(pos[m]) and math.isfinite(vel[m])):
@@ -70,7 +71,7 @@ def _all_finite(pos, vel, det) -> bool:
 
 
 @kernel
-def _all_finite_rows(a, b) -> bool:
+def all_finite_rows(a, b) -> bool:
     """Two (K, 3) arrays all finite."""
     return _finite_rows(a) and _finite_rows(b)
 
@@ -163,13 +164,13 @@ def _load_kernels(f) -> None:
     if _kernels_loaded:
         return
     z3 = np.zeros(3)
-    _all_finite(z3, z3, np.zeros((0, 3)))
-    physical_step(0, 0.0, np.ones(3), z3, z3, z3, np.ones((1, 3)), f._layer.copy(), np.zeros(_N_OUT))
+    all_finite(z3, z3, np.zeros((0, 3)))
+    physical_step(0, 0.0, np.ones(3), z3, z3, z3, np.ones((1, 3)), f._layer.copy(), np.zeros(N_OUT))
     est = f.estimator
     d = len(est.neighbors)
     consensus_step(0.0, z3, z3, np.zeros((d, 3)), np.zeros((d, 3)), np.ones(d), est._edges.copy(), False, est.gains)
     rows = np.zeros((1, 3))
-    _all_finite_rows(rows, rows)
+    all_finite_rows(rows, rows)
     if f.filter is not None:
         scratch = copy.copy(f.filter)
         scratch.reset(rows, rows)
@@ -217,7 +218,7 @@ class Follower:
         self.counters = {"rejected_observations": 0}
         self._layer = records(PHYSICAL)
         self._layer["gains"] = tracking_gains(sc)
-        self._out = np.zeros(_N_OUT)
+        self._out = np.zeros(N_OUT)
         _load_kernels(self)
 
     # -- counters, with the estimator's -----------------------------------------------
@@ -244,7 +245,7 @@ class Follower:
         A sample that is not finite must not reach the controller: the last good one is kept
         and the rejection counted.
         """
-        if _all_finite(position, velocity, detections):
+        if all_finite(position, velocity, detections):
             self._pos, self._vel, self._det = position, velocity, detections
         else:
             self.counters["rejected_observations"] += 1
@@ -262,7 +263,7 @@ class Follower:
                 leader_velocities: np.ndarray) -> ConsensusMessage:
         """The cyber layer's inputs of step k (the observed leaders, (L, 3) each); its message (eq. 2)."""
         lp, lv = leader_positions, leader_velocities
-        if _all_finite_rows(lp, lv):
+        if all_finite_rows(lp, lv):
             self._z, self._zdot = self._leader_average(step, lp, lv)
             self._leaders_seen = True
         else:

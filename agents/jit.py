@@ -23,7 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["kernel", "record", "records", "kernel_sources_key", "AOT_FOLDER", "compiled_ahead"]
+__all__ = ["kernel", "record", "records", "kernel_sources_key", "AOT_FOLDER", "MODULE", "export_name",
+           "compiled_ahead"]
 
 
 def kernel_sources_key(folder: Path) -> str:
@@ -41,12 +42,19 @@ AOT_FOLDER = Path(__file__).parent / "__pycache__" / f"aot-{_SOURCES}"
 """Where agents.aot builds the ahead-of-time module of the current kernel sources."""
 
 
+MODULE = "corral_kernels"
+"""The ahead-of-time module's name."""
+
+
+def export_name(module: str, name: str) -> str:
+    """A kernel's name in the ahead-of-time module (module-qualified: two modules may share a kernel name)."""
+    return f"{module.rsplit('.', 1)[-1]}__{name}"
+
+
 def _ahead_of_time():
     """The ahead-of-time module (agents.aot) if ``CORRAL_AOT=1`` and it was built from the current sources."""
     if os.environ.get("CORRAL_AOT") != "1" or not AOT_FOLDER.is_dir():
         return None
-    from agents.aot import MODULE
-
     found = sorted(AOT_FOLDER.glob(f"{MODULE}*.so"))
     spec = importlib.util.spec_from_file_location(MODULE, found[0]) if found else None
     if spec is None:
@@ -77,8 +85,6 @@ def kernel(fn):
     Under the ahead-of-time module, a kernel it exports is its compiled function; any other stays Python
     (the exported kernels have it compiled in; called from Python it runs on recarray records)."""
     if _AOT is not None:
-        from agents.aot import export_name
-
         return getattr(_AOT, export_name(fn.__module__, fn.__name__), fn)
     return numba.njit(cache=True, nogil=True, error_model="python")(fn)
 

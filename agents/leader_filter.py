@@ -20,8 +20,8 @@ import numpy as np
 from agents.jit import kernel, record
 
 __all__ = ["LeaderFilter", "TrackingDifferentiator", "ComplementaryFilter", "make_leader_filter",
-           "tracking_differentiator", "complementary_filter", "filter_start", "mean_rows", "DIFFERENTIATOR",
-           "COMPLEMENTARY"]
+           "tracking_differentiator", "complementary_filter", "filter_start", "mean_rows", "differentiated_average",
+           "complementary_average", "DIFFERENTIATOR", "COMPLEMENTARY"]
 
 DIFFERENTIATOR = np.dtype([*((name, "f8") for name in ("a11", "a12", "b1", "a21", "a22", "b2")),
                            ("measured", "?")], align=True)
@@ -98,13 +98,13 @@ def filter_start(y, v, x1, x2, measured):
 
 
 @kernel
-def _differentiated_average(y, v, x1, x2, gains):
+def differentiated_average(y, v, x1, x2, gains):
     tracking_differentiator(y, x1, x2, gains[0])
     return _averages(x1, x2, v, gains[0].measured)
 
 
 @kernel
-def _complementary_average(y, v, x1, x2, gains):
+def complementary_average(y, v, x1, x2, gains):
     complementary_filter(y, v, x1, x2, gains[0])
     return _averages(x1, x2, v, gains[0].measured)
 
@@ -131,7 +131,7 @@ class LeaderFilter:
 class TrackingDifferentiator(LeaderFilter):
     """Filters (L, 3) leader positions; z_dot_i is its x2 unless ``measured`` (the sensor's velocities)."""
 
-    _step_average = staticmethod(_differentiated_average)
+    _step_average = staticmethod(differentiated_average)
 
     def __init__(self, *, bandwidth: float, dt: float, measured: bool):
         from scipy.linalg import expm  # here, not at import: scipy is ~13 MiB of every follower process's RSS
@@ -150,7 +150,7 @@ class ComplementaryFilter(LeaderFilter):
     unlike a pure low-pass.
     """
 
-    _step_average = staticmethod(_complementary_average)
+    _step_average = staticmethod(complementary_average)
 
     def __init__(self, *, bandwidth: float, dt: float, measured: bool):
         self.gains = record(COMPLEMENTARY, h=dt, decay=math.exp(-bandwidth * dt), measured=measured)

@@ -14,11 +14,10 @@ from __future__ import annotations
 import numpy as np
 
 from agents.consensus import consensus_step, node_drift
-from agents.follower import Follower, _N_OUT, _all_finite, _all_finite_rows, physical_step
-from agents.jit import kernel
+from agents.follower import Follower, N_OUT, all_finite, all_finite_rows, physical_step
+from agents.jit import kernel, records
 from agents.leader_filter import (COMPLEMENTARY, DIFFERENTIATOR, ComplementaryFilter, TrackingDifferentiator,
-                                  _complementary_average, _differentiated_average, filter_start, mean_rows)
-from agents.jit import records
+                                  complementary_average, differentiated_average, filter_start, mean_rows)
 from protocol.messages import TeamStatus
 
 __all__ = ["Team", "team_step"]
@@ -32,16 +31,16 @@ _OWN_NONFINITE, _FIRST_LEADERS_NONFINITE, _FAULTS = 0, 1, 2
 
 
 @kernel
-def team_step(step, t, pos, vel, det, det_count, det_start, lead, lead_start, n_lp, n_lv, nb, nb_start, nb_est, nb_drift,
-              nb_degree, layers, edges, cgains, h, drift_decay, kind, td_gains, cf_gains, x1, x2, x_start, p, msg_est,
-              msg_drift, z, zdot, flags, counts, ratios, out) -> int:
+def team_step(step, t, pos, vel, det, det_count, det_start, lead, lead_start, n_lp, n_lv, nb, nb_start, nb_est,
+              nb_drift, nb_degree, layers, edges, cgains, h, drift_decay, kind, td_gains, cf_gains, x1, x2, x_start, p,
+              msg_est, msg_drift, z, zdot, flags, counts, ratios, out) -> int:
     """Step k of every follower: Follower.sense, prepare (all), then exchange and command (each).
 
     Per step: ``pos``, ``vel`` (N, 3) own states, ``det`` stacked detections, ``det_count[i]`` of them
-    follower i's (their offsets go to the scratch ``det_start`` (N + 1,)); ``lead`` stacked observed leaders (positions then, if measured,
-    velocities: ``n_lp[i]``, ``n_lv[i]`` rows from ``lead_start[i]``). Constant: ``nb`` the G^f
-    neighbours flat, follower i's at ``nb_start[i]:nb_start[i + 1]`` (``edges``' records at 3 times
-    that), ``nb_*`` scratch rows of that length; ``layers`` (N,) PHYSICAL; ``cgains`` CONSENSUS;
+    follower i's (their offsets go to the scratch ``det_start`` (N + 1,)); ``lead`` stacked observed leaders
+    (positions then, if measured, velocities: ``n_lp[i]``, ``n_lv[i]`` rows from ``lead_start[i]``).
+    Constant: ``nb`` the G^f neighbours flat, follower i's at ``nb_start[i]:nb_start[i + 1]`` (``edges``'
+    records at 3 times that), ``nb_*`` scratch rows of that length; ``layers`` (N,) PHYSICAL; ``cgains`` CONSENSUS;
     ``h``, ``drift_decay`` node_drift's; ``kind`` the leader filter, ``td_gains``/``cf_gains`` its
     record; ``x1``, ``x2`` its state, follower i's at ``x_start[i]:x_start[i + 1]``. State (N, ...):
     ``p`` p_i^d; ``msg_est``, ``msg_drift`` the messages of step k; ``z``, ``zdot``; ``flags`` (N, 2)
@@ -54,12 +53,12 @@ def team_step(step, t, pos, vel, det, det_count, det_start, lead, lead_start, n_
     for i in range(n):
         det_start[i + 1] = det_start[i] + det_count[i]
     for i in range(n):  # sense and prepare: every message of the step is out before any is read
-        if not _all_finite(pos[i], vel[i], det[det_start[i]:det_start[i + 1]]):
+        if not all_finite(pos[i], vel[i], det[det_start[i]:det_start[i + 1]]):
             return i * _FAULTS + _OWN_NONFINITE
         a = lead_start[i]
         lp = lead[a:a + n_lp[i]]
         lv = lead[a + n_lp[i]:a + n_lp[i] + n_lv[i]]
-        if _all_finite_rows(lp, lv):
+        if all_finite_rows(lp, lv):
             s0, s1 = x_start[i], x_start[i + 1]
             if kind == _RAW:
                 zi, zdi = mean_rows(lp.ravel()), mean_rows(lv.ravel())
@@ -67,9 +66,9 @@ def team_step(step, t, pos, vel, det, det_count, det_start, lead, lead_start, n_
                 measured = td_gains[0].measured if kind == _DIFFERENTIATOR else cf_gains[0].measured
                 zi, zdi = filter_start(lp, lv, x1[s0:s1], x2[s0:s1], measured)
             elif kind == _DIFFERENTIATOR:
-                zi, zdi = _differentiated_average(lp, lv, x1[s0:s1], x2[s0:s1], td_gains)
+                zi, zdi = differentiated_average(lp, lv, x1[s0:s1], x2[s0:s1], td_gains)
             else:
-                zi, zdi = _complementary_average(lp, lv, x1[s0:s1], x2[s0:s1], cf_gains)
+                zi, zdi = complementary_average(lp, lv, x1[s0:s1], x2[s0:s1], cf_gains)
             z[i, 0], z[i, 1], z[i, 2] = zi
             zdot[i, 0], zdot[i, 1], zdot[i, 2] = zdi
             flags[i, 1] = True
@@ -148,7 +147,7 @@ class Team:
         self.flags = np.zeros((n, 2), dtype=np.bool_)
         self.counts = np.zeros((n, 2), dtype=np.int64)
         self.ratios = np.zeros((n, 2))
-        self.out = np.zeros((n, _N_OUT))
+        self.out = np.zeros((n, N_OUT))
         self.det_start = np.zeros(n + 1, dtype=np.int64)
 
     def step(self, obs) -> np.ndarray:
@@ -156,8 +155,9 @@ class Team:
         by the next step. A follower whose own observation is not finite, or whose first leader observation
         is not, stops the run (ValueError naming it)."""
         fault = team_step(obs.step, obs.t, obs.position, obs.velocity, obs.detections,
-                          np.array(obs.detection_counts, dtype=np.int64), self.det_start, obs.leader_rows, self.lead_start, self.n_lp, self.n_lv, self.nb, self.nb_start,
-                          self.nb_est, self.nb_drift, self.nb_degree, self.layers, self.edges, self.cgains,
+                          np.array(obs.detection_counts, dtype=np.int64), self.det_start, obs.leader_rows,
+                          self.lead_start, self.n_lp, self.n_lv, self.nb, self.nb_start, self.nb_est, self.nb_drift,
+                          self.nb_degree, self.layers, self.edges, self.cgains,
                           self.h, self.drift_decay, self.kind, self.td_gains, self.cf_gains, self.x1, self.x2,
                           self.x_start, self.p, self.msg_est, self.msg_drift, self.z, self.zdot, self.flags,
                           self.counts, self.ratios, self.out)

@@ -26,6 +26,7 @@ __all__ = [
     "inside_hull",
     "hull_inradius",
     "hull_centre",
+    "detections_within",
 ]
 
 _START_ATTEMPTS = 100_000
@@ -160,7 +161,7 @@ def _x_minus_sin(x: np.ndarray) -> np.ndarray:
 
 
 @numba.njit(cache=True, nogil=True)
-def _detections(pos, centres, d_r, counts, columns) -> int:
+def detections_within(pos, centres, d_r, counts, columns) -> int:
     """Which centres (N + M, 3) follower i (``pos`` (N, 3)) detects: those other than its own within d_r [m].
 
     Row by row, each row's centres in id order, the columns go to ``columns`` and each row's count to
@@ -284,7 +285,7 @@ class World:
         self._noise_block_idx = [-1] * self.n
         self._team_rows_init()
 
-        self._detected = np.empty(self.n * (self.n + self.m), dtype=np.int64)  # _detections' columns
+        self._detected = np.empty(self.n * (self.n + self.m), dtype=np.int64)  # detections_within's columns
         self._leader_blk = -1
 
         self._cache_step = -1
@@ -390,7 +391,7 @@ class World:
         centres[:n] = self._pos
         centres[n:] = self._lp
         counts = np.empty(n, dtype=np.int64)
-        found = _detections(self._pos, centres, self._d_r, counts, self._detected)
+        found = detections_within(self._pos, centres, self._d_r, counts, self._detected)
         self._detections = centres[self._detected[:found]]
         self._detection_counts = counts.tolist()
         self._sensor_s = self._sensor_sample(t)

@@ -98,9 +98,9 @@ def test_team_engine_refuses_a_baseline_controller_naming_the_field(tmp_path, ki
 
 
 def test_the_world_detects_as_its_vectorised_test_did():
-    """sim_server.world._detections against the vectorised test it replaced (numpy's einsum distances),
+    """sim_server.world.detections_within against the vectorised test it replaced (numpy's einsum distances),
     with d_r exactly at a pair's distance and one ulp below: the same rows, columns and counts."""
-    from sim_server.world import _detections
+    from sim_server.world import detections_within
 
     rng = np.random.default_rng(1)
     for trial in range(300):
@@ -113,14 +113,14 @@ def test_the_world_detects_as_its_vectorised_test_did():
         for d_r in (at, float(np.nextafter(at, 0.0))):
             hit, col = np.nonzero((dist <= d_r) & ~np.eye(n, n + m, dtype=bool))
             counts, columns = np.empty(n, dtype=np.int64), np.empty(n * (n + m), dtype=np.int64)
-            found = _detections(pos, centres, d_r, counts, columns)
+            found = detections_within(pos, centres, d_r, counts, columns)
             assert np.array_equal(columns[:found], col), trial
             assert np.array_equal(counts, np.bincount(hit, minlength=n)), trial
 
 
 def test_the_recorders_least_distances_are_the_vectorised_ones():
-    """launch.analysis.metrics._min_distances (compiled, no (B, N^2) temporary) against numpy over every pair."""
-    from launch.analysis.metrics import _min_distances
+    """launch.analysis.metrics.min_distances (compiled, no (B, N^2) temporary) against numpy over every pair."""
+    from launch.analysis.metrics import min_distances
 
     def least(d):  # sqrt of the least (d0^2 + d1^2) + d2^2 over the pairs, per sample
         q = d * d
@@ -131,6 +131,54 @@ def test_the_recorders_least_distances_are_the_vectorised_ones():
     for n in (5, 20, 1, 0):
         P, L = rng.normal(size=(64, n, 3)), rng.normal(size=(64, 4, 3))
         a, b = np.triu_indices(n, 1)
-        ff, fl = _min_distances(P, L)
+        ff, fl = min_distances(P, L)
         np.testing.assert_array_equal(ff, least(P[:, a] - P[:, b]))
         np.testing.assert_array_equal(fl, least(P[:, :, None, :] - L[:, None, :, :]))
+
+
+_AOT_PROBE = """
+import json, sys
+from agents.controllers import make_controller
+from protocol.scenario import load_scenario
+import agents.jit, agents.runtime, agents.flight, agents.__main__
+make_controller(scenario=load_scenario("paper-tuned"), follower=0)
+loaded = sorted({m.split(".")[0] for m in sys.modules} & {"numba", "llvmlite", "scipy"})
+print(json.dumps({"ahead": agents.jit.compiled_ahead(), "loaded": loaded}))
+"""
+
+_AOT_DIGEST = """
+from launch.engines.inprocess import run_inprocess
+from protocol.scenario import load_scenario
+import agents.jit
+assert agents.jit.compiled_ahead()
+print(run_inprocess(load_scenario(%r).replace(**{"run.duration_s": 1.0}), seed=1)[0].digest)
+"""
+
+
+def _with_aot(code: str) -> str:
+    import os
+
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600,
+                       env=dict(os.environ, CORRAL_AOT="1"))
+    assert r.returncode == 0, r.stderr
+    return r.stdout.strip().splitlines()[-1]
+
+
+def test_a_follower_process_runs_its_kernels_compiled_ahead_without_numba():
+    """agents.aot: what a follower process imports and builds loads no numba, llvmlite nor scipy."""
+    from agents.aot import ensure
+
+    assert ensure()
+    assert json.loads(_with_aot(_AOT_PROBE)) == {"ahead": True, "loaded": []}
+
+
+@pytest.mark.parametrize("name", ["paper-tuned", "paper"])
+def test_the_kernels_compiled_ahead_give_the_jit_trajectory(name):
+    """The same source through numba.pycc: the follower's step bit for bit (the processes engine's followers
+    run these; tests/test_runtime.py holds its digest to the in-process engine's too)."""
+    from agents.aot import ensure
+
+    assert ensure()
+    rec, _, _, error = run_inprocess(load_scenario(name).replace(**{"run.duration_s": 1.0}), seed=1)
+    assert error is None
+    assert _with_aot(_AOT_DIGEST % name) == rec.digest

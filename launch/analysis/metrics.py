@@ -15,7 +15,7 @@ from agents.jit import kernel
 from protocol.messages import TeamStatus
 from sim_server.world import hull_centre, hull_inradius, inside_hull
 
-__all__ = ["Recorder", "SUMMARY_KEYS", "true_estimate_target", "estimate_target"]
+__all__ = ["Recorder", "SUMMARY_KEYS", "true_estimate_target", "estimate_target", "min_distances"]
 
 SUMMARY_KEYS = (
     "scenario", "engine", "seed", "duration_s", "dt_s", "steps", "wall_s", "rtf", "min_distance_m",
@@ -73,7 +73,7 @@ def _least_squared_distances(P, L, ff, fl) -> None:
         fl[b] = least_fl
 
 
-def _min_distances(P: np.ndarray, L: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def min_distances(P: np.ndarray, L: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per sample (P (B, N, 3), L (B, M, 3)): min follower-follower and follower-leader centre distance.
 
     sqrt of the least squared distance (sqrt is monotone and correctly rounded: the same as the
@@ -287,7 +287,7 @@ class Recorder:
         with np.errstate(all="ignore"):  # non-finite samples are redone below, one by one
             pos_ok = np.isfinite(P).all(axis=(1, 2))
             ok = pos_ok & np.isfinite(L).all(axis=(1, 2))
-            mff, mfl = _min_distances(P, L)
+            mff, mfl = min_distances(P, L)
             if L.shape[1] == 4:
                 inside, det = _inside_tetrahedra(P, L)
                 redo = np.flatnonzero(~ok | (det == 0.0))
