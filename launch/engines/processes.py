@@ -150,7 +150,7 @@ class _Child:
                                      start_new_session=True, text=True, bufsize=1)
         self.pid = self.proc.pid
         self.ready = threading.Event()
-        """Set once it printed ``ready`` (the router, when it listens)."""
+        """Set once it printed ``ready`` (the router, when it listens) or ``up:`` (a server or follower)."""
         self.refused: dict | None = None
         """What this process refused, {sender: {kind: {reason: n}}}, from its ``@refused`` line."""
         self.alive_at: float | None = None
@@ -177,7 +177,7 @@ class _Child:
                         log.write(f"[{self.role}] {line}\n")
                         log.flush()
                     continue
-            if not urgent and line.startswith("ready"):
+            if not urgent and line.startswith(("ready", "up:")):
                 self.ready.set()
             refused = None if urgent else wire.parse_refusals(line)
             if refused is not None:
@@ -405,6 +405,10 @@ def run_processes(sc, *, scenario_arg: str, seed: int, duration: float | None, o
                     dead = next((c for c in followers if c.proc.poll() not in (None, 0)), None)
                     if dead is not None:
                         lost = (dead, time.monotonic() + opt.stall_timeout_s + 1.0)
+                elif not server.ready.is_set():
+                    # a follower can start (and refuse: a duplicate run id) before the server is up, which
+                    # then says why itself: the grace counts from the server's start
+                    lost = (lost[0], time.monotonic() + opt.stall_timeout_s + 1.0)
                 elif early_error is None and time.monotonic() > lost[1]:
                     early_error = (f"follower {lost[0].role} exited with code {lost[0].proc.returncode} "
                                    f"before the run ended (its output is in run.log)")
