@@ -55,8 +55,10 @@ def generated_team(base: Scenario, *, followers: int, seed: int, control_rate_hz
     data["team"]["followers"] = n
     data["graphs"] = {"follower_neighbors": [sorted(j + 1 for j in row) for row in nb], "observed_leaders": leaders}
     data["followers"].pop("initial_positions_m", None)
-    if control_rate_hz is not None:
+    if control_rate_hz is not None:  # a transport benchmark: the rate is the study's, held funnels or not
         data["run"]["control_rate_hz"] = float(control_rate_hz)
+        accept = data.setdefault("validation", {}).setdefault("accept", [])
+        accept += [] if "control_rate_below_minimum" in accept else ["control_rate_below_minimum"]
         data["run"]["record_rate_hz"] = min(float(data["run"]["record_rate_hz"]), float(control_rate_hz))
     return parse_scenario(data)
 
