@@ -38,8 +38,9 @@ def kernel_sources_key(folder: Path) -> str:
 # together, editing one equation recompiles every kernel that uses it (an older version's folder is removed).
 _SOURCES = kernel_sources_key(Path(__file__).parent)
 _CACHE = Path(__file__).parent / "__pycache__" / f"kernels-{_SOURCES}"
-AOT_FOLDER = Path(__file__).parent / "__pycache__" / f"aot-{_SOURCES}"
-"""Where agents.aot builds the ahead-of-time module of the current kernel sources."""
+_AOT_KEY = hashlib.sha256(_SOURCES.encode() + (Path(__file__).parent / "aot.py").read_bytes()).hexdigest()[:16]
+AOT_FOLDER = Path(__file__).parent / "__pycache__" / f"aot-{_AOT_KEY}"
+"""Where agents.aot builds the ahead-of-time module of the current kernel sources (and its own exports)."""
 
 
 MODULE = "corral_kernels"
