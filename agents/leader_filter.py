@@ -16,12 +16,12 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.linalg import expm
 
 from agents.jit import kernel, record
 
 __all__ = ["LeaderFilter", "TrackingDifferentiator", "ComplementaryFilter", "make_leader_filter",
-           "tracking_differentiator", "complementary_filter", "mean_rows", "DIFFERENTIATOR", "COMPLEMENTARY"]
+           "tracking_differentiator", "complementary_filter", "filter_start", "mean_rows", "differentiated_average",
+           "complementary_average", "DIFFERENTIATOR", "COMPLEMENTARY"]
 
 DIFFERENTIATOR = np.dtype([*((name, "f8") for name in ("a11", "a12", "b1", "a21", "a22", "b2")),
                            ("measured", "?")], align=True)
@@ -87,13 +87,24 @@ def _averages(x1, x2, v, measured):
 
 
 @kernel
-def _differentiated_average(y, v, x1, x2, gains):
+def filter_start(y, v, x1, x2, measured):
+    """A filter's state from its first samples, in place on the flat x1, x2 (3 L,): x1 = y (L, 3) [m],
+    x2 = v (L, 3) [m/s], or 0 if v is empty (the sensor sends none); returns (z_i, z_dot_i) as _averages."""
+    for r in range(y.shape[0]):
+        for m in range(3):
+            x1[3 * r + m] = y[r, m]
+            x2[3 * r + m] = v[r, m] if v.shape[0] else 0.0
+    return _averages(x1, x2, v, measured)
+
+
+@kernel
+def differentiated_average(y, v, x1, x2, gains):
     tracking_differentiator(y, x1, x2, gains[0])
     return _averages(x1, x2, v, gains[0].measured)
 
 
 @kernel
-def _complementary_average(y, v, x1, x2, gains):
+def complementary_average(y, v, x1, x2, gains):
     complementary_filter(y, v, x1, x2, gains[0])
     return _averages(x1, x2, v, gains[0].measured)
 
@@ -107,10 +118,10 @@ class LeaderFilter:
     def reset(self, y, v) -> tuple:
         """Start from the samples y (L, 3) [m] and velocities v (L, 3) [m/s], or zero velocities if v is
         empty (the sensor sends none); returns (z_i, z_dot_i) as :meth:`average` does."""
-        v = np.asarray(v, dtype=np.float64)
-        self.x1 = np.array(y, dtype=np.float64).reshape(-1)
-        self.x2 = v.reshape(-1).copy() if v.size else np.zeros_like(self.x1)
-        return _averages(self.x1, self.x2, v, self.gains["measured"][0])
+        y = np.asarray(y, dtype=np.float64).reshape(-1, 3)
+        self.x1, self.x2 = np.empty(y.size), np.empty(y.size)
+        return filter_start(y, np.asarray(v, dtype=np.float64).reshape(-1, 3), self.x1, self.x2,
+                            self.gains["measured"][0])
 
     def average(self, y, v) -> tuple:
         """One step with y, v (L, 3) held; returns (z_i, z_dot_i), 3-tuples [m], [m/s]."""
@@ -120,9 +131,11 @@ class LeaderFilter:
 class TrackingDifferentiator(LeaderFilter):
     """Filters (L, 3) leader positions; z_dot_i is its x2 unless ``measured`` (the sensor's velocities)."""
 
-    _step_average = staticmethod(_differentiated_average)
+    _step_average = staticmethod(differentiated_average)
 
     def __init__(self, *, bandwidth: float, dt: float, measured: bool):
+        from scipy.linalg import expm  # here, not at import: scipy is ~13 MiB of every follower process's RSS
+
         r = bandwidth
         a = np.array([[0.0, 1.0, 0.0], [-r * r, -2.0 * r, r * r], [0.0, 0.0, 0.0]])
         phi = expm(a * dt)
@@ -137,7 +150,7 @@ class ComplementaryFilter(LeaderFilter):
     unlike a pure low-pass.
     """
 
-    _step_average = staticmethod(_complementary_average)
+    _step_average = staticmethod(complementary_average)
 
     def __init__(self, *, bandwidth: float, dt: float, measured: bool):
         self.gains = record(COMPLEMENTARY, h=dt, decay=math.exp(-bandwidth * dt), measured=measured)
