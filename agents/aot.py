@@ -11,7 +11,6 @@ them); the signatures take arrays of any layout.
 from __future__ import annotations
 
 import importlib
-import sys
 from pathlib import Path
 
 from agents.jit import AOT_FOLDER, MODULE, export_name
