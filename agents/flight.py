@@ -61,9 +61,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from agents import safety
+from agents.tracking import repulsion, repulsive_velocity
 from protocol.plumbing.resources import peak_rss_mib
 from protocol.plumbing.status_relay import publish_status
 from protocol.transport import undeclare_all
+from protocol.vehicles import stream_windows
 
 __all__ = ["main", "routes_here", "without_zenoh_link", "FlightFollower", "aged_message", "clamp_accel"]
 
@@ -199,6 +201,13 @@ class FlightFollower:
         self.last_u = (0.0, 0.0, 0.0)
         self.last_status = None
         self.overruns = 0
+        self._obs = None
+        self._repulsion = repulsion(scenario)[0]
+        repulsive_velocity(np.zeros(3), np.zeros((0, 3)), self._repulsion)  # compiled now, not during a fault
+        self.setpoint_sent_at: list[float] = []
+        """When each setpoint went out [s of the run]: its stream's fewest in any 1 s window is reported."""
+        self.hold_asked_at: list[float] = []
+        """When a hand-back (the autopilot's hold mode) was commanded: a stream ends there."""
         self.max_backlog = 10
         """Periods the loop makes up after a stall before it skips them (counted as overruns)."""
 
@@ -476,6 +485,7 @@ class FlightFollower:
         self._watch_rate(t)
         eng = self.engagement
         obs, reasons = self._observation(t)
+        self._obs = obs
         u_ctrl = None
         if obs is None:
             pass
@@ -502,6 +512,13 @@ class FlightFollower:
         if t >= self._next_report:
             self._next_report = t + 1.0
             self.out(self.progress_line(t))
+
+    def _clearance(self) -> tuple[float, float, float]:
+        """Eq. (8)'s v_col from this period's detections (zero without any): what a brake steers toward."""
+        o = self._obs
+        if o is None or not o.detections.size or not np.isfinite(o.detections).all():
+            return 0.0, 0.0, 0.0
+        return repulsive_velocity(o.position, o.detections, self._repulsion)[0]
 
     # -- the controller: one period of agents/driver.py, this follower its link ------------
     def _control(self, t: float, obs, reasons: list):
@@ -600,10 +617,11 @@ class FlightFollower:
             eng = self.engagement
         if d.request_hold and eng is not None:
             self._send_command(t, eng.hold_command())
+            self.hold_asked_at.append(t)
         if d.command == "control" and u is not None:
             sent = u
         elif d.command != "none":
-            sent = safety.brake(v, vs.brake_time_constant_s, vs.accel_limit_mps2)
+            sent = safety.brake(v, vs.brake_time_constant_s, vs.accel_limit_mps2, toward=self._clearance())
         else:
             sent = None
         self.last_u = sent or (0.0, 0.0, 0.0)
@@ -611,6 +629,7 @@ class FlightFollower:
         if sent is not None and self.identity is not None and (eng is None or eng.wants_setpoints):
             self.link.send_setpoint(target_system=self.system_id, t=t, accel_world=sent)
             self.counts["setpoints"] += 1
+            self.setpoint_sent_at.append(t)
             if eng is not None:
                 eng.on_setpoint(t)
                 applied = eng.engaged_mode()
@@ -655,6 +674,7 @@ class FlightFollower:
             "safety": self.safety.report(t), "alarms": self.alarms, "faults_now": self.faults_now,
             "lost_neighbours": [f"f{j + 1}" for j in sorted(self.lost)],
             "controller_steps": self.k, "overruns": self.overruns,
+            "setpoint_rate_min_1s_hz": stream_windows(self.setpoint_sent_at, self.hold_asked_at),
             "counts": dict(self.counts), "rejected": dict(self.rejected),
             "state_rejected": dict(self.gate.rejected), "state_replaced": dict(self.gate.replaced),
             "link_rejected": dict(self.link.rejected), "link_sent": dict(self.link.sent),

@@ -39,9 +39,13 @@ STARTING, ENGAGED, DEGRADED, RECOVERED, HAND_BACK, HANDED_BACK = (
 STATES = (STARTING, ENGAGED, DEGRADED, RECOVERED, HAND_BACK, HANDED_BACK)
 
 
-def brake(velocity, tau_s: float, limit: float) -> tuple[float, float, float]:
-    """u = -v / tau, scaled down to |u| <= limit: damps v to zero (from speed v in about v / limit + 3 tau)."""
-    x, y, z = (-float(c) / tau_s for c in velocity)
+def brake(velocity, tau_s: float, limit: float, toward=(0.0, 0.0, 0.0)) -> tuple[float, float, float]:
+    """u = (w - v) / tau, scaled down to |u| <= limit: damps v to w (from speed v in about v / limit + 3 tau).
+
+    ``toward`` w: zero (a stop), or eq. (8)'s repulsive velocity v_col from the detections, so a vehicle
+    braking next to another (a neighbour whose follower died leaves its vehicle on its last setpoint for
+    the autopilot's offboard-loss timeout) still steps away from it."""
+    x, y, z = ((float(w) - float(c)) / tau_s for c, w in zip(velocity, toward))
     n = math.sqrt(x * x + y * y + z * z)
     if not math.isfinite(n):
         return 0.0, 0.0, 0.0  # no usable velocity: nothing better than zero

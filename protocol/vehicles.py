@@ -22,9 +22,10 @@ import tomllib
 from pathlib import Path
 from typing import Annotated, Literal
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-__all__ = ["VehicleLink", "Vehicles", "VehiclesError", "parse_vehicles", "load_vehicles", "parse_link",
+__all__ = ["stream_windows", "STREAM_BREAK_S", "VehicleLink", "Vehicles", "VehiclesError", "parse_vehicles", "load_vehicles", "parse_link",
            "vehicles_file_for", "URL_SCHEMES", "DETECTION_SOURCES", "Fault", "FAULT_KINDS", "load_faults"]
 
 _VEHICLES_DIR = Path(__file__).resolve().parent.parent / "scenarios" / "vehicles"
@@ -322,3 +323,32 @@ def load_vehicles(scenario, path: str | Path | None = None) -> Vehicles:
     if set(data) != {"vehicles"}:
         raise VehiclesError(f"vehicles {p}: expected one [vehicles] table, got {sorted(data) or 'nothing'}")
     return parse_vehicles(data["vehicles"]).check_team(scenario.team.followers)
+
+
+STREAM_BREAK_S = 1.0
+"""A gap this long ends a setpoint stream (PX4 fails safe after it); shorter ones are pauses [s]."""
+
+
+def stream_windows(times, ends=()) -> int | None:
+    """The fewest setpoints in any 1 s window of a stream, after each stream's first second.
+
+    A stream ends at a gap of ``STREAM_BREAK_S`` (the vehicle's failsafe owns it then) and where the
+    vehicle was commanded out of OFFBOARD (``ends``: a hand-back); shorter gaps are pauses, and count.
+    None if no stream lasted 2 s.
+    """
+    ts = np.asarray(times, dtype=np.float64)
+    if ts.size < 2:
+        return None
+    cut = np.diff(ts) >= STREAM_BREAK_S
+    for t in ends:
+        k = int(np.searchsorted(ts, t))
+        if 0 < k < ts.size:
+            cut[k - 1] = True
+    cuts = np.flatnonzero(cut) + 1
+    worst = None
+    for seg in np.split(ts, cuts):
+        starts = seg[(seg >= seg[0] + 1.0) & (seg + 1.0 <= seg[-1])]
+        if starts.size:
+            n = int((np.searchsorted(seg, starts + 1.0, side="left") - np.searchsorted(seg, starts)).min())
+            worst = n if worst is None else min(worst, n)
+    return worst

@@ -54,9 +54,10 @@ from itertools import combinations
 import numpy as np
 
 from protocol.transport import undeclare_all
+from protocol.vehicles import stream_windows
 from sim_server.world import inside_hull
 
-__all__ = ["SimVehicle", "MavlinkServer", "Injected", "hull_distance", "stream_windows"]
+__all__ = ["SimVehicle", "MavlinkServer", "Injected", "hull_distance"]
 
 # PX4 custom_mode: main mode << 16 | sub mode << 24
 _PX4_MAIN_POSCTL = 3
@@ -72,7 +73,6 @@ _HOLD_KP = 2.0  # [1/s^2] hold point stiffness
 _HOLD_KD = 2.5  # [1/s]
 _SETTLE_S = 5.0  # a fault's effects are measured until this long after it ended
 _FOREIGN_PERIOD_S = 0.2  # foreign heartbeats at 5 Hz: more than the vehicle's own
-_STREAM_BREAK_S = 1.0  # a gap this long ends a setpoint stream (PX4 fails safe after it); shorter ones are pauses
 _FIELDS = ("x", "y", "z", "vx", "vy", "vz")
 
 
@@ -105,31 +105,6 @@ def hull_distance(point, vertices) -> float:
         if min(signs) >= 0.0 or max(signs) <= 0.0:
             best = min(best, abs(h))
     return best
-
-
-def stream_windows(times, ends=()) -> int | None:
-    """The fewest setpoints in any 1 s window of a stream, after each stream's first second.
-
-    A stream ends at a gap of ``_STREAM_BREAK_S`` (the vehicle's failsafe owns it then) and where the
-    vehicle was commanded out of OFFBOARD (``ends``: a hand-back); shorter gaps are pauses, and count.
-    None if no stream lasted 2 s.
-    """
-    ts = np.asarray(times, dtype=np.float64)
-    if ts.size < 2:
-        return None
-    cut = np.diff(ts) >= _STREAM_BREAK_S
-    for t in ends:
-        k = int(np.searchsorted(ts, t))
-        if 0 < k < ts.size:
-            cut[k - 1] = True
-    cuts = np.flatnonzero(cut) + 1
-    worst = None
-    for seg in np.split(ts, cuts):
-        starts = seg[(seg >= seg[0] + 1.0) & (seg + 1.0 <= seg[-1])]
-        if starts.size:
-            n = int((np.searchsorted(seg, starts + 1.0, side="left") - np.searchsorted(seg, starts)).min())
-            worst = n if worst is None else min(worst, n)
-    return worst
 
 
 def _peer_pid(port: int) -> int | None:

@@ -613,7 +613,8 @@ def _mavproxy() -> str | None:
 
 
 def test_stream_windows_and_hull_distance():
-    from sim_server.mavlink_vehicles import hull_distance, stream_windows
+    from protocol.vehicles import stream_windows
+    from sim_server.mavlink_vehicles import hull_distance
 
     steady = np.arange(0.0, 5.0, 0.02)
     assert stream_windows(steady) == 50
@@ -840,12 +841,18 @@ def _safe_stream(run: _FlightRun, numbers: dict, *, relayed: tuple[int, ...] = (
     asserted at a load average <= RATE_LOAD_MAX (the 1- and 5-minute ones at the run's start and end)
     on the vehicles linked straight to their follower. ``relayed``: vehicles whose setpoints pass the
     test's relays (MAVProxy, the muting relay), processes of their own on these shared cores: their
-    rate is printed. Above that load, or relayed, the asserted bound is RATE_SANITY_HZ."""
+    rate is printed, and every follower's own sending rate (its report's) is asserted like a straight
+    vehicle's. Above that load, or relayed, the asserted bound is RATE_SANITY_HZ."""
     load = max(*getattr(run, "load_start", (0.0, 0.0))[:2], *os.getloadavg()[:2])
     rates = [v["setpoint_rate_min_1s_hz"] for v in run.summary["vehicles"]]
     numbers.update(load_average=load, rate_target_hz=RATE_HZ, rate_bound_hz=RATE_SANITY_HZ,
                    setpoint_rate_min_1s_hz=rates, relayed=list(relayed),
                    peak_setpoint_mps2=[v["peak_setpoint_mps2"] for v in run.summary["vehicles"]])
+    sent = {name: d.get("setpoint_rate_min_1s_hz") for name, d in run.done.items()}
+    numbers.update(sent_rate_min_1s_hz=sent)
+    for name, rate in sent.items():  # as each follower sent them, relayed or not
+        bound = RATE_HZ if load <= RATE_LOAD_MAX else RATE_SANITY_HZ
+        assert rate is None or rate >= bound, (name, rate, load)
     for k, v in enumerate(run.summary["vehicles"]):
         assert v["setpoints_rejected"] == {}, v  # no NaN/inf (wire.decode_setpoint refuses them), no other mask
         assert v["over_accel_limit"] == 0 and v["peak_setpoint_mps2"] <= LIMIT * (1 + 1e-6), v
@@ -853,8 +860,8 @@ def _safe_stream(run: _FlightRun, numbers: dict, *, relayed: tuple[int, ...] = (
         bound = RATE_HZ if load <= RATE_LOAD_MAX and k not in relayed else RATE_SANITY_HZ
         assert v["setpoint_rate_min_1s_hz"] is None or v["setpoint_rate_min_1s_hz"] >= bound, (v, load)
     assert run.summary["finite"] and run.summary["collisions"] == 0, _closest(run)
-    print(f"setpoint rate, worst 1 s window per vehicle: {rates} Hz (target {RATE_HZ:g} Hz at load <= "
-          f"{RATE_LOAD_MAX:g}, relayed {list(relayed)}), load average up to {load:.1f}")
+    print(f"setpoint rate, worst 1 s window per vehicle: {rates} Hz, as sent: {list(sent.values())} Hz (target "
+          f"{RATE_HZ:g} Hz at load <= {RATE_LOAD_MAX:g}; relayed {list(relayed)}), load average up to {load:.1f}")
 
 
 def _closest(run: _FlightRun) -> str:
@@ -1105,3 +1112,18 @@ def test_detections_from_the_vehicles_own_reports_filtered_by_d_r(tmp_path):
     assert summary["contained_from_s"] is not None and summary["collisions"] == 0, summary
     for v in summary["vehicles"]:
         assert v["setpoints_rejected"] == {} and v["setpoint_rate_hz"] >= 0.9 * summary["control_rate_hz"], v
+
+
+def test_a_brake_steps_away_from_a_neighbour_inside_the_detection_radius():
+    """safety.brake toward eq. (8)'s v_col: at rest next to a vehicle inside d_r, the brake pushes away
+    from it; with no detection it is the plain stop."""
+    from agents.tracking import repulsion, repulsive_velocity
+
+    sc = load_scenario("flight")
+    rep = repulsion(sc)[0]
+    p, other = np.zeros(3), np.array([[2 * sc.team.radius_m + 0.1, 0.0, 0.0]])
+    v_col = repulsive_velocity(p, other, rep)[0]
+    u = safety.brake((0.0, 0.0, 0.0), 0.5, 8.0, toward=v_col)
+    assert u[0] < 0.0 and u[1] == u[2] == 0.0  # away from the neighbour at +x
+    assert safety.brake((1.0, 0.0, 0.0), 0.5, 8.0) == safety.brake((1.0, 0.0, 0.0), 0.5, 8.0, toward=(0, 0, 0))
+    assert math.hypot(*safety.brake((0.0, 0.0, 0.0), 0.01, 8.0, toward=v_col)) <= 8.0 + 1e-12
