@@ -10,6 +10,7 @@ more) end the run with its outputs saved (docs/outcomes.md).
 from __future__ import annotations
 
 import datetime as _dt
+import sys
 from pathlib import Path
 
 from launch.analysis.verdict import apply_verdict, exit_code
@@ -137,6 +138,11 @@ def execute(*, command: str, scenario: str, engine: str = "inprocess", seed: int
             out.mkdir(parents=True, exist_ok=True)
         except OSError as err:
             raise ScenarioError(f"--out {out}: cannot make this folder: {err.strerror}") from None
+        from launch.bench.teams import write_scenario
+
+        write_scenario(sc, out / "scenario.toml")  # resolved: generated graphs and derived gains as run
+        for warning in sc.warnings:
+            print(f"corral: warning: {warning}", file=sys.stderr)
         if engine_name == "processes":
             from launch.engines.processes import LaunchOptions, new_run_id, run_processes
 

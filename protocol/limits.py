@@ -44,7 +44,7 @@ class WireLimits:
 
     @classmethod
     def from_scenario(cls, sc) -> "WireLimits":
-        extent = max(sc.leaders.waypoint_box_m, sc.followers.start_box_m) + sc.leaders.edge_m
+        extent = max(sc.leaders.waypoint_box_m, sc.followers.start_box_m) + 2.0 * sc.hull_circumradius_m
         init = sc.followers.initial_positions_m
         if init:
             extent = max(extent, max(abs(x) for row in init for x in row))

@@ -7,15 +7,19 @@ in the file are 1-based, as printed in the paper; in memory they are 0-based.
 
 from __future__ import annotations
 
+import copy
 import math
 import re
 import tomllib
-from collections import deque
+from functools import cached_property
 from pathlib import Path
 from typing import Annotated, Literal
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from protocol import formations
+from protocol.graphs import FOLLOWER_GRAPHS, LEADER_GRAPHS, follower_graph, graph_diameter, leader_graph, sampled_consensus
 from protocol.vehicles import Fault, Vehicles
 
 __all__ = [
@@ -54,22 +58,61 @@ class Team(_Section):
     followers: Annotated[int, Field(ge=1)]
     """N, the number of followers."""
     leaders: Annotated[int, Field(ge=1)]
-    """M, the number of leaders."""
+    """M, the number of leaders; follows from leaders.formation when left out."""
     radius_m: PosFloat
     """R, every agent's radius [m]."""
 
 
+class FollowerGraph(_Section):
+    """A generated G^f (protocol/graphs.py: follower_graph)."""
+
+    kind: Literal[FOLLOWER_GRAPHS]
+    degree: Annotated[int, Field(ge=2)] | None = None
+    """random_connected only: the maximum degree (fewer than degree + 1 followers end below it)."""
+    seed: Annotated[int, Field(ge=0)] = 0
+    """random_connected only; the run's seed does not change the graph."""
+
+
+class LeaderGraph(_Section):
+    """A generated G^l (protocol/graphs.py: leader_graph)."""
+
+    kind: Literal[LEADER_GRAPHS]
+    count: Annotated[int, Field(ge=1)] | None = None
+    """round_robin and random: the leaders each follower observes."""
+    seed: Annotated[int, Field(ge=0)] = 0
+    """random only."""
+
+
 class Graphs(_Section):
     follower_neighbors: list[list[int]]
-    """N_i^f for i = 1..N (1-based follower ids); G^f is undirected."""
+    """N_i^f for i = 1..N (1-based follower ids); G^f is undirected. Generated from follower_graph when
+    that is given (listed in the scenario's ``derived``)."""
     observed_leaders: list[list[int]]
-    """N_i^l for i = 1..N (1-based leader ids): the leaders follower i observes (G^l)."""
+    """N_i^l for i = 1..N (1-based leader ids): the leaders follower i observes (G^l). Generated from
+    leader_graph when that is given."""
+    follower_graph: FollowerGraph | None = None
+    leader_graph: LeaderGraph | None = None
 
 
 class Leaders(_Section):
-    formation: Literal["regular_tetrahedron"]
-    edge_m: PosFloat
-    """Edge of the rigid formation [m]."""
+    """The rigid formation (protocol/formations.py) and its centre's path.
+
+    Size: ``edge_m`` (regular solids) or ``inradius_m`` (any but explicit); with neither, the packing
+    rule sizes it (Scenario.packed_inradius_m, docs/discretization.md 'Team size and the hull')."""
+
+    formation: Literal[formations.FORMATIONS]
+    edge_m: PosFloat | None = None
+    """Edge of a regular tetrahedron, cube or octahedron [m]."""
+    inradius_m: PosFloat | None = None
+    """Depth of the formation's centre in its hull [m] (the inradius of a regular solid)."""
+    count: Annotated[int, Field(ge=4)] | None = None
+    """random only: M, the number of leaders."""
+    seed: Annotated[int, Field(ge=0)] = 0
+    """random only: the draw of the points."""
+    roundness: Annotated[float, Field(gt=0, le=0.5, allow_inf_nan=False)] = 0.3
+    """random only: the centre's depth over the largest centre-vertex distance is at least this."""
+    coordinates_m: list[tuple[Finite, Finite, Finite]] | None = None
+    """explicit only: the leaders' positions about the formation's centre [m] (shifted to their centroid)."""
     waypoints: Annotated[int, Field(ge=3)]
     """Random points the formation centre's periodic cubic spline passes through."""
     waypoint_box_m: PosFloat
@@ -176,9 +219,10 @@ class Run(_Section):
 
 
 class Validation(_Section):
-    accept: list[Literal["theorem1_kr_gt_lambda", "control_rate_below_minimum"]] = []
-    """Theorem conditions this scenario knowingly violates (e.g. Table 1 has k_r = lambda), or a
-    control rate below :attr:`Scenario.min_control_rate_hz` (to study the loop failing)."""
+    accept: list[Literal["theorem1_kr_gt_lambda", "control_rate_below_minimum", "sampled_consensus_gap"]] = []
+    """Theorem conditions this scenario knowingly violates (e.g. Table 1 has k_r = lambda), a
+    control rate below :attr:`Scenario.min_control_rate_hz`, or a G^f whose sampled consensus holds an
+    edge past its funnel (:attr:`Scenario.sampled_consensus_ratio`): to study the loop failing."""
 
 
 class Controller(_Section):
@@ -239,6 +283,48 @@ class Scenario(_Section):
     """Real-time flight's vehicle links and limits (protocol/vehicles.py, docs/flight.md); lockstep runs ignore it."""
     faults: list[Fault] = []
     """Faults the MAVLink vehicle simulator injects (protocol/vehicles.py, docs/flight.md); others ignore them."""
+    derived: list[str] = []
+    """The fields the validator filled in (generated graphs, M from the formation, defaults derived from
+    the graph): written out with the scenario so it reads back equal, and derived again when read."""
+
+    @model_validator(mode="before")
+    @classmethod
+    def _resolve(cls, data):
+        """Fill in what generators and graph quantities give (the names go to ``derived``)."""
+        if not isinstance(data, dict):
+            return data
+        data = copy.deepcopy(data)
+        again = data.pop("derived", [])
+        if not isinstance(again, list) or not all(isinstance(k, str) and k in _DERIVABLE for k in again):
+            raise ValueError(f"derived: a list of {', '.join(_DERIVABLE)} (the fields the validator fills in)")
+        for dotted in again:
+            _pop(data, dotted)
+        filled = []
+        team, graphs, leaders = (data.get(k) for k in ("team", "graphs", "leaders"))
+        if isinstance(team, dict) and isinstance(leaders, dict) and "leaders" not in team:
+            m = _formation_size(leaders)
+            if m is not None:
+                team["leaders"] = m
+                filled.append("team.leaders")
+        n = team.get("followers") if isinstance(team, dict) else None
+        m = team.get("leaders") if isinstance(team, dict) else None
+        if isinstance(graphs, dict) and isinstance(n, int) and n >= 1:
+            for spec_key, list_key, make in (("follower_graph", "follower_neighbors", _make_follower_graph),
+                                             ("leader_graph", "observed_leaders", _make_leader_graph)):
+                spec = graphs.get(spec_key)
+                if spec is None:
+                    continue
+                if list_key in graphs:
+                    raise ValueError(f"graphs.{list_key}: give either graphs.{spec_key} or the explicit lists, not both")
+                rows = make(spec, n, m)
+                if rows is not None:
+                    graphs[list_key] = [[j + 1 for j in row] for row in rows]
+                    filled.append(f"graphs.{list_key}")
+        cyber = data.get("cyber")
+        if isinstance(cyber, dict) and "rho_inf" not in cyber:
+            filled += _derive_cyber(data, cyber, filled)
+        data["derived"] = filled
+        return data
 
     @model_validator(mode="after")
     def _check(self) -> "Scenario":
@@ -286,16 +372,8 @@ class Scenario(_Section):
                     raise ValueError(f"graphs.observed_leaders[{i}]: leader {j} is not in 1..{m}")
             if len(set(row)) != len(row):
                 raise ValueError(f"graphs.observed_leaders[{i}]: repeated leader")
-        if self.leaders.formation == "regular_tetrahedron" and m != 4:
-            raise ValueError(f"team.leaders: a regular_tetrahedron formation has 4 leaders, not {m}")
-        two_r = 2 * self.team.radius_m
-        inradius = self.leaders.edge_m / (2 * math.sqrt(6))  # of the regular tetrahedron
-        if inradius <= two_r:
-            raise ValueError(
-                f"leaders.edge_m: the hull's inradius {inradius:.3g} m (edge {self.leaders.edge_m:g} m) must exceed "
-                f"2R = {two_r:g} m, to hold a follower a body's width inside every face (leaders closer than 2R "
-                "would touch)")
-        gap = two_r + self.followers.start_clearance_m
+        self._check_formation()
+        gap = 2 * self.team.radius_m + self.followers.start_clearance_m
         if n > 1 and init is None and gap >= 2 * math.sqrt(3) * self.followers.start_box_m:
             raise ValueError(
                 f"followers.start_clearance_m: two followers cannot start {gap:g} m apart in a box of diagonal "
@@ -307,6 +385,17 @@ class Scenario(_Section):
                 f"run.control_rate_hz: {rate:g} Hz cannot hold the funnels; the sampled loop needs more than "
                 f"{self.min_control_rate_hz:.4g} Hz = max(k_d / (2 rho_d_inf), sqrt(3) d_max / rho_v_inf) "
                 "(docs/discretization.md, 'The slowest control rate'; list 'control_rate_below_minimum' in "
+                "validation.accept to run it anyway)")
+        ratio = self.sampled_consensus_ratio
+        if (self.controller.kind == "proposed" and ratio >= self.numerics.funnel_ratio_max
+                and "sampled_consensus_gap" not in self.validation.accept):
+            rho, k = self.derived_consensus_floor()
+            raise ValueError(
+                f"cyber.rho_inf: on this G^f the sampled eq. (2) holds an edge at {ratio:.3g} rho_inf in steady state "
+                f"(the node drift h k_r = {self.dt * self.cyber.k_r:.3g} against edges that close at most "
+                f"1/(2 max degree) of a gap per step): a consensus breach every step; rho_inf = {rho:.3g} m with "
+                f"k = {k:.3g} holds it at {CONSENSUS_RATIO_TARGET:g} (leave cyber.rho_inf and cyber.k out to derive "
+                "them; docs/discretization.md, 'Beyond the paper's graph'; list 'sampled_consensus_gap' in "
                 "validation.accept to run it anyway)")
         if self.cyber.k_r <= self.cyber.lambda_ and "theorem1_kr_gt_lambda" not in self.validation.accept:
             raise ValueError(
@@ -333,6 +422,173 @@ class Scenario(_Section):
         if self.sensing.leader_filter.kind == "complementary" and self.sensing.leader_velocity != "measured":
             raise ValueError("sensing.leader_filter.kind: 'complementary' needs sensing.leader_velocity = 'measured'")
         return self
+
+    def _check_formation(self) -> None:
+        """leaders.*: the fields each formation takes, M, and the hull's size against the team."""
+        lc, m = self.leaders, self.team.leaders
+        kind = lc.formation
+        for name, kinds in (("edge_m", ("regular_tetrahedron", "cube", "octahedron")), ("count", ("random",)),
+                            ("coordinates_m", ("explicit",)),
+                            ("inradius_m", ("regular_tetrahedron", "cube", "octahedron", "random"))):
+            if getattr(lc, name) is not None and kind not in kinds:
+                raise ValueError(f"leaders.{name}: a {kind} formation does not take it (only {', '.join(kinds)})")
+        if lc.edge_m is not None and lc.inradius_m is not None:
+            raise ValueError("leaders.inradius_m: give either leaders.edge_m or leaders.inradius_m, not both")
+        if kind == "random" and lc.count is None:
+            raise ValueError("leaders.count: a random formation needs its number of leaders")
+        if kind == "explicit" and lc.coordinates_m is None:
+            raise ValueError("leaders.coordinates_m: an explicit formation needs the leaders' coordinates")
+        size = _formation_size(lc.model_dump())
+        if size != m:
+            raise ValueError(f"team.leaders: a {kind} formation has {size} leaders, not {m}")
+        try:
+            faces = self.hull_faces
+        except ValueError as err:
+            raise ValueError(f"leaders.{'coordinates_m' if kind == 'explicit' else 'formation'}: {err}") from None
+        two_r = 2 * self.team.radius_m
+        inradius = self.hull_inradius_m
+        if inradius <= two_r:
+            field = next(f for f in ("edge_m", "inradius_m", "coordinates_m", "formation") if getattr(lc, f) is not None)
+            raise ValueError(
+                f"leaders.{field}: the hull's inradius {inradius:.3g} m{f' (edge {lc.edge_m:g} m)' if lc.edge_m else ''} "
+                f"must exceed 2R = {two_r:g} m, to hold a follower a body's width inside every face (leaders closer "
+                "than 2R would touch)")
+        depth = formations.depth(self.consensus_offset_m, faces)
+        if depth <= 0.0:
+            raise ValueError(f"graphs.observed_leaders: the consensus point (Theorem 1: the mean of the followers' "
+                             f"leader averages) lies {-depth:.3g} m outside the hull: no follower can be contained")
+        fit = self.team_fit_bound
+        if self.team.followers > fit:
+            raise ValueError(
+                f"team.followers: {self.team.followers} bodies of radius R = {self.team.radius_m:g} m cannot have their "
+                f"centres inside this hull (circumradius {self.hull_circumradius_m:.3g} m): at most {fit} fit "
+                "(Kepler's density pi/sqrt 18 in a ball of radius circumradius + R)")
+
+    # ---- what the sampled loop needs from the graph ------------------------
+    def sampled_consensus_of(self, offsets: np.ndarray, stiffness: float | None = None) -> np.ndarray:
+        """p_i^d - mean of the leader averages in the sampled steady state for leaders at ``offsets`` about
+        the formation centre, (N, 3) [m] (protocol.graphs.sampled_consensus); ``stiffness`` h k / rho_inf^2
+        defaults to the scenario's."""
+        z = np.array([offsets[s].mean(axis=0) for s in self.leader_sets])
+        cy = self.cyber
+        stiffness = self.dt * cy.k / cy.rho_inf ** 2 if stiffness is None else stiffness
+        return sampled_consensus(self.neighbors, z, self.dt * cy.k_r, stiffness)
+
+    def edge_gap_m(self, p: np.ndarray) -> float:
+        """Largest |p_a - p_b| per axis over the edges of G^f [m]."""
+        return max((float(np.abs(p[a] - p[b]).max()) for a, b in self.edges), default=0.0)
+
+    @cached_property
+    def steady_consensus(self) -> np.ndarray:
+        """sampled_consensus_of(leader_offsets), (N, 3) [m]."""
+        return self.sampled_consensus_of(self.leader_offsets)
+
+    @property
+    def sampled_consensus_ratio(self) -> float:
+        """The steady state's largest edge gap over rho_inf: at funnel_ratio_max or past it every step
+        breaches. Exact for stiff edges (h k / rho_inf^2 >> 1, Table 1's is 40), an upper bound for soft ones
+        (the barrier pulls harder than the linearised edge)."""
+        return self.edge_gap_m(self.steady_consensus) / self.cyber.rho_inf
+
+    @property
+    def sampled_estimate_error_m(self) -> float:
+        """max_i ||p_i^d - mean of the leader averages|| in the sampled steady state [m] (Theorem 1's error)."""
+        return float(np.linalg.norm(self.steady_consensus, axis=1).max())
+
+    def derived_consensus_floor(self) -> tuple[float, float]:
+        """(rho_inf [m], k) that hold the steady-state edge gap at CONSENSUS_RATIO_TARGET of rho_inf with
+        Table 1's edge stiffness h k / rho_inf^2: rho_inf = max(Table 1's, gap / target), k = Table 1's k
+        (rho_inf / Table 1's rho_inf)^2. At a fixed stiffness the gap does not depend on rho_inf. Every edge
+        within rho_inf / 2 per axis puts every estimate within Diam rho_inf / 2 per axis of every other, so
+        of their mean: Theorem 1's bound sqrt(3)/2 rho_inf Diam (docs/discretization.md)."""
+        p = self.sampled_consensus_of(self.leader_offsets, self.dt * PAPER_K / PAPER_RHO_INF ** 2)
+        rho = max(PAPER_RHO_INF, self.edge_gap_m(p) / CONSENSUS_RATIO_TARGET)
+        return rho, PAPER_K * (rho / PAPER_RHO_INF) ** 2
+
+    @property
+    def warnings(self) -> list[str]:
+        """What the derived quantities say this scenario will likely not hold, each naming its field."""
+        out = []
+        if self.controller.kind == "proposed" and self.sampled_estimate_error_m > self.theorem1_bound_m > 0:
+            out.append(f"cyber.rho_inf: the sampled steady state puts an estimate {self.sampled_estimate_error_m:.3g} m "
+                       f"from the target, past Theorem 1's bound {self.theorem1_bound_m:.3g} m")
+        need = formations.cluster_radius(self.team.followers, self.sensing.detection_radius_m)
+        spread = self.sampled_estimate_error_m
+        if self.consensus_depth_m < need + spread:
+            out.append(f"leaders: the consensus point lies {self.consensus_depth_m:.3g} m inside the hull; "
+                       f"{self.team.followers} followers held d_r = {self.sensing.detection_radius_m:g} m apart reach "
+                       f"{need:.3g} m from their estimates (the packing rule), which spread {spread:.3g} m: some may "
+                       "stay outside")
+        return out
+
+    # ---- the formation, derived -------------------------------------------
+    @cached_property
+    def leader_offsets(self) -> np.ndarray:
+        """Leader j's position minus the formation centre, (M, 3) [m; world] (protocol/formations.py)."""
+        lc = self.leaders
+        if lc.formation == "explicit":
+            c = np.array(lc.coordinates_m, dtype=np.float64)
+            return c - c.mean(axis=0)
+        if lc.formation == "regular_tetrahedron" and lc.edge_m is not None:
+            return formations.tetrahedron_offsets(lc.edge_m)  # as it always was: the digests depend on it
+        unit = formations.unit_offsets(lc.formation, count=lc.count or 0, seed=lc.seed, roundness=lc.roundness)
+        if lc.edge_m is not None:
+            return unit * (lc.edge_m / formations.edge_per_inradius(lc.formation))
+        return unit * (lc.inradius_m if lc.inradius_m is not None else self.packed_inradius_m(unit))
+
+    def packed_inradius_m(self, unit: np.ndarray) -> float:
+        """The packing rule's size [m] for a formation of shape ``unit`` (inradius 1): every estimate
+        p_i^d (the consensus point, give or take the sampled steady state's spread, which grows with the
+        formation) must lie at least cluster_radius(N, d_r) + R inside every face, and the hull's inradius
+        must be at least 3R (2R keeps leaders off the followers at the faces, R more for motion)."""
+        r = self.team.radius_m
+        need = max(formations.cluster_radius(self.team.followers, self.sensing.detection_radius_m) + r, 3.0 * r)
+        depth = formations.depth(self.leader_weights @ unit, formations.halfspaces(unit))
+        spread = float(np.linalg.norm(self.sampled_consensus_of(unit), axis=1).max())
+        if depth <= spread:
+            raise ValueError(f"leaders.formation: the sampled estimates spread {spread:.3g} x the formation's inradius "
+                             f"round a consensus point only {depth:.3g} x it deep: no size holds them inside")
+        return need / (depth - spread)
+
+    @cached_property
+    def leader_weights(self) -> np.ndarray:
+        """w_j = (1/N) sum_i [j in N_i^l] / |N_i^l|: the consensus point is sum_j w_j p_j^l (Theorem 1)."""
+        w = np.zeros(self.team.leaders)
+        for s in self.leader_sets:
+            w[s] += 1.0 / (len(s) * self.team.followers)
+        return w
+
+    @cached_property
+    def hull_faces(self) -> np.ndarray:
+        """The hull's faces about the formation centre, (F, 4): n . x + c < 0 inside (formations.halfspaces)."""
+        return formations.halfspaces(self.leader_offsets)
+
+    @property
+    def hull_inradius_m(self) -> float:
+        """Depth of the formation centre in its hull [m]: the inradius of a regular solid."""
+        return formations.depth(np.zeros(3), self.hull_faces)
+
+    @property
+    def hull_circumradius_m(self) -> float:
+        """Largest distance of a leader from the formation centre [m]."""
+        return float(np.linalg.norm(self.leader_offsets, axis=1).max())
+
+    @property
+    def consensus_offset_m(self) -> np.ndarray:
+        """Where Theorem 1's consensus point sits relative to the formation centre, (3,) [m]."""
+        return self.leader_weights @ self.leader_offsets
+
+    @property
+    def consensus_depth_m(self) -> float:
+        """Distance of the consensus point to the nearest face of the hull [m]."""
+        return formations.depth(self.consensus_offset_m, self.hull_faces)
+
+    @property
+    def team_fit_bound(self) -> int:
+        """The most bodies of radius R whose centres the hull can hold: pi/sqrt(18) ((rho + R)/R)^3 (rho the
+        circumradius): a necessary bound (refused past it), far above what eq. (8)'s spacing allows."""
+        r = self.team.radius_m
+        return int(math.pi / math.sqrt(18.0) * ((self.hull_circumradius_m + r) / r) ** 3)
 
     # ---- derived, 0-based -------------------------------------------------
     @property
@@ -392,27 +648,87 @@ class Scenario(_Section):
             if leaf not in node:
                 raise ScenarioError(f"{dotted}: no such field")
             node[leaf] = value
+        # a field set here is the caller's, no longer derived (the rest is derived again)
+        data["derived"] = [k for k in data["derived"] if k not in changes]
         return parse_scenario(data)
 
 
-def graph_diameter(neighbors: list[list[int]]) -> int | None:
-    """Longest shortest path (in edges) of an undirected graph; None if disconnected."""
-    n = len(neighbors)
-    best = 0
-    for s in range(n):
-        dist = [-1] * n
-        dist[s] = 0
-        q = deque([s])
-        while q:
-            a = q.popleft()
-            for b in neighbors[a]:
-                if dist[b] < 0:
-                    dist[b] = dist[a] + 1
-                    q.append(b)
-        if min(dist) < 0:
-            return None
-        best = max(best, max(dist))
-    return best
+_DERIVABLE = ("team.leaders", "graphs.follower_neighbors", "graphs.observed_leaders", "cyber.rho_inf", "cyber.k")
+"""What the validator may fill in (Scenario.derived)."""
+
+PAPER_RHO_INF = 0.01
+"""Table 1's rho_inf [m]: a derived rho_inf is never below it."""
+PAPER_K = 4.0
+"""Table 1's k: a derived k keeps Table 1's edge stiffness k / rho_inf^2."""
+CONSENSUS_RATIO_TARGET = 0.5
+"""The derived rho_inf holds the sampled steady-state edge gap at this fraction of it: the 1/2 that turns
+edge funnels into Theorem 1's bound (Scenario.derived_consensus_floor; paper-tuned sits at 0.82)."""
+
+
+def _derive_cyber(data: dict, cyber: dict, filled: list[str]) -> list[str]:
+    """cyber.rho_inf (and k, when also left out) from the graph: validate once at Table 1's values, then
+    take Scenario.derived_consensus_floor. Returns the names filled in."""
+    trial = copy.deepcopy(data)
+    trial["derived"] = list(filled)
+    trial["cyber"] = {**cyber, "rho_inf": PAPER_RHO_INF, "k": cyber.get("k", PAPER_K)}
+    trial.setdefault("validation", {})
+    trial["validation"] = {**trial["validation"], "accept": list(trial["validation"].get("accept", []))
+                           + ["sampled_consensus_gap"]} if isinstance(trial["validation"], dict) else trial["validation"]
+    try:
+        rho, k = Scenario.model_validate(trial).derived_consensus_floor()
+    except ValidationError as err:
+        raise ValueError(_format(err)) from None
+    cyber["rho_inf"] = rho
+    mine = ["cyber.rho_inf"]
+    if "k" not in cyber:
+        cyber["k"] = k
+        mine.append("cyber.k")
+    return mine
+
+
+def _pop(data: dict, dotted: str) -> None:
+    *parents, leaf = dotted.split(".")
+    for p in parents:
+        data = data.get(p) if isinstance(data, dict) else None
+    if isinstance(data, dict):
+        data.pop(leaf, None)
+
+
+def _formation_size(leaders: dict) -> int | None:
+    """M for a raw leaders table, None when it cannot tell (the model's validation reports why)."""
+    kind = leaders.get("formation")
+    if kind in ("regular_tetrahedron", "cube", "octahedron"):
+        return {"regular_tetrahedron": 4, "cube": 8, "octahedron": 6}[kind]
+    if kind == "random" and isinstance(leaders.get("count"), int):
+        return leaders["count"]
+    if kind == "explicit" and isinstance(leaders.get("coordinates_m"), list):
+        return len(leaders["coordinates_m"])
+    return None
+
+
+def _spec(model, spec, where: str):
+    try:
+        return model.model_validate(spec)
+    except ValidationError as err:
+        raise ValueError(f"{where}.{_format(err)}") from None
+
+
+def _make_follower_graph(spec, n: int, m) -> list[list[int]]:
+    g = _spec(FollowerGraph, spec, "graphs.follower_graph")
+    if (g.degree is not None) != (g.kind == "random_connected"):
+        raise ValueError("graphs.follower_graph.degree: random_connected needs it, the other kinds take none")
+    return follower_graph(g.kind, n, degree=g.degree, seed=g.seed)
+
+
+def _make_leader_graph(spec, n: int, m) -> list[list[int]] | None:
+    g = _spec(LeaderGraph, spec, "graphs.leader_graph")
+    if not isinstance(m, int) or m < 1:
+        return None
+    if (g.count is None) != (g.kind == "all"):
+        raise ValueError("graphs.leader_graph.count: round_robin and random need it, all takes none")
+    if g.count is not None and g.count > m:
+        raise ValueError(f"graphs.leader_graph.count: {g.count} exceeds the formation's {m} leaders")
+    return leader_graph(g.kind, n, m, count=g.count, seed=g.seed)
 
 
 _REMOVED = {"numerics.consensus_substeps": "no longer a setting: one consensus exchange per control step "
@@ -439,11 +755,10 @@ def parse_scenario(data: dict) -> Scenario:
     dist = data.get("disturbance")
     if isinstance(dist, dict):
         data["disturbance"] = {k: tuple(v) if isinstance(v, list) else v for k, v in dist.items()}
-    fol = data.get("followers")
-    if isinstance(fol, dict) and isinstance(fol.get("initial_positions_m"), list):
-        fol = dict(fol)
-        fol["initial_positions_m"] = [tuple(r) if isinstance(r, list) else r for r in fol["initial_positions_m"]]
-        data["followers"] = fol
+    for section, key in (("followers", "initial_positions_m"), ("leaders", "coordinates_m")):
+        table = data.get(section)
+        if isinstance(table, dict) and isinstance(table.get(key), list):
+            data[section] = {**table, key: [tuple(r) if isinstance(r, list) else r for r in table[key]]}
     try:
         return Scenario.model_validate(data)
     except ValidationError as err:

@@ -12,6 +12,7 @@ import math
 import numpy as np
 from scipy.interpolate import CubicSpline
 
+from protocol.formations import halfspaces, tetrahedron_offsets
 from protocol.messages import FollowerObservation, TeamObservation, mavlink_float
 from protocol.scenario import Scenario
 
@@ -35,23 +36,8 @@ _NOISE_BLOCK = 1024  # leader-noise samples drawn per follower per refill
 _LEADER_BLOCK = 1024
 
 
-def tetrahedron_offsets(edge: float) -> np.ndarray:
-    """Vertices of a regular tetrahedron of edge `edge` [m] about its centroid, (4, 3) [m; world].
-
-    Fixed orientation: leader 0 is the apex straight up (+z), leaders 1..3 the
-    horizontal base, leader 1 on +x. Circumradius edge*sqrt(6)/4.
-    """
-    r = edge * math.sqrt(6.0) / 4.0
-    rho = edge / math.sqrt(3.0)  # base circumradius
-    ang = np.array([0.0, 2.0 * math.pi / 3.0, 4.0 * math.pi / 3.0])
-    base = np.column_stack([rho * np.cos(ang), rho * np.sin(ang), np.full(3, -r / 3.0)])
-    off = np.vstack([[0.0, 0.0, r], base])
-    # Remove the ~1e-16 rounding residue so the centroid is the centre exactly.
-    return off - off.mean(axis=0)
-
-
 class LeaderTrajectory:
-    """The leaders: a rigid regular tetrahedron whose centre follows a closed cubic spline.
+    """The leaders: a rigid formation (Scenario.leader_offsets) whose centre follows a closed cubic spline.
 
     The centre passes through `leaders.waypoints` points uniform in [-b, b]^3
     (b = leaders.waypoint_box_m) at equally spaced times over one period
@@ -68,7 +54,7 @@ class LeaderTrajectory:
         knots = np.linspace(0.0, self.period, lc.waypoints + 1)
         # Periodic boundary conditions need the first point repeated at the end.
         self.spline = CubicSpline(knots, np.vstack([pts, pts[:1]]), axis=0, bc_type="periodic")
-        self.offsets = tetrahedron_offsets(lc.edge_m)
+        self.offsets = np.array(scenario.leader_offsets)
         """Leader j's position minus the centre, (M, 3) [m; world]; constant (no rotation)."""
         self.count = self.offsets.shape[0]
 
@@ -203,14 +189,22 @@ def pairwise_min_distance(followers: np.ndarray, leaders: np.ndarray) -> tuple[f
 
 
 def inside_hull(points: np.ndarray, vertices: np.ndarray) -> np.ndarray:
-    """Which points lie strictly inside the tetrahedron `vertices` (4, 3): bool (K,).
+    """Which points lie strictly inside the convex hull of `vertices` (M, 3), M >= 4: bool (K,).
 
-    Barycentric coordinates, all > 0. Points on a face count as outside.
+    A tetrahedron by barycentric coordinates, all > 0; more vertices by the hull's faces
+    (protocol.formations.halfspaces). Points on a face count as outside. A flat hull raises
+    np.linalg.LinAlgError (it has no interior).
     """
     p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     v = np.asarray(vertices, dtype=np.float64)
-    if v.shape != (4, 3):
-        raise ValueError(f"inside_hull: vertices must be (4, 3), got {v.shape}")
+    if v.ndim != 2 or v.shape[1] != 3 or v.shape[0] < 4:
+        raise ValueError(f"inside_hull: vertices must be (M >= 4, 3), got {v.shape}")
+    if v.shape[0] > 4:
+        try:
+            faces = halfspaces(v)
+        except ValueError as err:
+            raise np.linalg.LinAlgError(str(err)) from None
+        return np.all(p @ faces[:, :3].T + faces[:, 3] < 0.0, axis=1)
     basis = (v[:3] - v[3]).T  # columns v0-v3, v1-v3, v2-v3
     lam = np.linalg.solve(basis, (p - v[3]).T).T  # (K, 3)
     lam4 = 1.0 - lam.sum(axis=1)

@@ -34,7 +34,6 @@ import numpy as np
 from agents.baselines import check_exponent_condition
 from launch.analysis.outputs import clean_json, write_outputs
 from protocol.scenario import ScenarioError, load_scenario
-from sim_server.world import hull_inradius
 
 __all__ = ["main", "VARIANTS", "run_variant", "compare", "aggregate", "render_markdown", "DEFAULT_SINGULAR_ACCEL"]
 
@@ -429,7 +428,7 @@ def compare(scenario, *, seeds: list[int], out: Path, variants: list[str] | None
     first = {m["variant"]: (m, s) for m, s in done if m["seed"] == seeds[0]}
     consts = {"radius_m": scenario.team.radius_m, "two_r_m": 2.0 * scenario.team.radius_m,
               "detection_radius_m": scenario.sensing.detection_radius_m,
-              "inradius_m": hull_inradius(scenario.leaders.edge_m)}
+              "inradius_m": scenario.hull_inradius_m}
     result = {
         "meta": {"command": command, "scenario": scenario.name, "seeds": list(seeds),
                  "duration_s": scenario.run.duration_s, "control_rate_hz": scenario.run.control_rate_hz,

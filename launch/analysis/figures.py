@@ -95,7 +95,7 @@ def run_constants(summary: dict, *, radius_m: float | None = None, inradius_m: f
     if inradius_m is None:
         inradius_m = summary.get("hull_inradius_m")
         if inradius_m is None:
-            inradius_m = sc.leaders.edge_m / (2.0 * math.sqrt(6.0)) if sc is not None else math.nan
+            inradius_m = sc.hull_inradius_m if sc is not None else math.nan
     return {"radius_m": float(radius_m), "two_r_m": 2.0 * float(radius_m), "inradius_m": float(inradius_m)}
 
 

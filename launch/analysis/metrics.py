@@ -11,8 +11,9 @@ import math
 
 import numpy as np
 
+from protocol.formations import halfspaces
 from protocol.messages import TeamStatus
-from sim_server.world import hull_centre, hull_inradius, inside_hull
+from sim_server.world import hull_centre, inside_hull
 
 __all__ = ["Recorder", "SUMMARY_KEYS", "true_estimate_target", "estimate_target"]
 
@@ -104,6 +105,20 @@ def _inside_tetrahedra(P: np.ndarray, V: np.ndarray) -> tuple[np.ndarray, np.nda
     lam = (q[..., 0] + q[..., 1] + q[..., 2]) / det[:, None, None]
     l0, l1, l2 = lam[..., 0], lam[..., 1], lam[..., 2]
     return (l0 > 0.0) & (l1 > 0.0) & (l2 > 0.0) & (1.0 - (l0 + l1 + l2) > 0.0), det
+
+
+def _inside_translated_hull(P: np.ndarray, L: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per sample, which followers lie strictly inside the hull of L (B, M, 3): (B, N) bool, and (B,) whether
+    the sample's hull is the first one's translated (the flags mean nothing elsewhere: the caller asks
+    inside_hull). The leaders translate rigidly, so one hull's faces serve the whole batch."""
+    c = L.mean(axis=1, keepdims=True)
+    shape = L - c
+    same = np.all(np.abs(shape - shape[:1]) <= 1e-9 * (1.0 + np.abs(shape[:1])), axis=(1, 2))
+    try:
+        faces = halfspaces(shape[0])
+    except ValueError:
+        return np.zeros(P.shape[:2], dtype=bool), np.zeros(P.shape[0], dtype=bool)
+    return np.all((P - c) @ faces[:, :3].T + faces[:, 3] < 0.0, axis=2), same
 
 
 def true_estimate_target(scenario, leaders: np.ndarray) -> np.ndarray:
@@ -263,8 +278,8 @@ class Recorder:
                 inside, det = _inside_tetrahedra(P, L)
                 redo = np.flatnonzero(~ok | (det == 0.0))
             else:
-                inside = np.zeros((f, self.n), dtype=bool)
-                redo = np.arange(f)
+                inside, same = _inside_translated_hull(P, L)
+                redo = np.flatnonzero(~ok | ~same)
             for b in redo.tolist():
                 if not ok[b]:
                     mff[b], mfl[b] = _min_distances_np(P[b], L[b])
@@ -379,7 +394,7 @@ class Recorder:
             "tail_from_s": self.tail_from_s,
             "estimate_error_tail_m": known("estimate_error_tail_m", self.error_tail),
             "theorem1_bound_m": sc.theorem1_bound_m,
-            "hull_inradius_m": hull_inradius(sc.leaders.edge_m),
+            "hull_inradius_m": sc.hull_inradius_m,
             **{key: known(key, int(counters.get(key, 0))) for key in _BREACHES},
             "contacts": int(counters.get("contacts", 0)),
             "nonfinite_commands": int(counters.get("nonfinite_commands", 0)),

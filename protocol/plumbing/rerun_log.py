@@ -143,7 +143,7 @@ def _whole_run(duration_s: float) -> dict:
 def _eye(scenario) -> rrb.EyeControls3D:
     """The 3D eye follows the hull's centre (the formation moves over the whole leader path), from
     above one side at a distance of about two hull edges: close enough to read the followers' labels."""
-    edge = scenario.leaders.edge_m
+    edge = 4.0 / math.sqrt(6.0) * scenario.hull_circumradius_m  # the edge of a regular tetrahedron that wide
     return rrb.EyeControls3D(tracking_entity=Paths.CENTRE, look_target=[0.0, 0.0, 0.0],
                              position=[1.1 * edge, -1.1 * edge, 0.8 * edge])
 
@@ -279,7 +279,7 @@ class WorldLogger:
         self.two_r = 2.0 * self.radius
         self.d_r = scenario.sensing.detection_radius_m
         self.near = self.two_r + (self.radius if near_miss_gap_m is None else near_miss_gap_m)
-        self.inradius = scenario.leaders.edge_m / (2.0 * math.sqrt(6.0))  # regular tetrahedron
+        self.inradius = scenario.hull_inradius_m
         self.every = scenario.run.decimation(log_rate_hz)
         log_rate = scenario.run.control_rate_hz / self.every
         self.trail_stride = max(1, int(round(log_rate / trail_rate_hz)))

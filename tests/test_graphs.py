@@ -1,0 +1,203 @@
+"""Teams and graphs as data: the generators of G^f and G^l, the leader formations and their packing rule,
+what the sampled eq. (2) needs from the graph (protocol/graphs.py, protocol/formations.py,
+protocol/scenario.py), and a few closed loops on the generated families."""
+
+from __future__ import annotations
+
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from launch.analysis.verdict import apply_verdict
+from launch.bench.teams import write_scenario
+from launch.engines.inprocess import run_inprocess
+from protocol import formations
+from protocol.graphs import follower_graph, graph_diameter, leader_graph, max_degree
+from protocol.scenario import CONSENSUS_RATIO_TARGET, ScenarioError, load_scenario
+from sim_server.world import World, inside_hull
+
+ROOT = Path(__file__).resolve().parent.parent
+FAMILIES = ROOT / "scenarios" / "families"
+
+
+def _undirected(rows):
+    return all(i in rows[j] for i, row in enumerate(rows) for j in row) and all(i not in row for i, row in enumerate(rows))
+
+
+# ---- G^f ---------------------------------------------------------------------------------------
+@pytest.mark.parametrize("n", [2, 3, 5, 10, 20])
+def test_the_regular_families_have_their_degrees_and_diameters(n):
+    expect = {"path": (n - 1, 2 if n > 2 else 1), "ring": (n // 2, 2 if n > 2 else 1),
+              "star": (min(2, n - 1), n - 1), "complete": (1, n - 1)}
+    for kind, (diam, deg) in expect.items():
+        g = follower_graph(kind, n)
+        assert _undirected(g), kind
+        assert graph_diameter(g) == diam and max_degree(g) == deg, kind
+    assert sum(map(len, follower_graph("ring", n))) == 2 * (n if n > 2 else 1)
+    assert sum(map(len, follower_graph("path", n))) == 2 * (n - 1)
+
+
+@pytest.mark.parametrize("n,degree", [(5, 3), (10, 3), (20, 3), (20, 4), (50, 3), (7, 2), (6, 5), (1000, 3)])
+def test_random_connected_is_connected_of_max_degree_and_nearly_regular(n, degree):
+    for seed in (1, 2, 3):
+        g = follower_graph("random_connected", n, degree=degree, seed=seed)
+        assert _undirected(g)
+        assert graph_diameter(g) is not None  # connected: Assumption 1
+        assert max_degree(g) == min(degree, n - 1)
+        short = [i for i, row in enumerate(g) if len(row) < degree]
+        assert len(short) <= degree  # the followers left below the degree are pairwise adjacent
+        assert all(b in g[a] for a in short for b in short if a != b)
+        assert g == follower_graph("random_connected", n, degree=degree, seed=seed)  # a seed fixes the graph
+    graphs = {str(follower_graph("random_connected", 20, degree=3, seed=s)) for s in range(5)}
+    assert len(graphs) == 5
+
+
+# ---- G^l ---------------------------------------------------------------------------------------
+def test_leader_graphs_give_every_follower_a_leader():
+    assert leader_graph("all", 3, 4) == [[0, 1, 2, 3]] * 3
+    rr = leader_graph("round_robin", 10, 4, count=2)
+    assert rr[0] == [0, 1] and rr[3] == [0, 3] and rr[9] == [1, 2]
+    counts = np.bincount([j for row in leader_graph("round_robin", 8, 4, count=1) for j in row], minlength=4)
+    assert counts.tolist() == [2, 2, 2, 2]  # as evenly as n allows
+    rnd = leader_graph("random", 20, 6, count=3, seed=4)
+    assert all(len(set(row)) == 3 and all(0 <= j < 6 for j in row) for row in rnd)
+    assert rnd == leader_graph("random", 20, 6, count=3, seed=4) != leader_graph("random", 20, 6, count=3, seed=5)
+
+
+# ---- scenarios with generators -----------------------------------------------------------------
+def test_a_family_scenario_resolves_its_graphs_and_reads_back_equal(tmp_path):
+    sc = load_scenario(FAMILIES / "ring-10.toml")
+    assert sc.team.followers == 10 and sc.team.leaders == 4 and sc.diameter == 5
+    assert sc.graphs.follower_neighbors[0] == [2, 10] and sc.leader_sets[5] == [1]
+    assert set(sc.derived) == {"team.leaders", "graphs.follower_neighbors", "graphs.observed_leaders", "cyber.k_r",
+                               "cyber.lambda"}
+    assert sc.cyber.k_r > sc.cyber.lambda_  # Theorem 1
+    back = load_scenario(write_scenario(sc, tmp_path / "resolved.toml"))
+    assert back == sc
+    bigger = sc.replace(**{"team.followers": 20})  # the derived fields follow the change
+    assert len(bigger.graphs.follower_neighbors) == 20 and bigger.diameter == 10
+    assert bigger.cyber.k_r != sc.cyber.k_r and bigger.hull_inradius_m > sc.hull_inradius_m
+    fixed = sc.replace(**{"cyber.k_r": 0.5})  # a field set by hand is no longer derived
+    assert fixed.cyber.k_r == 0.5 and "cyber.k_r" not in fixed.derived
+
+
+def test_the_bundled_scenarios_derive_nothing():
+    for name in ("paper", "paper-tuned", "flight"):
+        sc = load_scenario(name)
+        assert sc.derived == [] and sc.leaders.formation == "regular_tetrahedron", name
+        np.testing.assert_array_equal(sc.leader_offsets, formations.tetrahedron_offsets(sc.leaders.edge_m))
+
+
+def test_the_sampled_steady_state_predicts_the_paper_graphs_worst_edge():
+    """docs/discretization.md: paper-tuned's worst |delta_ij|/rho_ij is 0.83 measured; the model says 0.82."""
+    sc = load_scenario("paper-tuned")
+    assert sc.sampled_consensus_ratio == pytest.approx(0.818, abs=0.005)
+    assert sc.sampled_estimate_error_m < sc.theorem1_bound_m
+    star = sc.replace(**{"graphs.follower_neighbors": [[2, 3, 4, 5], [1], [1], [1], [1]],
+                         "validation.accept": ["sampled_consensus_gap"]})
+    # the hub's degree 4 slows every edge to 1/8 of its gap per step: past the funnel
+    assert star.sampled_consensus_ratio > 1.0
+    assert star.consensus_ratio_at(star.derived_k_r()) == pytest.approx(CONSENSUS_RATIO_TARGET, rel=0.02)
+
+
+# ---- formations --------------------------------------------------------------------------------
+@pytest.mark.parametrize("kind,m,inradius_per_edge", [("regular_tetrahedron", 4, 1 / (2 * math.sqrt(6))),
+                                                      ("cube", 8, 0.5), ("octahedron", 6, 1 / math.sqrt(6))])
+def test_regular_formations_have_their_inradius(kind, m, inradius_per_edge):
+    base = load_scenario("paper-tuned")
+    sc = base.replace(**{"leaders.formation": kind, "leaders.edge_m": 3.0, "team.leaders": m,
+                         "graphs.observed_leaders": [list(range(1, m + 1))] * 5})
+    assert sc.leader_offsets.shape == (m, 3)
+    np.testing.assert_allclose(sc.leader_offsets.mean(axis=0), 0.0, atol=1e-12)
+    assert sc.hull_inradius_m == pytest.approx(3.0 * inradius_per_edge, rel=1e-12)
+    edges = np.linalg.norm(sc.leader_offsets[:, None] - sc.leader_offsets[None], axis=2)
+    assert edges[edges > 1e-9].min() == pytest.approx(3.0, rel=1e-12)  # the shortest edge is the edge
+    by_inradius = sc.replace(**{"leaders.edge_m": None, "leaders.inradius_m": 1.25})
+    assert by_inradius.hull_inradius_m == pytest.approx(1.25, rel=1e-12)
+
+
+def test_a_random_formation_is_convex_round_and_sized():
+    sc = load_scenario(FAMILIES / "random3-20.toml").replace(
+        **{"leaders.formation": "random", "leaders.count": 9, "leaders.seed": 3, "leaders.roundness": 0.35})
+    assert sc.team.leaders == 9 and sc.leader_offsets.shape == (9, 3)
+    assert len(np.unique(sc.hull_faces[:, :3].round(9), axis=0)) >= 9 - 2  # every point a vertex: 2M - 4 faces
+    assert sc.hull_inradius_m >= 0.35 * sc.hull_circumradius_m - 1e-12
+    # the packing rule: the consensus point lies cluster_radius + R inside every face
+    need = formations.cluster_radius(20, sc.sensing.detection_radius_m) + sc.team.radius_m
+    assert sc.consensus_depth_m == pytest.approx(max(need, 3 * sc.team.radius_m), rel=1e-9)
+    again = sc.replace(**{"run.duration_s": 1.0})
+    np.testing.assert_array_equal(again.leader_offsets, sc.leader_offsets)  # seeded
+    assert not np.array_equal(sc.replace(**{"leaders.seed": 4}).leader_offsets, sc.leader_offsets)
+
+
+def test_inside_hull_of_a_cube_and_the_world_moves_it_rigidly():
+    v = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], dtype=float) + 5.0
+    pts = np.array([[5, 5, 5], [5.99, 4.01, 5.5], [6.01, 5, 5], [5, 5, 3.9], [6, 5, 5]], dtype=float)
+    assert inside_hull(pts, v).tolist() == [True, True, False, False, False]  # on a face is outside
+    with pytest.raises(np.linalg.LinAlgError):
+        inside_hull(pts, v * np.array([1.0, 1.0, 0.0]))  # flat: no interior
+    sc = load_scenario("paper-tuned").replace(**{"leaders.formation": "cube", "leaders.edge_m": 3.0,
+                                                 "team.leaders": 8, "graphs.observed_leaders": [list(range(1, 9))] * 5})
+    w = World(sc, 1)
+    for _ in range(50):
+        w.step_plant(np.zeros((5, 3)))
+    np.testing.assert_allclose(w.leader_positions_true() - w.leader_centre(), sc.leader_offsets, atol=1e-12)
+
+
+# ---- refusals: exit 2, one line naming the field ------------------------------------------------
+def _family(tmp_path: Path, base: str = "ring-10", **replace) -> str:
+    text = (FAMILIES / f"{base}.toml").read_text()
+    for old, new in replace.items():
+        old = old.replace("__", " ")
+        assert old in text, old
+        text = text.replace(old, new, 1)
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    return str(path)
+
+
+REFUSED = {
+    "random_connected without a degree": (dict(**{'kind = "ring"': 'kind = "random_connected"'}),
+                                          "graphs.follower_graph.degree: random_connected needs it"),
+    "a degree on a ring": (dict(**{'kind = "ring"': 'kind = "ring"\ndegree = 3'}),
+                           "graphs.follower_graph.degree: random_connected needs it, the other kinds take none"),
+    "an unknown family": (dict(**{'kind = "ring"': 'kind = "torus"'}), "graphs.follower_graph.kind: Input should be"),
+    "more leaders per follower than leaders": (dict(**{"count = 1": "count = 5"}),
+                                               "graphs.leader_graph.count: 5 exceeds the formation's 4 leaders"),
+    "a generator and lists": (dict(**{"[graphs.follower_graph]": "[graphs]\nobserved_leaders = [[1]]\n[graphs.follower_graph]"}),
+                              "graphs.observed_leaders: give either graphs.leader_graph or the explicit lists"),
+    "a cube of 4 leaders": (dict(**{'formation = "regular_tetrahedron"': 'formation = "cube"',
+                                    "followers = 10": "followers = 10\nleaders = 4"}),
+                            "team.leaders: a cube formation has 8 leaders, not 4"),
+    "an edge on a random set": (dict(**{'formation = "regular_tetrahedron"':
+                                        'formation = "random"\ncount = 6\nedge_m = 3.0'}),
+                                "leaders.edge_m: a random formation does not take it"),
+    "coplanar leaders": (dict(**{'formation = "regular_tetrahedron"':
+                                 'formation = "explicit"\ncoordinates_m = [[0, 0, 0], [3, 0, 0], [0, 3, 0], [3, 3, 0]]'}),
+                         "leaders.coordinates_m: the leaders are coplanar"),
+    "a team too large for its hull": (dict(**{"followers = 10": "followers = 400",
+                                              'formation = "regular_tetrahedron"':
+                                              'formation = "regular_tetrahedron"\nedge_m = 3.6'}),
+                                      "team.followers: 400 bodies of radius R = 0.2 m cannot have their centres inside"),
+    "a star the sampled consensus cannot hold": (
+        dict(**{'kind = "ring"': 'kind = "star"', "k = 4.0": "k = 4.0\nk_r = 2.0\nlambda = 1.5"}),
+        "cyber.k_r: on this G^f the sampled eq. (2) holds an edge at 11.3 rho_inf in steady state"),
+}
+
+
+@pytest.mark.parametrize("case", list(REFUSED))
+def test_a_bad_team_is_refused_in_one_line_with_exit_2(tmp_path, case):
+    edits, first = REFUSED[case]
+    r = subprocess.run([sys.executable, "-m", "launch.cli", "run", "--scenario", _family(tmp_path, **edits),
+                        "--engine", "inprocess", "--quiet", "--out", str(tmp_path / "out")], cwd=tmp_path,
+                       env={**os.environ, "PYTHONPATH": str(ROOT)}, capture_output=True, text=True, timeout=180)
+    assert r.returncode == 2, (r.returncode, r.stderr[-2000:])
+    lines = r.stderr.splitlines()
+    assert len(lines) == 1 and "Traceback" not in r.stderr, r.stderr
+    assert lines[0].startswith("corral: refused: " + first), lines[0]
+    assert not (tmp_path / "out").exists()
