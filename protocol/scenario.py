@@ -11,7 +11,6 @@ import copy
 import math
 import re
 import tomllib
-from functools import cached_property
 from pathlib import Path
 from typing import Annotated, Literal
 
@@ -321,7 +320,7 @@ class Scenario(_Section):
                     graphs[list_key] = [[j + 1 for j in row] for row in rows]
                     filled.append(f"graphs.{list_key}")
         cyber = data.get("cyber")
-        if isinstance(cyber, dict) and "rho_inf" not in cyber:
+        if isinstance(cyber, dict) and not {"rho_inf", "k", "rho0_offset"} <= cyber.keys():
             filled += _derive_cyber(data, cyber, filled)
         data["derived"] = filled
         return data
@@ -478,7 +477,7 @@ class Scenario(_Section):
         """Largest |p_a - p_b| per axis over the edges of G^f [m]."""
         return max((float(np.abs(p[a] - p[b]).max()) for a, b in self.edges), default=0.0)
 
-    @cached_property
+    @property
     def steady_consensus(self) -> np.ndarray:
         """sampled_consensus_of(leader_offsets), (N, 3) [m]."""
         return self.sampled_consensus_of(self.leader_offsets)
@@ -494,6 +493,15 @@ class Scenario(_Section):
     def sampled_estimate_error_m(self) -> float:
         """max_i ||p_i^d - mean of the leader averages|| in the sampled steady state [m] (Theorem 1's error)."""
         return float(np.linalg.norm(self.steady_consensus, axis=1).max())
+
+    @property
+    def leader_disagreement_m(self) -> float:
+        """max over follower pairs and axes of |z_i - z_j| (z_i the mean of the leaders i observes) [m]:
+        how far apart the estimates start (p_i^d(0) = z_i). A derived rho0_offset: an edge whose ends start
+        close would otherwise start with a funnel of 0.1 m and must still carry the transient of a hub
+        that moves that far (star-10: consensus breaches at 0.1, none at this; docs/discretization.md)."""
+        z = np.array([self.leader_offsets[s].mean(axis=0) for s in self.leader_sets])
+        return float(np.abs(z[:, None, :] - z[None, :, :]).max())
 
     def derived_consensus_floor(self) -> tuple[float, float]:
         """(rho_inf [m], k) that hold the steady-state edge gap at CONSENSUS_RATIO_TARGET of rho_inf with
@@ -522,7 +530,7 @@ class Scenario(_Section):
         return out
 
     # ---- the formation, derived -------------------------------------------
-    @cached_property
+    @property
     def leader_offsets(self) -> np.ndarray:
         """Leader j's position minus the formation centre, (M, 3) [m; world] (protocol/formations.py)."""
         lc = self.leaders
@@ -550,7 +558,7 @@ class Scenario(_Section):
                              f"round a consensus point only {depth:.3g} x it deep: no size holds them inside")
         return need / (depth - spread)
 
-    @cached_property
+    @property
     def leader_weights(self) -> np.ndarray:
         """w_j = (1/N) sum_i [j in N_i^l] / |N_i^l|: the consensus point is sum_j w_j p_j^l (Theorem 1)."""
         w = np.zeros(self.team.leaders)
@@ -558,7 +566,7 @@ class Scenario(_Section):
             w[s] += 1.0 / (len(s) * self.team.followers)
         return w
 
-    @cached_property
+    @property
     def hull_faces(self) -> np.ndarray:
         """The hull's faces about the formation centre, (F, 4): n . x + c < 0 inside (formations.halfspaces)."""
         return formations.halfspaces(self.leader_offsets)
@@ -653,36 +661,52 @@ class Scenario(_Section):
         return parse_scenario(data)
 
 
-_DERIVABLE = ("team.leaders", "graphs.follower_neighbors", "graphs.observed_leaders", "cyber.rho_inf", "cyber.k")
+_DERIVABLE = ("team.leaders", "graphs.follower_neighbors", "graphs.observed_leaders", "cyber.rho_inf", "cyber.k",
+              "cyber.rho0_offset")
 """What the validator may fill in (Scenario.derived)."""
 
 PAPER_RHO_INF = 0.01
 """Table 1's rho_inf [m]: a derived rho_inf is never below it."""
 PAPER_K = 4.0
 """Table 1's k: a derived k keeps Table 1's edge stiffness k / rho_inf^2."""
+PAPER_RHO0_OFFSET = 0.1
+"""Table 1's offset of rho_ij(0) = 1.5 |e_ij(0)| + 0.1 [m]: a derived offset is never below it."""
 CONSENSUS_RATIO_TARGET = 0.5
 """The derived rho_inf holds the sampled steady-state edge gap at this fraction of it: the 1/2 that turns
 edge funnels into Theorem 1's bound (Scenario.derived_consensus_floor; paper-tuned sits at 0.82)."""
 
 
 def _derive_cyber(data: dict, cyber: dict, filled: list[str]) -> list[str]:
-    """cyber.rho_inf (and k, when also left out) from the graph: validate once at Table 1's values, then
-    take Scenario.derived_consensus_floor. Returns the names filled in."""
+    """What is left out of cyber.rho_inf, k, rho0_offset, from the graph: validate once with Table 1's
+    stiffness k / rho_inf^2 (the formation's size depends on it, not on rho_inf), then take
+    Scenario.derived_consensus_floor for rho_inf (and k), Table 1's stiffness for a k left out beside a
+    given rho_inf, Scenario.leader_disagreement_m for rho0_offset. Returns the names filled in."""
+    rho = cyber.get("rho_inf")
+    stiff_k = PAPER_K * (rho / PAPER_RHO_INF) ** 2 if isinstance(rho, float) and rho > 0 else PAPER_K
     trial = copy.deepcopy(data)
     trial["derived"] = list(filled)
-    trial["cyber"] = {**cyber, "rho_inf": PAPER_RHO_INF, "k": cyber.get("k", PAPER_K)}
+    trial["cyber"] = {**cyber, "rho_inf": cyber.get("rho_inf", PAPER_RHO_INF),
+                      "k": cyber.get("k", stiff_k if "rho_inf" in cyber else PAPER_K),
+                      "rho0_offset": cyber.get("rho0_offset", PAPER_RHO0_OFFSET)}
     trial.setdefault("validation", {})
     trial["validation"] = {**trial["validation"], "accept": list(trial["validation"].get("accept", []))
                            + ["sampled_consensus_gap"]} if isinstance(trial["validation"], dict) else trial["validation"]
     try:
-        rho, k = Scenario.model_validate(trial).derived_consensus_floor()
+        sc = Scenario.model_validate(trial)
     except ValidationError as err:
         raise ValueError(_format(err)) from None
-    cyber["rho_inf"] = rho
-    mine = ["cyber.rho_inf"]
+    mine = []
+    if "rho_inf" not in cyber:
+        cyber["rho_inf"], k = sc.derived_consensus_floor()
+        mine.append("cyber.rho_inf")
+    else:
+        k = trial["cyber"]["k"]
     if "k" not in cyber:
         cyber["k"] = k
         mine.append("cyber.k")
+    if "rho0_offset" not in cyber:
+        cyber["rho0_offset"] = max(PAPER_RHO0_OFFSET, sc.leader_disagreement_m)
+        mine.append("cyber.rho0_offset")
     return mine
 
 

@@ -74,16 +74,20 @@ def test_a_family_scenario_resolves_its_graphs_and_reads_back_equal(tmp_path):
     sc = load_scenario(FAMILIES / "ring-10.toml")
     assert sc.team.followers == 10 and sc.team.leaders == 4 and sc.diameter == 5
     assert sc.graphs.follower_neighbors[0] == [2, 10] and sc.leader_sets[5] == [1]
-    assert set(sc.derived) == {"team.leaders", "graphs.follower_neighbors", "graphs.observed_leaders", "cyber.k_r",
-                               "cyber.lambda"}
-    assert sc.cyber.k_r > sc.cyber.lambda_  # Theorem 1
+    assert set(sc.derived) == {"team.leaders", "graphs.follower_neighbors", "graphs.observed_leaders", "cyber.rho_inf",
+                               "cyber.k", "cyber.rho0_offset"}
+    assert sc.cyber.rho0_offset == pytest.approx(sc.leader_disagreement_m) and sc.cyber.rho0_offset > 1.0
+    # the derived floor holds the model's steady-state edge gap at half of it, at Table 1's stiffness k / rho^2
+    assert sc.sampled_consensus_ratio == pytest.approx(CONSENSUS_RATIO_TARGET, rel=1e-9)
+    assert sc.cyber.k / sc.cyber.rho_inf ** 2 == pytest.approx(4.0 / 0.01 ** 2, rel=1e-12)
     back = load_scenario(write_scenario(sc, tmp_path / "resolved.toml"))
     assert back == sc
     bigger = sc.replace(**{"team.followers": 20})  # the derived fields follow the change
     assert len(bigger.graphs.follower_neighbors) == 20 and bigger.diameter == 10
-    assert bigger.cyber.k_r != sc.cyber.k_r and bigger.hull_inradius_m > sc.hull_inradius_m
-    fixed = sc.replace(**{"cyber.k_r": 0.5})  # a field set by hand is no longer derived
-    assert fixed.cyber.k_r == 0.5 and "cyber.k_r" not in fixed.derived
+    assert bigger.cyber.rho_inf != sc.cyber.rho_inf and bigger.hull_inradius_m > sc.hull_inradius_m
+    fixed = sc.replace(**{"cyber.rho_inf": 0.1})  # a field set by hand is no longer derived
+    assert fixed.cyber.rho_inf == 0.1 and "cyber.rho_inf" not in fixed.derived and "cyber.k" in fixed.derived
+    assert fixed.cyber.k == pytest.approx(4.0 * (0.1 / 0.01) ** 2)  # Table 1's stiffness at the given floor
 
 
 def test_the_bundled_scenarios_derive_nothing():
@@ -94,15 +98,18 @@ def test_the_bundled_scenarios_derive_nothing():
 
 
 def test_the_sampled_steady_state_predicts_the_paper_graphs_worst_edge():
-    """docs/discretization.md: paper-tuned's worst |delta_ij|/rho_ij is 0.83 measured; the model says 0.82."""
+    """docs/discretization.md: paper-tuned's worst |delta_ij|/rho_ij is 0.83 measured; the model says 0.824."""
     sc = load_scenario("paper-tuned")
-    assert sc.sampled_consensus_ratio == pytest.approx(0.818, abs=0.005)
+    assert sc.sampled_consensus_ratio == pytest.approx(0.824, abs=0.005)
     assert sc.sampled_estimate_error_m < sc.theorem1_bound_m
     star = sc.replace(**{"graphs.follower_neighbors": [[2, 3, 4, 5], [1], [1], [1], [1]],
                          "validation.accept": ["sampled_consensus_gap"]})
     # the hub's degree 4 slows every edge to 1/8 of its gap per step: past the funnel
     assert star.sampled_consensus_ratio > 1.0
-    assert star.consensus_ratio_at(star.derived_k_r()) == pytest.approx(CONSENSUS_RATIO_TARGET, rel=0.02)
+    rho, k = star.derived_consensus_floor()
+    floor = star.replace(**{"cyber.rho_inf": rho, "cyber.k": k, "validation.accept": []})
+    assert floor.sampled_consensus_ratio == pytest.approx(CONSENSUS_RATIO_TARGET, rel=1e-9)
+    assert floor.sampled_estimate_error_m < floor.theorem1_bound_m
 
 
 # ---- formations --------------------------------------------------------------------------------
@@ -127,9 +134,11 @@ def test_a_random_formation_is_convex_round_and_sized():
     assert sc.team.leaders == 9 and sc.leader_offsets.shape == (9, 3)
     assert len(np.unique(sc.hull_faces[:, :3].round(9), axis=0)) >= 9 - 2  # every point a vertex: 2M - 4 faces
     assert sc.hull_inradius_m >= 0.35 * sc.hull_circumradius_m - 1e-12
-    # the packing rule: the consensus point lies cluster_radius + R inside every face
+    # the packing rule: every estimate (the consensus point give or take the sampled spread) lies
+    # cluster_radius + R inside every face
     need = formations.cluster_radius(20, sc.sensing.detection_radius_m) + sc.team.radius_m
-    assert sc.consensus_depth_m == pytest.approx(max(need, 3 * sc.team.radius_m), rel=1e-9)
+    assert sc.sampled_estimate_error_m > 0.01
+    assert sc.consensus_depth_m - sc.sampled_estimate_error_m == pytest.approx(need, rel=1e-9)
     again = sc.replace(**{"run.duration_s": 1.0})
     np.testing.assert_array_equal(again.leader_offsets, sc.leader_offsets)  # seeded
     assert not np.array_equal(sc.replace(**{"leaders.seed": 4}).leader_offsets, sc.leader_offsets)
@@ -180,13 +189,14 @@ REFUSED = {
     "coplanar leaders": (dict(**{'formation = "regular_tetrahedron"':
                                  'formation = "explicit"\ncoordinates_m = [[0, 0, 0], [3, 0, 0], [0, 3, 0], [3, 3, 0]]'}),
                          "leaders.coordinates_m: the leaders are coplanar"),
-    "a team too large for its hull": (dict(**{"followers = 10": "followers = 400",
+    "a team too large for its hull": (dict(**{"followers = 10": "followers = 300",
                                               'formation = "regular_tetrahedron"':
-                                              'formation = "regular_tetrahedron"\nedge_m = 3.6'}),
-                                      "team.followers: 400 bodies of radius R = 0.2 m cannot have their centres inside"),
+                                              'formation = "regular_tetrahedron"\nedge_m = 2.0'}),
+                                      "team.followers: 300 bodies of radius R = 0.2 m cannot have their centres inside "
+                                      "this hull (circumradius 1.22 m): at most 267 fit"),
     "a star the sampled consensus cannot hold": (
-        dict(**{'kind = "ring"': 'kind = "star"', "k = 4.0": "k = 4.0\nk_r = 2.0\nlambda = 1.5"}),
-        "cyber.k_r: on this G^f the sampled eq. (2) holds an edge at 11.3 rho_inf in steady state"),
+        dict(**{'kind = "ring"': 'kind = "star"', "rho0_gain = 1.5": "rho0_gain = 1.5\nrho_inf = 0.01\nk = 4.0"}),
+        "cyber.rho_inf: on this G^f the sampled eq. (2) holds an edge at 12.1 rho_inf in steady state"),
 }
 
 
@@ -194,10 +204,45 @@ REFUSED = {
 def test_a_bad_team_is_refused_in_one_line_with_exit_2(tmp_path, case):
     edits, first = REFUSED[case]
     r = subprocess.run([sys.executable, "-m", "launch.cli", "run", "--scenario", _family(tmp_path, **edits),
-                        "--engine", "inprocess", "--quiet", "--out", str(tmp_path / "out")], cwd=tmp_path,
+                        "--engine", "inprocess", "--quiet", "--duration", "0.1", "--out", str(tmp_path / "out")],
+                       cwd=tmp_path,
                        env={**os.environ, "PYTHONPATH": str(ROOT)}, capture_output=True, text=True, timeout=180)
     assert r.returncode == 2, (r.returncode, r.stderr[-2000:])
     lines = r.stderr.splitlines()
     assert len(lines) == 1 and "Traceback" not in r.stderr, r.stderr
     assert lines[0].startswith("corral: refused: " + first), lines[0]
     assert not (tmp_path / "out").exists()
+
+
+# ---- closed loops: what the derivation promises, and what the refusal prevents --------------------
+def _run(sc, seed: int = 1) -> dict:
+    rec, counters, wall, err = run_inprocess(sc, seed=seed)
+    assert err is None, err
+    return apply_verdict(rec.summary(wall_s=wall, counters=counters, status="ok"), sc)
+
+
+def test_a_ring_of_ten_with_derived_gains_meets_the_claims():
+    """Point 2's claims on ring-10 (derived rho_inf, k and hull size), 8 s: the tail is t >= 4 s."""
+    sc = load_scenario(FAMILIES / "ring-10.toml", duration_s=8.0)
+    s = _run(sc)
+    v = s["verdict"]
+    for claim in ("collision_free", "contained", "estimate_error"):
+        assert v[claim]["pass"] is True, (claim, v[claim]["why"])
+    assert s["consensus_breaches"] == 0 and s["distance_breaches"] == 0
+    assert s["contained_from_s"] < 4.0
+    # the steady-state model: the measured tail error is of the size it predicts, inside the bound
+    assert s["estimate_error_tail_m"] < sc.theorem1_bound_m
+    assert s["worst_consensus_ratio"] < sc.numerics.funnel_ratio_max
+
+
+def test_the_refused_star_does_breach_and_its_derived_floor_does_not():
+    """The refusal's reason is real: star-5 at Table 1's rho_inf and k breaches the consensus funnel
+    (the model says 3.5 rho_inf); with the derived floor it does not (5 s)."""
+    star = load_scenario(FAMILIES / "ring-10.toml", duration_s=5.0).replace(
+        **{"team.followers": 5, "graphs.follower_graph": {"kind": "star"}})
+    held = star.replace(**{"cyber.rho_inf": 0.01, "cyber.k": 4.0, "cyber.rho0_offset": 0.1,
+                           "validation.accept": ["sampled_consensus_gap"]})
+    assert held.sampled_consensus_ratio > 3.0
+    assert _run(held)["consensus_breaches"] > 0
+    s = _run(star)
+    assert s["consensus_breaches"] == 0 and s["verdict"]["collision_free"]["pass"] is True

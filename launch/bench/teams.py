@@ -49,6 +49,9 @@ def generated_team(base: Scenario, *, followers: int, seed: int, control_rate_hz
     data["team"]["followers"] = n
     data["graphs"] = {"follower_neighbors": [sorted(j + 1 for j in row) for row in nb], "observed_leaders": leaders}
     data["followers"].pop("initial_positions_m", None)
+    # a throughput workload, kept as it was: paper-tuned's consensus floor breaches on these graphs (the
+    # validator says so; docs/discretization.md 'Beyond the paper's graph')
+    data["validation"]["accept"] = sorted({*data["validation"].get("accept", []), "sampled_consensus_gap"})
     if control_rate_hz is not None:
         data["run"]["control_rate_hz"] = float(control_rate_hz)
         data["run"]["record_rate_hz"] = min(float(data["run"]["record_rate_hz"]), float(control_rate_hz))
