@@ -443,7 +443,8 @@ class Scenario(_Section):
         try:
             faces = self.hull_faces
         except ValueError as err:
-            raise ValueError(f"leaders.{'coordinates_m' if kind == 'explicit' else 'formation'}: {err}") from None
+            named = str(err).startswith(("leaders.", "team."))
+            raise ValueError(str(err) if named else f"leaders.{'coordinates_m' if kind == 'explicit' else 'formation'}: {err}") from None
         two_r = 2 * self.team.radius_m
         inradius = self.hull_inradius_m
         if inradius <= two_r:

@@ -68,7 +68,7 @@ def test_distance_funnel_step_integrates_eq9_over_one_period(tuned):
     ud, vcol, eps, rho = np.array([0.6, 0.8, 0.0]), np.array([-1.0, -0.5, 0.2]), 1.3, 0.7
     for h in (1e-3, 2e-2, 0.5):
         g = _gains(tuned.replace(**{"run.control_rate_hz": 1.0 / h, "run.record_rate_hz": 1.0 / h,
-                                    "validation.accept": ["control_rate_below_minimum"]}))[0]  # a math test
+                                    "validation.accept": ["control_rate_below_minimum", "sampled_consensus_gap"]}))[0]  # math
         rate = lambda t, r: [distance_funnel_rate(r[0], eps, ud, vcol, g)]  # noqa: E731
         exact = solve_ivp(rate, (0.0, h), [rho], rtol=1e-12, atol=1e-14).y[0, -1]
         assert distance_funnel_step(rho, eps, ud, vcol, g) == pytest.approx(exact, rel=1e-10)

@@ -246,3 +246,28 @@ def test_the_refused_star_does_breach_and_its_derived_floor_does_not():
     assert _run(held)["consensus_breaches"] > 0
     s = _run(star)
     assert s["consensus_breaches"] == 0 and s["verdict"]["collision_free"]["pass"] is True
+
+
+def test_the_containment_metric_on_more_than_four_leaders_agrees_with_inside_hull():
+    from launch.analysis.metrics import _inside_translated_hull
+
+    rng = np.random.default_rng(3)
+    sc = load_scenario(FAMILIES / "path-5.toml").replace(**{"leaders.formation": "octahedron"})
+    centres = rng.uniform(-3, 3, size=(64, 1, 3))
+    L = centres + sc.leader_offsets[None]
+    P = centres + rng.uniform(-1.2, 1.2, size=(64, 5, 3)) * sc.hull_circumradius_m
+    inside, same = _inside_translated_hull(P, L)
+    assert same.all()
+    expect = np.array([inside_hull(P[b], L[b]) for b in range(64)])
+    np.testing.assert_array_equal(inside, expect)
+    assert 0.1 < inside.mean() < 0.9  # both kinds of sample are in the test
+
+
+@pytest.mark.parametrize("formation", [{"leaders.formation": "cube"},
+                                       {"leaders.formation": "random", "leaders.count": 7, "leaders.seed": 2}])
+def test_a_team_is_contained_by_a_cube_and_a_random_formation(formation):
+    sc = load_scenario(FAMILIES / "path-5.toml", duration_s=5.0).replace(**formation)
+    s = _run(sc)
+    for claim in ("collision_free", "contained", "estimate_error"):
+        assert s["verdict"][claim]["pass"] is True, (claim, s["verdict"][claim]["why"])
+    assert s["consensus_breaches"] == 0 and s["hull_inradius_m"] == pytest.approx(sc.hull_inradius_m)

@@ -115,6 +115,9 @@ def test_the_path_graph_ends_degraded_naming_the_claims_it_fails(tmp_path):
     text, n = re.subn(r"^follower_neighbors = .*$", f"follower_neighbors = {PATH_GRAPH}", text, flags=re.M)
     assert n == 1
     path.write_text(text.replace('name = "paper-tuned"', 'name = "path-graph"'))
+    with pytest.raises(ScenarioError, match=r"^cyber.rho_inf: on this G\^f the sampled eq. \(2\) holds an edge at 1.8"):
+        load_scenario(path)  # the validator says so before the run (docs/discretization.md); run it anyway:
+    path.write_text(path.read_text() + '\n[validation]\naccept = ["sampled_consensus_gap"]\n')
     code, out, s = execute(command="run", scenario=str(path), engine="inprocess", out=tmp_path / "o")
     assert code == EXIT_CODES["degraded"] and s["status"] == "degraded" and s["error"] is None
     v = s["verdict"]
