@@ -23,9 +23,9 @@ _RANDOM_ATTEMPTS = 1000
 
 PACKING_DENSITY = 0.3
 """phi of the packing rule (:func:`cluster_radius`): the fraction of the ball round p^d that the
-followers' eq. (8) spheres (diameter d_r) fill once gathered; calibrated on the sampled loop
-(docs/discretization.md, 'Team size and the hull'), below random close packing (0.64) because the
-cluster is loose and p^d is not at its centre."""
+followers' eq. (8) spheres (diameter d_r) fill once gathered. Calibrated on paper-tuned (5 followers
+reach 0.46 m from p^d, the rule says 0.466 m; docs/discretization.md, 'Beyond the paper's graph'),
+below random close packing (0.64): the cluster is loose and p^d is not at its centre."""
 
 
 def tetrahedron_offsets(edge: float) -> np.ndarray:

@@ -97,7 +97,7 @@ class Leaders(_Section):
     """The rigid formation (protocol/formations.py) and its centre's path.
 
     Size: ``edge_m`` (regular solids) or ``inradius_m`` (any but explicit); with neither, the packing
-    rule sizes it (Scenario.packed_inradius_m, docs/discretization.md 'Team size and the hull')."""
+    rule sizes it (Scenario.packed_inradius_m, docs/discretization.md 'Beyond the paper's graph')."""
 
     formation: Literal[formations.FORMATIONS]
     edge_m: PosFloat | None = None

@@ -271,3 +271,19 @@ def test_a_team_is_contained_by_a_cube_and_a_random_formation(formation):
     for claim in ("collision_free", "contained", "estimate_error"):
         assert s["verdict"][claim]["pass"] is True, (claim, s["verdict"][claim]["why"])
     assert s["consensus_breaches"] == 0 and s["hull_inradius_m"] == pytest.approx(sc.hull_inradius_m)
+
+
+def test_corral_run_writes_the_resolved_scenario(tmp_path):
+    import tomllib
+
+    from launch.run import execute
+
+    code, out, s = execute(command="run", scenario=str(FAMILIES / "random3-20.toml"), engine="inprocess",
+                           duration=0.2, out=tmp_path / "o")
+    assert s["steps"] == 200
+    text = (out / "scenario.toml").read_text()
+    data = tomllib.loads(text)
+    sc = load_scenario(FAMILIES / "random3-20.toml", duration_s=0.2)
+    assert data["graphs"]["follower_neighbors"] == sc.graphs.follower_neighbors  # the generated lists, visible
+    assert data["cyber"]["rho_inf"] == sc.cyber.rho_inf
+    assert load_scenario(out / "scenario.toml") == sc
