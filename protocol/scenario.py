@@ -67,7 +67,8 @@ class FollowerGraph(_Section):
 
     kind: Literal[FOLLOWER_GRAPHS]
     degree: Annotated[int, Field(ge=2)] | None = None
-    """random_connected only: the maximum degree (fewer than degree + 1 followers end below it)."""
+    """random_connected only: the maximum degree (fewer than degree + 1 followers end below it); 3 when left
+    out (issue 20's family), so a sweep can vary ``kind`` alone."""
     seed: Annotated[int, Field(ge=0)] = 0
     """random_connected only; the run's seed does not change the graph."""
 
@@ -666,6 +667,8 @@ _DERIVABLE = ("team.leaders", "graphs.follower_neighbors", "graphs.observed_lead
               "cyber.rho0_offset")
 """What the validator may fill in (Scenario.derived)."""
 
+RANDOM_DEGREE = 3
+"""graphs.follower_graph.degree of a random_connected G^f that gives none."""
 PAPER_RHO_INF = 0.01
 """Table 1's rho_inf [m]: a derived rho_inf is never below it."""
 PAPER_K = 4.0
@@ -740,9 +743,9 @@ def _spec(model, spec, where: str):
 
 def _make_follower_graph(spec, n: int, m) -> list[list[int]]:
     g = _spec(FollowerGraph, spec, "graphs.follower_graph")
-    if (g.degree is not None) != (g.kind == "random_connected"):
-        raise ValueError("graphs.follower_graph.degree: random_connected needs it, the other kinds take none")
-    return follower_graph(g.kind, n, degree=g.degree, seed=g.seed)
+    if g.degree is not None and g.kind != "random_connected":
+        raise ValueError("graphs.follower_graph.degree: only random_connected takes one")
+    return follower_graph(g.kind, n, degree=RANDOM_DEGREE if g.degree is None else g.degree, seed=g.seed)
 
 
 def _make_leader_graph(spec, n: int, m) -> list[list[int]] | None:

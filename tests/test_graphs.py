@@ -85,6 +85,10 @@ def test_a_family_scenario_resolves_its_graphs_and_reads_back_equal(tmp_path):
     bigger = sc.replace(**{"team.followers": 20})  # the derived fields follow the change
     assert len(bigger.graphs.follower_neighbors) == 20 and bigger.diameter == 10
     assert bigger.cyber.rho_inf != sc.cyber.rho_inf and bigger.hull_inradius_m > sc.hull_inradius_m
+    random = sc.replace(**{"graphs.follower_graph.kind": "random_connected"})  # a sweep varies the kind alone
+    assert random.graphs.follower_graph.degree is None and max(map(len, random.neighbors)) == 3
+    assert random.neighbors == load_scenario(FAMILIES / "random3-20.toml").replace(
+        **{"team.followers": 10, "graphs.follower_graph.seed": 0}).neighbors
     fixed = sc.replace(**{"cyber.rho_inf": 0.1})  # a field set by hand is no longer derived
     assert fixed.cyber.rho_inf == 0.1 and "cyber.rho_inf" not in fixed.derived and "cyber.k" in fixed.derived
     assert fixed.cyber.k == pytest.approx(4.0 * (0.1 / 0.01) ** 2)  # Table 1's stiffness at the given floor
@@ -171,10 +175,10 @@ def _family(tmp_path: Path, base: str = "ring-10", **replace) -> str:
 
 
 REFUSED = {
-    "random_connected without a degree": (dict(**{'kind = "ring"': 'kind = "random_connected"'}),
-                                          "graphs.follower_graph.degree: random_connected needs it"),
     "a degree on a ring": (dict(**{'kind = "ring"': 'kind = "ring"\ndegree = 3'}),
-                           "graphs.follower_graph.degree: random_connected needs it, the other kinds take none"),
+                           "graphs.follower_graph.degree: only random_connected takes one"),
+    "a degree of 1": (dict(**{'kind = "ring"': 'kind = "random_connected"\ndegree = 1'}),
+                      "graphs.follower_graph.degree: Input should be greater than or equal to 2"),
     "an unknown family": (dict(**{'kind = "ring"': 'kind = "torus"'}), "graphs.follower_graph.kind: Input should be"),
     "more leaders per follower than leaders": (dict(**{"count = 1": "count = 5"}),
                                                "graphs.leader_graph.count: 5 exceeds the formation's 4 leaders"),
@@ -249,14 +253,14 @@ def test_the_refused_star_does_breach_and_its_derived_floor_does_not():
 
 
 def test_the_containment_metric_on_more_than_four_leaders_agrees_with_inside_hull():
-    from launch.analysis.metrics import _inside_translated_hull
+    from launch.analysis.metrics import inside_translated_hull
 
     rng = np.random.default_rng(3)
     sc = load_scenario(FAMILIES / "path-5.toml").replace(**{"leaders.formation": "octahedron"})
     centres = rng.uniform(-3, 3, size=(64, 1, 3))
     L = centres + sc.leader_offsets[None]
     P = centres + rng.uniform(-1.2, 1.2, size=(64, 5, 3)) * sc.hull_circumradius_m
-    inside, same = _inside_translated_hull(P, L)
+    inside, same = inside_translated_hull(P, L)
     assert same.all()
     expect = np.array([inside_hull(P[b], L[b]) for b in range(64)])
     np.testing.assert_array_equal(inside, expect)

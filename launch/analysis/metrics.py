@@ -15,7 +15,7 @@ from protocol.formations import halfspaces
 from protocol.messages import TeamStatus
 from sim_server.world import hull_centre, inside_hull
 
-__all__ = ["Recorder", "SUMMARY_KEYS", "true_estimate_target", "estimate_target"]
+__all__ = ["Recorder", "SUMMARY_KEYS", "true_estimate_target", "estimate_target", "inside_translated_hull"]
 
 SUMMARY_KEYS = (
     "scenario", "engine", "seed", "duration_s", "dt_s", "steps", "wall_s", "rtf", "min_distance_m",
@@ -107,7 +107,7 @@ def _inside_tetrahedra(P: np.ndarray, V: np.ndarray) -> tuple[np.ndarray, np.nda
     return (l0 > 0.0) & (l1 > 0.0) & (l2 > 0.0) & (1.0 - (l0 + l1 + l2) > 0.0), det
 
 
-def _inside_translated_hull(P: np.ndarray, L: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def inside_translated_hull(P: np.ndarray, L: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per sample, which followers lie strictly inside the hull of L (B, M, 3): (B, N) bool, and (B,) whether
     the sample's hull is the first one's translated (the flags mean nothing elsewhere: the caller asks
     inside_hull). The leaders translate rigidly, so one hull's faces serve the whole batch."""
@@ -278,7 +278,7 @@ class Recorder:
                 inside, det = _inside_tetrahedra(P, L)
                 redo = np.flatnonzero(~ok | (det == 0.0))
             else:
-                inside, same = _inside_translated_hull(P, L)
+                inside, same = inside_translated_hull(P, L)
                 redo = np.flatnonzero(~ok | ~same)
             for b in redo.tolist():
                 if not ok[b]:
