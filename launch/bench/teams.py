@@ -55,6 +55,10 @@ def generated_team(base: Scenario, *, followers: int, seed: int, control_rate_hz
     data["team"]["followers"] = n
     data["graphs"] = {"follower_neighbors": [sorted(j + 1 for j in row) for row in nb], "observed_leaders": leaders}
     data["followers"].pop("initial_positions_m", None)
+    # a throughput workload, kept as it was: paper-tuned's consensus floor breaches on these graphs (the
+    # validator says so; docs/discretization.md 'Beyond the paper's graph')
+    data.setdefault("validation", {})
+    data["validation"]["accept"] = sorted({*data["validation"].get("accept", []), "sampled_consensus_gap"})
     if control_rate_hz is not None:  # a transport benchmark: the rate is the study's, held funnels or not
         data["run"]["control_rate_hz"] = float(control_rate_hz)
         accept = data.setdefault("validation", {}).setdefault("accept", [])
