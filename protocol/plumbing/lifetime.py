@@ -51,7 +51,7 @@ class StopSignals:
     between two whole samples (:meth:`raise_at`) and saves what it has. Later signals are noted too
     and change nothing, so a second Ctrl-C never interrupts the saving. A context manager; the
     previous handlers come back on exit, unless a signal came: then the process is stopping, and
-    later signals stay noted until it exits (a Ctrl-C during the exit would end it with -SIGINT). Outside the main thread (where Python cannot take
+    later ones are ignored until it exits (a Ctrl-C during the exit would end it with -SIGINT). Outside the main thread (where Python cannot take
     signals) it does nothing.
     """
 
@@ -73,7 +73,11 @@ class StopSignals:
         return self
 
     def __exit__(self, *exc) -> None:
-        if self.received:  # stopping: a signal after the outputs are saved must not kill the exit (exit -2)
+        if self.received:
+            # stopping: a later signal must not end the exit with -SIGINT; ignored, not noted, because the
+            # interpreter puts the default action back on its Python handlers as it finalizes
+            for sig in self._previous:
+                signal.signal(sig, signal.SIG_IGN)
             return
         for sig, handler in self._previous.items():
             signal.signal(sig, handler)
