@@ -61,7 +61,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from agents import safety
-from agents.tracking import repulsion, repulsive_velocity
 from protocol.plumbing.resources import peak_rss_mib
 from protocol.plumbing.status_relay import publish_status
 from protocol.transport import undeclare_all
@@ -201,8 +200,11 @@ class FlightFollower:
         self.last_u = (0.0, 0.0, 0.0)
         self.last_status = None
         self.overruns = 0
+        from agents.tracking import repulsion, repulsive_velocity
+
         self._obs = None
         self._repulsion = repulsion(scenario)[0]
+        self._repulsive_velocity = repulsive_velocity
         repulsive_velocity(np.zeros(3), np.zeros((0, 3)), self._repulsion)  # compiled now, not during a fault
         self.setpoint_sent_at: list[float] = []
         """When each setpoint went out [s of the run]: its stream's fewest in any 1 s window is reported."""
@@ -485,7 +487,9 @@ class FlightFollower:
         self._watch_rate(t)
         eng = self.engagement
         obs, reasons = self._observation(t)
-        self._obs = obs
+        # the brake's clearance needs this period's own position and detections: a stale one would push blind
+        fresh = obs is not None and not any(r.startswith(("own state", "detections")) for r in reasons)
+        self._obs = obs if fresh else None
         u_ctrl = None
         if obs is None:
             pass
@@ -514,11 +518,12 @@ class FlightFollower:
             self.out(self.progress_line(t))
 
     def _clearance(self) -> tuple[float, float, float]:
-        """Eq. (8)'s v_col from this period's detections (zero without any): what a brake steers toward."""
+        """Eq. (8)'s v_col from this period's detections (zero without any, or with a stale own state or
+        stale detections): what a brake steers toward."""
         o = self._obs
         if o is None or not o.detections.size or not np.isfinite(o.detections).all():
             return 0.0, 0.0, 0.0
-        return repulsive_velocity(o.position, o.detections, self._repulsion)[0]
+        return self._repulsive_velocity(o.position, o.detections, self._repulsion)[0]
 
     # -- the controller: one period of agents/driver.py, this follower its link ------------
     def _control(self, t: float, obs, reasons: list):

@@ -81,15 +81,36 @@ def halfspaces(vertices: np.ndarray) -> np.ndarray:
     """The hull's faces as rows (n, c), |n| = 1, with n . x + c < 0 strictly inside, (F, 4).
 
     Raises ValueError for a flat hull (no interior)."""
-    from scipy.spatial import ConvexHull, QhullError  # only scenarios and metrics need qhull
-
     v = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
     if v.shape[0] < 4:
         raise ValueError(f"a hull in 3D needs 4 vertices, got {v.shape[0]}")
+    if v.shape[0] == 4:
+        return _tetrahedron_faces(v)
+    from scipy.spatial import ConvexHull, QhullError  # qhull for M > 4 only: a follower process loads no scipy
+
     try:
         return ConvexHull(v).equations
     except QhullError:
         raise ValueError("the leaders are coplanar: their hull has no interior") from None
+
+
+def _tetrahedron_faces(v: np.ndarray) -> np.ndarray:
+    """:func:`halfspaces` of four vertices: each face's unit outward normal from the other three."""
+    rows = []
+    for m in range(4):
+        a, b, c = (v[k] for k in range(4) if k != m)
+        n = np.cross(b - a, c - a)
+        size = float(np.linalg.norm(n))
+        if size == 0.0:
+            raise ValueError("the leaders are coplanar: their hull has no interior")
+        n = n / size
+        off = -float(n @ a)
+        if float(n @ v[m]) + off > 0.0:
+            n, off = -n, -off
+        if abs(float(n @ v[m]) + off) <= 1e-12 * max(1.0, float(np.abs(v).max())):
+            raise ValueError("the leaders are coplanar: their hull has no interior")
+        rows.append((*n, off))
+    return np.array(rows)
 
 
 def depth(point: np.ndarray, faces: np.ndarray) -> float:
