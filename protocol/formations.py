@@ -95,21 +95,27 @@ def halfspaces(vertices: np.ndarray) -> np.ndarray:
 
 
 def _tetrahedron_faces(v: np.ndarray) -> np.ndarray:
-    """:func:`halfspaces` of four vertices: each face's unit outward normal from the other three."""
+    """:func:`halfspaces` of four vertices: each face's unit outward normal from the other three (found on
+    the vertices scaled to unit size about their mean, so no size overflows or underflows the cross product)."""
+    centre = v.mean(axis=0)
+    scale = float(np.abs(v - centre).max())
+    if not (math.isfinite(scale) and scale > 0.0):
+        raise ValueError("the leaders' coordinates are coincident or out of float range")
+    u = (v - centre) / scale
     rows = []
     for m in range(4):
-        a, b, c = (v[k] for k in range(4) if k != m)
+        a, b, c = (u[k] for k in range(4) if k != m)
         n = np.cross(b - a, c - a)
         size = float(np.linalg.norm(n))
-        if size == 0.0:
+        if size <= 1e-12:
             raise ValueError("the leaders are coplanar: their hull has no interior")
         n = n / size
-        off = -float(n @ a)
-        if float(n @ v[m]) + off > 0.0:
-            n, off = -n, -off
-        if abs(float(n @ v[m]) + off) <= 1e-12 * max(1.0, float(np.abs(v).max())):
+        if float(n @ (u[m] - a)) > 0.0:
+            n = -n
+        if abs(float(n @ (u[m] - a))) <= 1e-12:
             raise ValueError("the leaders are coplanar: their hull has no interior")
-        rows.append((*n, off))
+        va = v[[k for k in range(4) if k != m][0]]
+        rows.append((*n, -float(n @ va)))
     return np.array(rows)
 
 

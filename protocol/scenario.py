@@ -372,7 +372,10 @@ class Scenario(_Section):
                     raise ValueError(f"graphs.observed_leaders[{i}]: leader {j} is not in 1..{m}")
             if len(set(row)) != len(row):
                 raise ValueError(f"graphs.observed_leaders[{i}]: repeated leader")
-        self._check_formation()
+        try:
+            self._check_formation()
+        except ArithmeticError as err:  # a size so large or small the packing checks overflow: refused, named
+            raise ValueError(f"leaders: the formation's size is out of float range for its checks ({err})") from None
         gap = 2 * self.team.radius_m + self.followers.start_clearance_m
         if n > 1 and init is None and gap >= 2 * math.sqrt(3) * self.followers.start_box_m:
             raise ValueError(
@@ -386,7 +389,11 @@ class Scenario(_Section):
                 f"{self.min_control_rate_hz:.4g} Hz = max(k_d / (2 rho_d_inf), sqrt(3) d_max / rho_v_inf) "
                 "(docs/discretization.md, 'The slowest control rate'; list 'control_rate_below_minimum' in "
                 "validation.accept to run it anyway)")
-        ratio = self.sampled_consensus_ratio
+        try:
+            ratio = self.sampled_consensus_ratio
+        except ArithmeticError as err:
+            raise ValueError(f"cyber.rho_inf: {self.cyber.rho_inf:g} puts the sampled consensus model out of "
+                             f"float range ({err})") from None
         if (self.controller.kind == "proposed" and ratio >= self.numerics.funnel_ratio_max
                 and "sampled_consensus_gap" not in self.validation.accept):
             rho, k = self.derived_consensus_floor()
