@@ -546,21 +546,22 @@ class MavlinkServer:
         pos, leaders = self.last_sample
         return [round(hull_distance(p, leaders), 3) for p in pos]
 
-    def _next_on_same_vehicle(self, f: Injected, t: float) -> Injected | None:
-        """The first fault on ``f``'s vehicle applied after ``f`` and by ``t`` (it closes ``f``'s window)."""
+    def _cut_by_next(self, f: Injected, t: float) -> bool:
+        """Whether a later fault on ``f``'s vehicle began by ``t``: it closes ``f``'s window (named in
+        ``f.window_cut_by``, the first such fault)."""
         later = [g for g in self.injected if g is not f and g.spec.follower == f.spec.follower
                  and g.applied_at is not None and g.applied_at <= t
                  and (g.applied_at > f.applied_at or (g.applied_at == f.applied_at and g.index > f.index))]
         if later and f.window_cut_by is None:
             f.window_cut_by = min(later, key=lambda g: (g.applied_at, g.index)).index + 1
-        return later[0] if later else None
+        return bool(later)
 
     def _measure(self, t: float, positions: np.ndarray, leaders: np.ndarray) -> None:
         """Each fault's effect: excursion from where it began, distance outside the hull, modes after."""
         for f in self.injected:
             if f.applied_at is None or t - (f.ended_at if f.ended_at is not None else t) > _SETTLE_S:
                 continue
-            if self._next_on_same_vehicle(f, t) is not None:
+            if self._cut_by_next(f, t):
                 continue  # a later fault on this vehicle began: from then on its effects are that fault's
             p = positions[f.spec.follower - 1]
             if f.start is None:

@@ -597,7 +597,7 @@ def test_a_fault_window_closes_when_the_next_fault_on_that_vehicle_begins():
     first.applied_at, first.ended_at = 1.0, 2.0
     vehicle = SimpleNamespace(modes=[], custom_mode=0, armed=True)
     server = SimpleNamespace(injected=[first, second, other], vehicles=[vehicle, vehicle])
-    server._next_on_same_vehicle = MavlinkServer._next_on_same_vehicle.__get__(server)
+    server._cut_by_next = MavlinkServer._cut_by_next.__get__(server)
     inside, outside = np.array([[1.0, 1.0, 1.0]] * 2), np.array([[-1.0, 1.0, 1.0]] * 2)
     MavlinkServer._measure(server, 2.5, inside, leaders)  # after fault 1, back inside
     second.applied_at, second.ended_at = 3.0, 4.0

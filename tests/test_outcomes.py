@@ -12,7 +12,6 @@ import os
 import re
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -26,39 +25,14 @@ from launch.analysis.outputs import STREAM, RunWriter, read_series_stream
 from launch.analysis.verdict import EXIT_CODES
 from launch.run import MAX_STEPS, check_run, execute
 from protocol.scenario import ScenarioError, load_scenario
+from tests.test_runtime import PY, ROOT, _env, _finish, _wait_for
 
-ROOT = Path(__file__).resolve().parent.parent
-PY = sys.executable
 PATH_GRAPH = [[2], [1, 3], [2, 4], [3, 5], [4]]  # G^f = the path 1-2-3-4-5: Diam 4
-
-
-def _env() -> dict:
-    return {**os.environ, "PYTHONPATH": str(ROOT)}
 
 
 def _corral(args: list[str], cwd: Path) -> subprocess.Popen:
     return subprocess.Popen([PY, "-m", "launch.cli", *args], cwd=cwd, env=_env(), stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
-
-
-def _finish(proc: subprocess.Popen, timeout: float) -> tuple[int, str, str]:
-    try:
-        out, err = proc.communicate(timeout=timeout)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        out, err = proc.communicate()
-        raise AssertionError(f"corral did not exit within {timeout} s:\n{err[-3000:]}")
-    return proc.returncode, out, err
-
-
-def _wait_for(predicate, timeout: float, what: str):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(0.05)
-    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
 
 
 def _checkpoint_t(out: Path) -> float:
