@@ -9,6 +9,8 @@ from __future__ import annotations
 
 from collections import deque
 
+import math
+
 import numpy as np
 
 __all__ = ["FOLLOWER_GRAPHS", "LEADER_GRAPHS", "follower_graph", "leader_graph", "graph_diameter", "max_degree"]
@@ -118,6 +120,39 @@ def graph_diameter(neighbors: list[list[int]]) -> int | None:
 def max_degree(neighbors: list[list[int]]) -> int:
     """max_i |N_i^f| (0 for an empty graph)."""
     return max((len(row) for row in neighbors), default=0)
+
+
+def sampled_consensus_speeds(neighbors: list[list[int]], z: np.ndarray, *, h: float, k: float, hk_r: float,
+                             rho_inf: float, lam: float, gain: float, offset: float, steps: int) -> np.ndarray:
+    """|p_i^d(t_k + h) - p_i^d(t_k)| / h of the sampled eq. (2) from p_i^d(0) = z_i, (steps, N) [m/s].
+
+    The linearised edge of :func:`sampled_consensus` (F = w c, w = s / (1 + 2 m s)), with the edge funnel's
+    own decay: s(t) = h k / rho_ij(t)^2 per (edge, axis), rho_ij(0) = gain |z_a - z_b| + offset, rho_ij(t) =
+    (rho_ij(0) - rho_inf) exp(-lam t) + rho_inf (Table 1's edge funnel). The targets z_i are held fixed:
+    the transient of the estimates alone, which eq. (7) feeds forward as p_dot^d.
+    """
+    z = np.asarray(z, dtype=np.float64)
+    deg = [len(r) for r in neighbors]
+    edges = [(a, b) for a, row in enumerate(neighbors) for b in row if a < b]
+    if not edges:
+        return np.zeros((steps, len(neighbors)))
+    ea = np.array([a for a, _ in edges])
+    eb = np.array([b for _, b in edges])
+    m = np.array([max(deg[a], deg[b]) for a, b in edges], dtype=np.float64)[:, None]
+    rho0 = gain * np.abs(z[ea] - z[eb]) + offset
+    p = z.copy()
+    out = np.empty((steps, len(neighbors)))
+    for step in range(steps):
+        rho = (rho0 - rho_inf) * math.exp(-lam * step * h) + rho_inf
+        s = h * k / rho ** 2
+        q = p + hk_r * (z - p)
+        flow = s / (1.0 + 2.0 * m * s) * (q[ea] - q[eb])
+        nxt = q.copy()
+        np.subtract.at(nxt, ea, flow)
+        np.add.at(nxt, eb, flow)
+        out[step] = np.linalg.norm(nxt - p, axis=1) / h
+        p = nxt
+    return out
 
 
 def sampled_consensus(neighbors: list[list[int]], z: np.ndarray, hk_r: float, stiffness: float) -> np.ndarray:

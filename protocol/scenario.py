@@ -18,7 +18,8 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from protocol import formations
-from protocol.graphs import FOLLOWER_GRAPHS, LEADER_GRAPHS, follower_graph, graph_diameter, leader_graph, sampled_consensus
+from protocol.graphs import (FOLLOWER_GRAPHS, LEADER_GRAPHS, follower_graph, graph_diameter, leader_graph, max_degree,
+                             sampled_consensus, sampled_consensus_speeds)
 from protocol.vehicles import Fault, Vehicles
 
 __all__ = [
@@ -219,10 +220,13 @@ class Run(_Section):
 
 
 class Validation(_Section):
-    accept: list[Literal["theorem1_kr_gt_lambda", "control_rate_below_minimum", "sampled_consensus_gap"]] = []
+    accept: list[Literal["theorem1_kr_gt_lambda", "control_rate_below_minimum", "sampled_consensus_gap",
+                         "estimate_overrun"]] = []
     """Theorem conditions this scenario knowingly violates (e.g. Table 1 has k_r = lambda), a
-    control rate below :attr:`Scenario.min_control_rate_hz`, or a G^f whose sampled consensus holds an
-    edge past its funnel (:attr:`Scenario.sampled_consensus_ratio`): to study the loop failing."""
+    control rate below :attr:`Scenario.min_control_rate_hz`, a G^f whose sampled consensus holds an
+    edge past its funnel (:attr:`Scenario.sampled_consensus_ratio`), or one whose consensus transient
+    drives a follower faster than eq. (8) can stop it (:attr:`Scenario.estimate_overrun`): to study
+    the loop failing."""
 
 
 class Controller(_Section):
@@ -404,6 +408,17 @@ class Scenario(_Section):
                 f"k = {k:.3g} holds it at {CONSENSUS_RATIO_TARGET:g} (leave cyber.rho_inf and cyber.k out to derive "
                 "them; docs/discretization.md, 'Beyond the paper's graph'; list 'sampled_consensus_gap' in "
                 "validation.accept to run it anyway)")
+        if self.controller.kind == "proposed" and "estimate_overrun" not in self.validation.accept:
+            follower, speed = self.estimate_overrun
+            if speed >= self.repulsion_capture_speed_mps:
+                raise ValueError(
+                    f"graphs.follower_graph: the sampled eq. (2) moves follower {follower + 1}'s estimate at up to "
+                    f"{speed:.3g} m/s past its velocity funnel, and eq. (7) feeds that speed forward; at "
+                    f"{self.run.control_rate_hz:g} Hz eq. (8) stops a follower only below sqrt(2 eta R / h) = "
+                    f"{self.repulsion_capture_speed_mps:.3g} m/s (edges at a node of degree {max_degree(self.neighbors)} close "
+                    f"1/{2 * max_degree(self.neighbors)} of their gap per step, so its neighbours' estimates are dragged "
+                    "for many steps; docs/discretization.md, 'Beyond the paper's graph'; list 'estimate_overrun' in "
+                    "validation.accept to run it anyway)")
         if self.cyber.k_r <= self.cyber.lambda_ and "theorem1_kr_gt_lambda" not in self.validation.accept:
             raise ValueError(
                 f"cyber.k_r: Theorem 1 needs k_r > lambda, got k_r = {self.cyber.k_r} <= lambda = {self.cyber.lambda_}"
@@ -508,6 +523,37 @@ class Scenario(_Section):
     def sampled_estimate_error_m(self) -> float:
         """max_i ||p_i^d - mean of the leader averages|| in the sampled steady state [m] (Theorem 1's error)."""
         return float(np.linalg.norm(self.steady_consensus, axis=1).max())
+
+    @property
+    def estimate_overrun(self) -> tuple[int, float]:
+        """(follower, speed [m/s]): the fastest estimate a follower's velocity funnel cannot hold, in the
+        linearised sampled consensus transient (protocol.graphs.sampled_consensus_speeds, targets fixed).
+
+        rho_i^v(0) is taken as gain |p_dot_i^d(0)| + offset (e_v(0) of a follower at rest with its distance
+        term left out); where a later estimate speed exceeds rho_i^v(t), the velocity funnel is breached and
+        the follower tracks p_dot^d from then on: its speed is the largest estimate speed after that. An
+        edge closes at most 1/(2 m) of its gap per step, so 10 (max degree + 1) steps cover the transient.
+        """
+        z = np.array([self.leader_offsets[s].mean(axis=0) for s in self.leader_sets])
+        cy, ph, h = self.cyber, self.physical, self.dt
+        steps = 10 * (max_degree(self.neighbors) + 1)
+        v = sampled_consensus_speeds(self.neighbors, z, h=h, k=cy.k, hk_r=h * cy.k_r, rho_inf=cy.rho_inf,
+                                     lam=cy.lambda_, gain=cy.rho0_gain, offset=cy.rho0_offset, steps=steps)
+        decay = np.exp(-ph.lambda_v * h * np.arange(steps))[:, None]
+        rho_v = (ph.rho_v0_gain * v[0] + ph.rho_v0_offset - ph.rho_v_inf) * decay + ph.rho_v_inf
+        over = v > rho_v
+        tracked = [float(v[int(np.argmax(over[:, i])):, i].max()) if over[:, i].any() else 0.0
+                   for i in range(v.shape[1])]
+        i = int(np.argmax(tracked))
+        return i, tracked[i]
+
+    @property
+    def repulsion_capture_speed_mps(self) -> float:
+        """sqrt(2 eta R / h) [m/s]: the fastest approach eq. (8) stops at this control rate. Near contact
+        eta v_col ~ eta 2R / gap, which matches an approach speed V at the gap eta 2R / V; a follower that
+        moves more than that gap in one period, V h > eta 2R / V, reaches contact before the repulsion
+        can match its speed (star-20: followers at 47 m/s, 1 kHz, R = 0.2 m, collided with leaders)."""
+        return math.sqrt(2.0 * self.physical.eta * self.team.radius_m / self.dt)
 
     @property
     def leader_disagreement_m(self) -> float:

@@ -291,3 +291,32 @@ def test_corral_run_writes_the_resolved_scenario(tmp_path):
     assert data["graphs"]["follower_neighbors"] == sc.graphs.follower_neighbors  # the generated lists, visible
     assert data["cyber"]["rho_inf"] == sc.cyber.rho_inf
     assert load_scenario(out / "scenario.toml") == sc
+
+
+def _max_speeds(sc, seconds: float) -> np.ndarray:
+    """Each follower's largest speed over one control period in the first ``seconds`` [m/s]."""
+    sc = sc.replace(**{"run.duration_s": seconds, "run.record_rate_hz": sc.run.control_rate_hz})
+    rec, _, _, err = run_inprocess(sc, seed=5)
+    assert err is None, err
+    p = rec.timeseries()["positions"]
+    return (np.linalg.norm(np.diff(p, axis=0), axis=2) / sc.dt).max(axis=0)
+
+
+def test_a_star_whose_consensus_transient_outruns_eq_8_is_refused_and_the_overrun_is_real():
+    """docs/discretization.md: on star-20 the leaves that observe the hub's leader start with a still
+    estimate, which the hub then drags at ~80 m/s; their velocity funnels breach and they chase it, faster
+    than eq. (8) stops at 1 kHz (sqrt(2 eta R / h) = 20 m/s). The refusal names the field; the model's
+    follower does run past the capture speed, and star-5 (not refused) does not."""
+    base = load_scenario(FAMILIES / "ring-10.toml")
+    star = {"graphs.follower_graph": {"kind": "star"}}
+    with pytest.raises(ValueError, match=r"graphs\.follower_graph: .* up to \d+(\.\d+)? m/s past its velocity funnel"):
+        base.replace(**star, **{"team.followers": 20})
+    over = base.replace(**star, **{"team.followers": 20, "validation.accept": ["estimate_overrun"]})
+    follower, speed = over.estimate_overrun
+    assert over.repulsion_capture_speed_mps == pytest.approx(math.sqrt(2 * 1.0 * 0.2 / 1e-3))
+    assert speed > 2 * over.repulsion_capture_speed_mps
+    measured = _max_speeds(over, 0.06)
+    assert measured[follower] > over.repulsion_capture_speed_mps
+    small = base.replace(**star, **{"team.followers": 5})
+    assert small.estimate_overrun[1] < small.repulsion_capture_speed_mps
+    assert _max_speeds(small, 0.06).max() < small.repulsion_capture_speed_mps
