@@ -113,6 +113,19 @@ def test_identities_are_one_per_role_signed_by_the_run_ca_and_private_keys_are_o
     assert "PRIVATE KEY" not in init.stdout + init.stderr
 
 
+def test_a_second_secure_run_into_the_same_out_gets_fresh_identities(tmp_path, clean_digest):
+    """An earlier run left its certificates in OUT/identities (its keys deleted); the next run into the
+    same --out issues a fresh set and runs (it raised FileExistsError with a traceback)."""
+    certs = []
+    for r in range(2):
+        proc, out = _start(tmp_path, f"again{r}")
+        code, s = _summary(proc, out)
+        assert _untouched(code, s) and s["trajectory_digest"] == clean_digest, s.get("error")
+        certs.append((out / "identities" / "ca.pem").read_bytes())
+        assert not list((out / "identities").glob("*.key"))
+    assert certs[0] != certs[1]
+
+
 def test_each_role_may_put_and_hear_only_what_the_protocol_needs():
     keys = RunKeys("r")
     ke = zenoh.KeyExpr

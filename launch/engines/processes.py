@@ -15,12 +15,13 @@ from __future__ import annotations
 import json
 import os
 import secrets
+import shutil
 import signal
 import subprocess
 import sys
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from launch.analysis.outputs import write_json_atomic
@@ -61,6 +62,12 @@ def child_env(base, *, lockstep: bool) -> dict:
     if lockstep:
         env.setdefault("ZENOH_RUNTIME", LOCKSTEP_ZENOH_RUNTIME)
     return env
+
+
+STARTUP_PER_FOLLOWER_S = 1.0
+"""Wall time a team's start may take per follower [s] before the run counts as not started: a follower's
+imports, TLS links and join cost ~0.5 CPU s (100 followers under load on 2 cores took over 30 s to
+join), so the fixed allowances (60 s, a follower's 30 s) hold up to N ~ 60 and this one beyond."""
 
 
 @dataclass
@@ -124,6 +131,8 @@ def _trust(opt: LaunchOptions, sc, out: Path) -> tuple[list[str], Path | None, s
         from launch.secure import issue_identities
         from protocol.trust import identity_roles
 
+        # an earlier run into the same --out left its certificates (its keys were deleted): never reused
+        shutil.rmtree(out / "identities", ignore_errors=True)
         folder = made = issue_identities(out / "identities", identity_roles(sc.team.followers), label=out.name)
     what = "mTLS (certificates per role)" if opt.auth == "tls" else "usrpwd (one user per role)"
     return ["--secure", str(folder), "--auth", opt.auth], made, f"{what} + access rules per role"
@@ -301,11 +310,14 @@ def run_processes(sc, *, scenario_arg: str, seed: int, duration: float | None, o
     (SIGTERM, not SIGINT: one that is still starting, before its handlers, ends quietly).
     """
     opt = options or LaunchOptions()
+    n = sc.team.followers
+    # N processes start at once and share the machine's cores: the startup and join allowances grow with N
+    allowance = max(opt.startup_timeout_s, STARTUP_PER_FOLLOWER_S * n)
+    opt = replace(opt, startup_timeout_s=allowance, follower_timeout_s=max(opt.follower_timeout_s, allowance))
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "summary.json").unlink(missing_ok=True)  # an earlier run's: never taken for this one's
     run_id = opt.run_id or new_run_id(sc.name)
-    n = sc.team.followers
     py = sys.executable
     common = ["--scenario", scenario_arg, "--run-id", run_id, "--parent-pid", str(os.getpid())]
     if opt.rerun_dir:
