@@ -218,17 +218,18 @@ class Follower:
         self.counters = {"rejected_observations": 0}
         self._layer = records(PHYSICAL)
         self._layer["gains"] = tracking_gains(sc)
+        self._state = self._layer.view(np.ndarray)["state"]  # a view: reading a recarray's record costs ~5 us
         self._out = np.zeros(N_OUT)
         _load_kernels(self)
 
     # -- counters, with the estimator's -----------------------------------------------
     def report(self) -> dict:
-        s = self._layer[0]["state"]
-        return {**{k: int(s[k]) for k in ("distance_breaches", "velocity_breaches", "contacts", "nonfinite_commands")},
-                **self.counters,
-                "consensus_breaches": self.estimator.breaches,
-                "worst_consensus_ratio": self.estimator.worst_ratio,
-                "worst_distance_ratio": float(s["peak_d"]), "worst_velocity_ratio": float(s["peak_v"])}
+        s = dict(zip(PHYSICAL_STATE.names, self._state.item()))  # Python numbers, one call
+        est = self.estimator
+        return {"distance_breaches": s["distance_breaches"], "velocity_breaches": s["velocity_breaches"],
+                "contacts": s["contacts"], "nonfinite_commands": s["nonfinite_commands"], **self.counters,
+                "consensus_breaches": est.breaches, "worst_consensus_ratio": est.worst_ratio,
+                "worst_distance_ratio": s["peak_d"], "worst_velocity_ratio": s["peak_v"]}
 
     # -- tick ------------------------------------------------------------------------
     def _leader_average(self, step: int, lp: np.ndarray, lv: np.ndarray):

@@ -35,11 +35,16 @@ from protocol import wire
 from protocol.limits import WireLimits
 from protocol.messages import FollowerObservation
 from protocol.keys import SERVER_ROLE, RunKeys, follower_name
-from protocol.plumbing.resources import peak_rss_mib
+from protocol.plumbing.resources import StageClock, peak_rss_mib
 from protocol.reports import ProcessReport, refusals_by_kind
 from protocol.transport import undeclare_all, subscriber_channel
 
-__all__ = ["FollowerProcess", "FollowerStopped"]
+__all__ = ["FollowerProcess", "FollowerStopped", "STAGES"]
+
+STAGES = ("receive", "decode", "control", "encode", "send", "other")
+"""A follower tick's stages, in tick order, for its CPU per stage (CORRAL_STAGE_CPU=1): receiving the sensors and
+the neighbours' estimates (waiting excluded), reading and checking them, the controller (the driver's step),
+packing the estimate, setpoint and status, putting them, the rest (the loop's bookkeeping, logging)."""
 
 
 TEST_FAULT_ENV = "CORRAL_TEST_FAULT"
@@ -108,6 +113,8 @@ class FollowerProcess:
         self.subscriptions: list[str] = []
         self.loop_cpu_start = None
         self.answered = 0
+        self.stages = StageClock(STAGES)
+        self._mark = self.stages.mark
 
     # -- transport ----------------------------------------------------------------
     def open(self) -> None:
@@ -172,6 +179,7 @@ class FollowerProcess:
 
     def _recv(self, sub) -> bytes:
         buf = sub.recv().payload.to_bytes()
+        self._mark("receive")
         if buf == wire.WAKE:
             raise FollowerStopped(self._stop_reason or f"{self.name}: woken")
         return buf
@@ -264,6 +272,7 @@ class FollowerProcess:
                 wire.check_step(k * per + ex, step * per + exchange, "estimate", self.limits.steps * per + per - 1)
                 wire.check_estimate_values(self.limits, j, k, ex, deg, f)
             except wire.WireError as err:
+                self._mark("decode")
                 self._reject(err.reason, name, "estimate")
                 if err.reason in ("nonfinite", "out_of_bounds", "wrong_degree") and k == step and ex == exchange:
                     if j not in self._held:
@@ -272,15 +281,22 @@ class FollowerProcess:
                     return self._held[j]
                 continue
             self._held[j] = deg, f
+            self._mark("decode")
             return deg, f
 
     # -- the driver's link ------------------------------------------------------------
     def publish_estimate(self, msg) -> None:
-        self._pub_est.put(wire.encode_estimate(msg, 0))
+        mark = self._mark
+        mark("control")
+        buf = wire.encode_estimate(msg, 0)
+        mark("encode")
+        self._pub_est.put(buf)
+        mark("send")
 
     def gather_estimates(self, step: int, controller) -> None:
         """Each G^f neighbour's estimate of ``step``, from its own FIFO channel, into ``controller.received``
         (checked and refused by :meth:`_neighbour_fields`)."""
+        self._mark("control")
         estimate, drift, degree = controller.received
         for r, j in enumerate(self.neighbors):
             deg, f = self._neighbour_fields(j, step, 0)
@@ -289,10 +305,14 @@ class FollowerProcess:
             degree[r] = deg
 
     def publish_setpoint(self, step: int, t: float, u, controller) -> None:
-        self._pub_sp.put(wire.encode_setpoint(self.ep, follower=self.i, t=t, accel=u.tolist()),
-                         attachment=wire.encode_status_values(follower=self.i, step=step,
-                                                              values=controller.status_values(),
-                                                              counters=controller.report()))
+        mark = self._mark
+        mark("control")
+        sp = wire.encode_setpoint(self.ep, follower=self.i, t=t, accel=u.tolist())
+        status = wire.encode_status_values(follower=self.i, step=step, values=controller.status_values(),
+                                           counters=controller.report())
+        mark("encode")
+        self._pub_sp.put(sp, attachment=status)
+        mark("send")
 
     def run(self, on_step=None) -> int:
         """Join, then serve every step of the scenario; returns the number of steps answered.
@@ -303,6 +323,8 @@ class FollowerProcess:
         ctrl = self.controller
         buf = self.join()
         self.loop_cpu_start = time.process_time()
+        self.stages.restart()
+        mark = self._mark
         steps = self.sc.steps
         timeout = self.timeout_s
         ep, me, limits, sub_sensors, read_sensors = self.ep, self.i, self.limits, self._sub_sensors, wire.read_sensors
@@ -313,8 +335,10 @@ class FollowerProcess:
                 self._sensors_due(k)
             except wire.WireError as err:
                 self._reject(err.reason)
+                mark("decode")
                 buf = self._recv(sub_sensors)
                 continue
+            mark("decode")
             advance(ctrl, self, k, t, pos, vel, det, lp, lv, ahead if k < steps else None)
             self.answered += 1
             if on_step is not None:
@@ -322,7 +346,9 @@ class FollowerProcess:
                                                   detections=det, leader_positions=lp, leader_velocities=lv),
                         ctrl.status(), ctrl.report())
             if k >= steps:
+                mark("other")
                 return self.answered
+            mark("other")
             buf = self._recv(sub_sensors)
 
     def report(self, error: str | None) -> ProcessReport:
@@ -333,7 +359,8 @@ class FollowerProcess:
             refused["observation"] = {"nonfinite": counters["rejected_observations"]}
         loop = None if self.loop_cpu_start is None else time.process_time() - self.loop_cpu_start
         return ProcessReport(role=self.name, steps=self.answered, peak_rss_mib=peak_rss_mib(), loop_cpu_s=loop,
-                             counters=counters, refused=refused, error=error)
+                             counters=counters, refused=refused, error=error,
+                             stage_cpu_us=self.stages.per_step_us(self.answered))
 
     def wait_server_gone(self, timeout_s: float) -> bool:
         """After the last step: stay until the server leaves, so the last setpoint is surely delivered."""

@@ -60,6 +60,9 @@ class ProcessReport(BaseModel):
     """Refused messages by kind and reason (:class:`Refusals`)."""
     error: str | None
     """Why the process did not end cleanly, or None."""
+    stage_cpu_us: dict[str, _NonNegative] | None = None
+    """With ``CORRAL_STAGE_CPU=1``: its main thread's mean CPU per step [us] of each stage of its tick, in tick
+    order (protocol.plumbing.resources.StageClock; a follower's: agents.runtime.STAGES); else None."""
 
     def write(self, path: str | Path) -> None:
         Path(path).write_text(self.model_dump_json() + "\n")

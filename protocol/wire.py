@@ -53,6 +53,7 @@ _SENSORS_HEAD = struct.Struct(_HEADER.format + _SENSORS_T.format[1:])  # header,
 # row counts: detections, leader positions, leader velocities; look-ahead flag, t_{k+1}, its two counts
 _BLOCKS = struct.Struct("<HHHBdHH")
 _COUNT = struct.Struct("<H")
+_CRC = struct.Struct("<H")
 
 ACCEL_ONLY_TYPE_MASK = 3135  # ignore position, velocity, force, yaw, yaw rate: 0x0C3F
 MAV_FRAME_LOCAL_NED = _mav2.MAV_FRAME_LOCAL_NED
@@ -134,7 +135,6 @@ class MavlinkEndpoint:
     def __init__(self, *, system: int, component: int):
         self.mav = _mav2.MAVLink(None, srcSystem=system, srcComponent=component)
         self.parser = _mav2.MAVLink(None)
-        self._setpoint = None  # one SET_POSITION_TARGET_LOCAL_NED, refilled per setpoint (pack reads its fields)
 
     def decode(self, buf: bytes, what: str):
         try:
@@ -185,6 +185,7 @@ def encode_sensors(obs: FollowerObservation, endpoint: MavlinkEndpoint) -> bytes
 # of all but the magic plus the message's CRC extra): building and packing a pymavlink message
 # costs ~3.4 us a follower, this ~0.3. The message's id, layout and CRC extra come from pymavlink.
 _LPN = _mav2.MAVLink_local_position_ned_message  # payload <Iffffff: time_boot_ms, x, y, z, vx, vy, vz
+_SP = _mav2.MAVLink_set_position_target_local_ned_message  # payload <IfffffffffffHBBB (ordered_fieldnames)
 _MAV2_HEAD = struct.Struct("<BBBBBBBHB")  # magic 0xFD, payload length, incompat, compat, seq, system, component, id
 _SENSORS_TAIL = struct.Struct("<H" + _BLOCKS.format[1:])  # the frame's CRC, then the row counts
 _NED6 = np.array([1, 0, 2, 4, 3, 5])  # world (position, velocity) columns in NED order; z's sign flips after
@@ -285,8 +286,10 @@ def read_sensors(buf: bytes, endpoint: MavlinkEndpoint, *, limits: WireLimits | 
     if len(buf) - off != 24 * total:
         raise WireError("truncated" if len(buf) - off < 24 * total else "malformed",
                         f"sensors: {total} rows announced, {len(buf) - off} bytes of rows")
-    # one copy of every row (owned, writable); the blocks are views of it
-    rows = np.frombuffer(buf, dtype="<f8", count=3 * total, offset=off).reshape(total, 3).astype(np.float64)
+    # every number of the rows as Python floats (the checks compare those), then one owned, writable array
+    # of them; the blocks are views of it
+    vals = _f64s(3 * total).unpack_from(buf, off)
+    rows = np.array(vals, dtype=np.float64).reshape(total, 3)
     b1 = n_det + n_lp
     b2 = b1 + n_lv
     ahead = None
@@ -297,14 +300,27 @@ def read_sensors(buf: bytes, endpoint: MavlinkEndpoint, *, limits: WireLimits | 
     if follower_expected is not None and follower != follower_expected:
         raise WireError("wrong_follower", f"sensors for follower {follower}, expected {follower_expected}")
     if limits is not None:
-        _check_sensors(limits, step, t, ned, rows, (n_det, n_lp, n_lv, n_lp1, n_lv1), t1, has_ahead)
+        _check_sensors(limits, step, t, ned, vals, (n_det, n_lp, n_lv, n_lp1, n_lv1), t1, has_ahead)
     # LOCAL_NED -> world, as ned_to_world
     return (follower, step, t, np.array((y, x, -z), dtype=np.float64), np.array((vy, vx, -vz), dtype=np.float64),
             rows[:n_det], rows[n_det:b1], rows[b1:b2], ahead)
 
 
-def _check_sensors(lim: WireLimits, step, t, ned, rows, counts, t1, has_ahead) -> None:
-    """SENSORS' numbers against the scenario's bounds; WireError naming the first that is not possible."""
+@lru_cache(maxsize=64)
+def _f64s(n: int) -> struct.Struct:
+    """``n`` little-endian float64s."""
+    return struct.Struct(f"<{n}d")
+
+
+def _within(vals: tuple, bound: float) -> bool:
+    """Every one of ``vals`` (finite) in [-bound, bound]; True for none."""
+    return not vals or (max(vals) <= bound and min(vals) >= -bound)
+
+
+def _check_sensors(lim: WireLimits, step, t, ned, vals, counts, t1, has_ahead) -> None:
+    """SENSORS' numbers against the scenario's bounds; WireError naming the first that is not possible.
+
+    ``vals``: the rows' numbers, flat (detections, leader positions, velocities, then the next step's two)."""
     n_det, n_lp, n_lv, n_lp1, n_lv1 = counts
     if step > lim.steps:
         raise WireError("past_end", f"sensors: step {step} after the run's last step {lim.steps}")
@@ -319,12 +335,15 @@ def _check_sensors(lim: WireLimits, step, t, ned, rows, counts, t1, has_ahead) -
         raise _beyond(ned[:3], f"sensors: position ({x}, {y}, {z}) outside the +-{box:g} m arena")
     if not (abs(vx) <= speed and abs(vy) <= speed and abs(vz) <= speed):
         raise _beyond(ned[3:], f"sensors: velocity ({vx}, {vy}, {vz}) above {speed:g} m/s")
-    if rows.shape[0]:
-        a = np.abs(rows)  # NaN fails every comparison below: refused with the rest
-        b1 = n_det + n_lp
-        b3 = b1 + n_lv + n_lp1
-        if not (a.max() <= speed and (b1 == 0 or a[:b1].max() <= box) and (n_lp1 == 0 or a[b3 - n_lp1:b3].max() <= box)):
-            raise _beyond(rows.ravel().tolist(), "sensors: a detection or leader row outside the arena or too fast")
+    if vals:
+        # a sum is finite only if every term is (a NaN or an infinity anywhere makes it NaN or infinite;
+        # finite terms that overflow it are refused too, rightly: they are far out of bounds)
+        total = sum(vals)
+        b1 = 3 * (n_det + n_lp)  # positions: detections and leader positions, then the next step's
+        b3 = b1 + 3 * (n_lv + n_lp1)
+        if not (total - total == 0.0 and _within(vals, speed) and _within(vals[:b1], box)
+                and _within(vals[b3 - 3 * n_lp1:b3], box)):
+            raise _beyond(vals, "sensors: a detection or leader row outside the arena or too fast")
 
 
 def _beyond(values, detail: str) -> WireError:
@@ -437,18 +456,16 @@ def encode_setpoint(endpoint: MavlinkEndpoint, *, follower: int, t: float, accel
         raise ValueError(f"follower {follower}: refusing to send a non-finite setpoint {accel!r}")
     boot_ms = int(round(t * 1000.0)) & 0xFFFFFFFF
     mav = endpoint.mav
-    m = endpoint._setpoint
-    if m is None:
-        m = endpoint._setpoint = mav.set_position_target_local_ned_encode(
+    if mav.signing.sign_outgoing:  # a signed frame: pymavlink signs it
+        return mav.set_position_target_local_ned_encode(
             boot_ms, vehicle_system_id(follower), AUTOPILOT_COMPONENT, MAV_FRAME_LOCAL_NED, ACCEL_ONLY_TYPE_MASK,
-            0.0, 0.0, 0.0, 0.0, 0.0, 0.0, an, ae, ad, 0.0, 0.0)
-    else:
-        m.time_boot_ms = boot_ms
-        m.target_system = vehicle_system_id(follower)
-        m.afx = an
-        m.afy = ae
-        m.afz = ad
-    return m.pack(mav)
+            0.0, 0.0, 0.0, 0.0, 0.0, 0.0, an, ae, ad, 0.0, 0.0).pack(mav)
+    # framed as encode_sensors_team frames LOCAL_POSITION_NED (pymavlink's pack: ~8 us, this ~2)
+    p = _SP.unpacker.pack(boot_ms, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, an, ae, ad, 0.0, 0.0, ACCEL_ONLY_TYPE_MASK,
+                          vehicle_system_id(follower), AUTOPILOT_COMPONENT, MAV_FRAME_LOCAL_NED)
+    p = p.rstrip(b"\0") or b"\0"  # never trimmed in fact: the payload ends in coordinate_frame = 1
+    head, crc = _mav2_head(_SP.id, len(p), mav.seq, mav.srcSystem, mav.srcComponent)
+    return head + p + _CRC.pack(_crc16(p + _SP_CRC_EXTRA, crc))
 
 
 def decode_setpoint(buf: bytes, endpoint: MavlinkEndpoint, *, follower: int) -> np.ndarray:
@@ -494,7 +511,6 @@ def _whole_frame(buf: bytes, msg, frame: struct.Struct, crc_extra: bytes) -> tup
     return None
 
 
-_SP = _mav2.MAVLink_set_position_target_local_ned_message  # its payload ends in coordinate_frame = 1: never trimmed
 _SP_FRAME, _SP_CRC_EXTRA = _frame_reader(_SP)
 _LPN_FRAME, _LPN_CRC_EXTRA = _frame_reader(_LPN)
 

@@ -28,6 +28,10 @@ def test_a_report_survives_its_file_exactly(tmp_path):
     assert back.counters["contacts"] == 3 and type(back.counters["contacts"]) is int
     assert math.isnan(back.counters["worst_distance_ratio"])  # a NaN ratio is carried, not turned into null
     assert back.model_copy(update={"counters": {}}) == r.model_copy(update={"counters": {}})
+    assert back.stage_cpu_us is None  # not timed: absent
+    timed = _report(stage_cpu_us={"receive": 9.5, "decode": 20.25, "control": 31.0, "other": 0.5})
+    timed.write(tmp_path / "f3.json")
+    assert list(ProcessReport.read(tmp_path / "f3.json").stage_cpu_us.items()) == list(timed.stage_cpu_us.items())
 
 
 @pytest.mark.parametrize("text, field", [
@@ -37,6 +41,8 @@ def test_a_report_survives_its_file_exactly(tmp_path):
     (_report().model_dump_json().replace('"estimate"', '"gossip"'), "refused"),  # not a kind of refusal
     (_report().model_dump_json().replace('"error":null', '"error":null,"extra":1'), "extra"),
     (_report().model_dump_json().replace('181.5', 'NaN'), "peak_rss_mib"),
+    (_report(stage_cpu_us={"decode": 1.0}).model_dump_json().replace('1.0', '-1.0'), "stage_cpu_us"),
+    (_report(stage_cpu_us={"decode": 1.0}).model_dump_json().replace('1.0', 'Infinity'), "stage_cpu_us"),
     ("done: 1001 steps answered, peak RSS 181.5 MiB", "report"),  # the old prose line is not a report
 ])
 def test_a_malformed_report_is_refused_naming_the_field(tmp_path, text, field):

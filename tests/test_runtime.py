@@ -7,6 +7,7 @@ bounded in time; nothing asserts speed.
 from __future__ import annotations
 
 import json
+import math
 import os
 import re
 import signal
@@ -22,23 +23,25 @@ from launch.engines.inprocess import run_inprocess
 from protocol.keys import RunKeys, follower_name
 from protocol.scenario import load_scenario
 from protocol.plumbing.ports import free_loopback_endpoint
+from protocol.plumbing.resources import STAGE_CPU_ENV
 
 ROOT = Path(__file__).resolve().parent.parent
 PY = sys.executable
 N = 5
 
 
-def _env():
-    env = dict(os.environ)
+def _env(**extra):
+    env = {k: v for k, v in os.environ.items() if k != STAGE_CPU_ENV}
     env["PYTHONPATH"] = str(ROOT)
-    return env
+    return {**env, **extra}
 
 
 def _launch(out: Path, *, duration: float, run_id: str, scenario: str = "paper-tuned", seed: int = 1,
-            extra: tuple = ()) -> subprocess.Popen:
+            extra: tuple = (), env: dict | None = None) -> subprocess.Popen:
     cmd = [PY, "-m", "launch.cli", "run", "--engine", "processes", "--scenario", scenario, "--seed", str(seed),
            "--duration", str(duration), "--out", str(out), "--quiet", "--run-id", run_id, *extra]
-    return subprocess.Popen(cmd, cwd=ROOT, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    return subprocess.Popen(cmd, cwd=ROOT, env=_env(**(env or {})), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
 
 
 def _wait_for(predicate, timeout: float, what: str):
@@ -103,8 +106,12 @@ def _finish(proc: subprocess.Popen, timeout: float) -> tuple[int, str, str]:
 
 
 def test_processes_engine_matches_inprocess_bit_for_bit(tmp_path):
+    """The processes engine's trajectory is the in-process one, with each follower timing the stages of its
+    tick (CORRAL_STAGE_CPU=1): the timing changes no number, and each follower's report carries it."""
+    from agents.runtime import STAGES
+
     out = tmp_path / "run"
-    proc = _launch(out, duration=1.0, run_id="digest")
+    proc = _launch(out, duration=1.0, run_id="digest", env={STAGE_CPU_ENV: "1"})
     code, stdout, stderr = _finish(proc, 240)
     assert code == EXIT_CODES["degraded"], stderr[-3000:]  # 1 s: too short to be contained
     s = json.loads((out / "summary.json").read_text())
@@ -119,6 +126,12 @@ def test_processes_engine_matches_inprocess_bit_for_bit(tmp_path):
     assert s["refused"] == {r: {} for r in ["server"] + [f"f{i}" for i in range(1, N + 1)]}
     assert s["report_errors"] == {} and s["process_errors"] == {}
     assert sorted(s["follower_cpu_s"]) == [f"f{i}" for i in range(1, N + 1)] and len(s["peak_rss_mib"]) == N + 1
+    # every follower's mean main-thread CPU per step of each stage, in tick order, each positive and finite
+    stages = s["follower_stage_cpu_us"]
+    assert sorted(stages) == [f"f{i}" for i in range(1, N + 1)]
+    for role, us in stages.items():
+        assert list(us) == list(STAGES) and all(0.0 < v < math.inf for v in us.values()), (role, us)
+        assert sum(us.values()) <= s["follower_cpu_s"][role] / (sc.steps + 1) * 1e6  # the main thread's part
     # 1 + N distinct OS processes, none of them this one, and none left behind
     pids = s["processes"]
     assert sorted(pids) == sorted(["server"] + [f"f{i}" for i in range(1, N + 1)])
@@ -298,6 +311,7 @@ def test_a_baseline_runs_on_the_processes_engine_too(tmp_path):
     baseline = run_inprocess(sc, seed=1)[0].digest
     proposed = run_inprocess(load_scenario("paper-tuned").replace(**{"run.duration_s": 0.3}), seed=1)[0].digest
     assert s["trajectory_digest"] == baseline != proposed
+    assert s["follower_stage_cpu_us"] == {}  # not asked (no CORRAL_STAGE_CPU): not timed
 
 
 @pytest.mark.slow
@@ -371,7 +385,7 @@ def test_the_transport_floor_probe_steps_every_process_through_the_lockstep():
     assert r["rtf"] == pytest.approx(100 * sc.dt / (r["us_per_step"] * 1e-6 * 100))
 
 
-def test_a_follower_refuses_what_is_not_its_neighbours_estimate_and_counts_it_by_kind():
+def test_a_follower_refuses_what_is_not_its_neighbours_estimate_and_counts_it_by_kind(monkeypatch):
     """The follower's link (agents/runtime.py gather_estimates), on a live Zenoh session on loopback: on each
     neighbour's key, garbage, an estimate signed by another follower, one of another step and a HELLO come
     before the real estimate; the real one is what reaches the controller, the rest is counted by kind
@@ -384,6 +398,7 @@ def test_a_follower_refuses_what_is_not_its_neighbours_estimate_and_counts_it_by
     from protocol.messages import ConsensusMessage
     from protocol.transport import zenoh_config
 
+    monkeypatch.delenv(STAGE_CPU_ENV, raising=False)
     sc = load_scenario("paper-tuned")
     keys, ep = RunKeys("refusals"), free_loopback_endpoint()
     with zenoh.open(zenoh_config(listen=[ep])) as mine, zenoh.open(zenoh_config(connect=[ep])) as theirs:
@@ -413,6 +428,8 @@ def test_a_follower_refuses_what_is_not_its_neighbours_estimate_and_counts_it_by
             reasons = ("truncated", "wrong_follower", "future_step")
             assert proc.refused == {(follower_name(j), "estimate", r): 1 for j in proc.neighbors for r in reasons}
             assert proc._named_me == set(proc.neighbors)  # the HELLOs were taken as such, not refused
-            assert proc.report(None).refused == {"estimate": {r: n for r in reasons}}
+            report = proc.report(None)
+            assert report.refused == {"estimate": {r: n for r in reasons}}
+            assert report.stage_cpu_us is None  # CORRAL_STAGE_CPU unset: the stages are not timed
         finally:
             proc.close()

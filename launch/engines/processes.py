@@ -454,6 +454,8 @@ def run_processes(sc, *, scenario_arg: str, seed: int, duration: float | None, o
     summary["peak_rss_mib"] = {role: r.peak_rss_mib for role, r in got.items()}
     summary["follower_cpu_s"] = {role: r.loop_cpu_s for role, r in got.items()
                                  if role != SERVER_ROLE and r.loop_cpu_s is not None}
+    summary["follower_stage_cpu_us"] = {role: r.stage_cpu_us for role, r in got.items()
+                                        if role != SERVER_ROLE and r.stage_cpu_us is not None}
     summary["refused"] = {role: r.refused for role, r in got.items()}
     summary["process_errors"] = {role: r.error for role, r in got.items() if r.error}
     summary["topology"] = "config" if opt.zenoh_config else "router (external)" if opt.connect else opt.topology
