@@ -299,10 +299,9 @@ class FollowerProcess:
         self._mark("control")
         estimate, drift, degree = controller.received
         for r, j in enumerate(self.neighbors):
-            deg, f = self._neighbour_fields(j, step, 0)
-            estimate[r] = f[0:3]
-            drift[r] = f[3:6]
-            degree[r] = deg
+            degree[r], f = self._neighbour_fields(j, step, 0)
+            # element by element: a row's slice assignment from a list costs ~4x as much
+            estimate[r, 0], estimate[r, 1], estimate[r, 2], drift[r, 0], drift[r, 1], drift[r, 2] = f
 
     def publish_setpoint(self, step: int, t: float, u, controller) -> None:
         mark = self._mark

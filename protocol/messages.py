@@ -117,9 +117,11 @@ class TeamObservation:
             leader_velocities=rows[r1:r2], ahead=ahead)
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class ConsensusMessage:
-    """What follower j tells its G^f neighbours at step k (see docs/discretization.md)."""
+    """What follower j tells its G^f neighbours at step k (see docs/discretization.md).
+
+    Not frozen, as TeamObservation: every follower builds one every step."""
 
     follower: int
     step: int

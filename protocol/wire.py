@@ -66,6 +66,7 @@ RATIO_FIELDS = ("worst_consensus_ratio", "worst_distance_ratio", "worst_velocity
 # estimate 3, leader_average 3, e_d, rho_d, e_v, rho_v, command 3, v_col 3, consensus ratio; counters; ratios
 _STATUS_FLOATS = 17
 _STATUS = struct.Struct(f"<{_STATUS_FLOATS}d{len(COUNTER_FIELDS)}Q{len(RATIO_FIELDS)}d")
+_STATUS_MSG = struct.Struct(_HEADER.format + _STATUS.format[1:])  # header and body in one call
 
 
 class WireError(ValueError):
@@ -286,24 +287,23 @@ def read_sensors(buf: bytes, endpoint: MavlinkEndpoint, *, limits: WireLimits | 
     if len(buf) - off != 24 * total:
         raise WireError("truncated" if len(buf) - off < 24 * total else "malformed",
                         f"sensors: {total} rows announced, {len(buf) - off} bytes of rows")
-    # every number of the rows as Python floats (the checks compare those), then one owned, writable array
-    # of them; the blocks are views of it
-    vals = _f64s(3 * total).unpack_from(buf, off)
-    rows = np.array(vals, dtype=np.float64).reshape(total, 3)
+    if follower_expected is not None and follower != follower_expected:
+        raise WireError("wrong_follower", f"sensors for follower {follower}, expected {follower_expected}")
+    if limits is not None:  # the rows' numbers as Python floats: a few builtins compare them, not numpy
+        _check_sensors(limits, step, t, ned, _f64s(3 * total).unpack_from(buf, off), (n_det, n_lp, n_lv, n_lp1, n_lv1),
+                       t1, has_ahead)
+    # owned, writable arrays: the own state (LOCAL_NED -> world, as ned_to_world), and one copy of every row,
+    # whose blocks are views of it
+    x, y, z, vx, vy, vz = ned
+    state = np.array((y, x, -z, vy, vx, -vz), dtype=np.float64)
+    rows = np.frombuffer(buf, dtype="<f8", count=3 * total, offset=off).reshape(total, 3).copy()
     b1 = n_det + n_lp
     b2 = b1 + n_lv
     ahead = None
     if has_ahead:
         b3 = b2 + n_lp1
         ahead = (t1, rows[b2:b3], rows[b3:])
-    x, y, z, vx, vy, vz = ned
-    if follower_expected is not None and follower != follower_expected:
-        raise WireError("wrong_follower", f"sensors for follower {follower}, expected {follower_expected}")
-    if limits is not None:
-        _check_sensors(limits, step, t, ned, vals, (n_det, n_lp, n_lv, n_lp1, n_lv1), t1, has_ahead)
-    # LOCAL_NED -> world, as ned_to_world
-    return (follower, step, t, np.array((y, x, -z), dtype=np.float64), np.array((vy, vx, -vz), dtype=np.float64),
-            rows[:n_det], rows[n_det:b1], rows[b1:b2], ahead)
+    return follower, step, t, state[0:3], state[3:6], rows[:n_det], rows[n_det:b1], rows[b1:b2], ahead
 
 
 @lru_cache(maxsize=64)
@@ -354,10 +354,10 @@ def _beyond(values, detail: str) -> WireError:
 # ---- follower -> G^f neighbours ----------------------------------------------------
 def encode_estimate(msg: ConsensusMessage, exchange: int = 0) -> bytes:
     """Follower msg.follower's consensus message for exchange ``exchange`` of step msg.step (f64: no rounding)."""
-    e = msg.estimate
-    d = msg.drift
-    return _header(Kind.ESTIMATE, msg.follower, msg.step, exchange) + _ESTIMATE.pack(
-        msg.degree, float(e[0]), float(e[1]), float(e[2]), float(d[0]), float(d[1]), float(d[2]))
+    e0, e1, e2 = msg.estimate  # (3,) each: struct takes numpy's float64 as the float it is
+    d0, d1, d2 = msg.drift
+    return _ESTIMATE_MSG.pack(_MAGIC, WIRE_VERSION, Kind.ESTIMATE, msg.follower, msg.step, exchange, msg.degree,
+                              e0, e1, e2, d0, d1, d2)
 
 
 def decode_estimate(buf: bytes, *, limits: WireLimits | None = None,
@@ -617,9 +617,9 @@ def encode_status(*, follower: int, step: int, status: FollowerStatus, counters:
 def encode_status_values(*, follower: int, step: int, values: list, counters: dict) -> bytes:
     """:func:`encode_status` from the status's 17 numbers in the wire's order (estimate, leader
     average, e_d, rho_d, e_v, rho_v, command, v_col, consensus ratio)."""
-    return _header(Kind.STATUS, follower, step) + _STATUS.pack(
-        *values, *[int(counters.get(k, 0)) for k in COUNTER_FIELDS],
-        *[float(counters.get(k, 0.0)) for k in RATIO_FIELDS])
+    get = counters.get
+    return _STATUS_MSG.pack(_MAGIC, WIRE_VERSION, Kind.STATUS, follower, step, 0, *values,
+                            *[int(get(k, 0)) for k in COUNTER_FIELDS], *[float(get(k, 0.0)) for k in RATIO_FIELDS])
 
 
 def decode_status(buf: bytes) -> tuple[Header, FollowerStatus, dict]:
