@@ -259,7 +259,9 @@ class FollowerProcess:
         with j named in its refusals. Before j said anything valid, the follower stops."""
         sub = self._sub_nb[j]
         early = self._early[j]
-        name = follower_name(j)
+        lim = self.limits
+        per = lim.substeps
+        due, last = step * per + exchange, lim.steps * per + per - 1
         while True:
             buf = early.pop(0) if early else self._recv(sub)
             if wire.peek_kind(buf) == wire.Kind.HELLO:
@@ -268,11 +270,11 @@ class FollowerProcess:
             k = ex = None
             try:
                 _, k, ex, deg, f = wire.read_estimate(buf, sender=j)
-                per = self.limits.substeps
-                wire.check_step(k * per + ex, step * per + exchange, "estimate", self.limits.steps * per + per - 1)
-                wire.check_estimate_values(self.limits, j, k, ex, deg, f)
+                wire.check_step(k * per + ex, due, "estimate", last)
+                wire.check_estimate_values(lim, j, k, ex, deg, f)
             except wire.WireError as err:
                 self._mark("decode")
+                name = follower_name(j)
                 self._reject(err.reason, name, "estimate")
                 if err.reason in ("nonfinite", "out_of_bounds", "wrong_degree") and k == step and ex == exchange:
                     if j not in self._held:
