@@ -10,7 +10,7 @@ import zenoh
 
 from protocol import wire
 from protocol.keys import RunKeys, follower_name, parse_follower_name
-from protocol.messages import ConsensusMessage, FollowerStatus
+from protocol.messages import ConsensusMessage, FollowerObservation, FollowerStatus, LeaderLookahead
 from protocol.scenario import load_scenario
 from sim_server.world import World
 from tests.mavlink_samples import bad_setpoints
@@ -151,6 +151,49 @@ def test_sensors_with_a_bad_lookahead_flag_or_trailing_bytes_are_refused():
         with pytest.raises(wire.WireError) as err:
             wire.decode_sensors(bad, ep)
         assert err.value.reason in ("malformed", "truncated")
+
+
+def test_the_sensors_rows_are_refused_exactly_when_a_number_is_past_its_bound():
+    """read_sensors checks the rows on Python floats (sum, max, min over slices): it must refuse exactly the
+    sensors whose rows an element-wise reading refuses (a position row outside the arena, any row above the
+    speed limit, any NaN or infinity), for the same reason, on random rows placed at and around the bounds."""
+    from protocol.limits import WireLimits
+
+    sc = load_scenario("paper-tuned")
+    lim = WireLimits.from_scenario(sc)
+    ep = wire.MavlinkEndpoint(system=1, component=wire.ONBOARD_COMPONENT)
+    box, speed = lim.position_m, lim.speed_mps
+    rng = np.random.default_rng(18)
+    odd = [box, -box, np.nextafter(box, np.inf), speed, -np.nextafter(speed, np.inf), 1e308, np.nan, np.inf, -np.inf]
+    seen = set()
+    for n in range(400):
+        counts = [int(rng.integers(0, 4)) for _ in range(5)]  # detections, leader p, v, next p, next v
+        blocks = [rng.uniform(-1.0, 1.0, size=(c, 3)) * (box if b in (0, 1, 3) else speed)
+                  for b, c in enumerate(counts)]
+        for _ in range(int(rng.integers(0, 3))):  # a few numbers at, just past or far past a bound, or not finite
+            b = int(rng.integers(0, 5))
+            if counts[b]:
+                blocks[b][rng.integers(0, counts[b]), rng.integers(0, 3)] = odd[rng.integers(0, len(odd))]
+        det, lp, lv, lp1, lv1 = blocks
+        k = 3
+        obs = FollowerObservation(follower=0, step=k, t=lim.time_of(k), position=np.zeros(3), velocity=np.zeros(3),
+                                  detections=det, leader_positions=lp, leader_velocities=lv,
+                                  ahead=LeaderLookahead(lim.time_of(k + 1), lp1, lv1))
+        rows = np.concatenate(blocks)
+        with np.errstate(invalid="ignore"):
+            finite = bool(np.isfinite(rows).all())
+            ok = finite and all((np.abs(blk) <= bound).all() for blk, bound in
+                                zip(blocks, (box, box, speed, box, speed)))
+        buf = wire.encode_sensors(obs, ep)
+        if ok:
+            got = wire.read_sensors(buf, ep, limits=lim, follower=0)
+            assert np.concatenate([got[5], got[6], got[7], *got[8][1:]]).tobytes() == rows.tobytes()
+        else:
+            with pytest.raises(wire.WireError) as err:
+                wire.read_sensors(buf, ep, limits=lim, follower=0)
+            assert err.value.reason == ("out_of_bounds" if finite else "nonfinite")
+        seen.add((ok, finite))
+    assert seen == {(True, True), (False, True), (False, False)}  # each case came up
 
 
 def test_estimate_status_hello_round_trip_and_refusals():
