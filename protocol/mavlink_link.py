@@ -53,16 +53,11 @@ from protocol import wire  # noqa: E402
 
 __all__ = [
     "MavlinkLink", "Heartbeat", "wait_any", "read_key_file", "guard_signature_check", "SigningError",
-    "signing_timestamp_now", "PX4_OFFBOARD_MAIN_MODE", "COPTER_GUIDED_MODE", "px4_main_mode",
-    "MAV_RESULT", "ARMED_FLAG",
+    "signing_timestamp_now", "px4_main_mode", "MAV_RESULT", "ARMED_FLAG",
 ]
 
 mavutil.set_dialect("common")
 
-PX4_OFFBOARD_MAIN_MODE = 6
-"""PX4's main mode OFFBOARD: HEARTBEAT custom_mode bits 16-23."""
-COPTER_GUIDED_MODE = 4
-"""ArduCopter's GUIDED: HEARTBEAT custom_mode."""
 ARMED_FLAG = mav2.MAV_MODE_FLAG_SAFETY_ARMED
 MAV_RESULT = {v.name.removeprefix("MAV_RESULT_"): k for k, v in mav2.enums["MAV_RESULT"].items()
               if v.name != "MAV_RESULT_ENUM_END"}
@@ -253,15 +248,7 @@ class MavlinkLink:
     # -- receiving -------------------------------------------------------------
     def wait(self, timeout: float) -> bool:
         """Block until bytes arrive or ``timeout`` [s] passes; True if something is readable."""
-        fd = getattr(self.conn, "fd", None)
-        if fd is None:
-            time.sleep(min(timeout, 0.01))
-            return True
-        try:
-            r, _, _ = select.select([fd], [], [], max(0.0, timeout))
-        except (OSError, ValueError):
-            return False
-        return bool(r)
+        return wait_any([self], timeout)
 
     def poll(self, limit: int = 1000) -> list:
         """Every message that has arrived (never blocks); rejected frames are counted, not returned."""
@@ -345,22 +332,19 @@ class MavlinkLink:
                          system_status=msg.system_status)
 
     # -- sending ----------------------------------------------------------------
-    def _count(self, kind: str) -> None:
-        self.sent[kind] += 1
-
     def send_heartbeat(self, *, type: int = mav2.MAV_TYPE_ONBOARD_CONTROLLER,
                        autopilot: int = mav2.MAV_AUTOPILOT_INVALID, base_mode: int = 0, custom_mode: int = 0,
                        system_status: int = mav2.MAV_STATE_ACTIVE) -> None:
         """HEARTBEAT; the defaults are a companion computer's (MAV_TYPE_ONBOARD_CONTROLLER, no autopilot)."""
         self.mav.heartbeat_send(type, autopilot, base_mode, custom_mode, system_status)
-        self._count("HEARTBEAT")
+        self.sent["HEARTBEAT"] += 1
 
     def command_long(self, target_system: int, target_component: int, command: int, params=(),
                      confirmation: int = 0) -> None:
         """COMMAND_LONG with up to 7 params (the rest 0)."""
         p = [float(x) for x in params] + [0.0] * (7 - len(params))
         self.mav.command_long_send(target_system, target_component, command, confirmation, *p[:7])
-        self._count("COMMAND_LONG")
+        self.sent["COMMAND_LONG"] += 1
 
     def request_message_interval(self, target_system: int, target_component: int, message_id: int,
                                  rate_hz: float) -> None:
@@ -370,21 +354,21 @@ class MavlinkLink:
 
     def command_ack(self, command: int, result: int, target_system: int, target_component: int) -> None:
         self.mav.command_ack_send(command, result, 0, 0, target_system, target_component)
-        self._count("COMMAND_ACK")
+        self.sent["COMMAND_ACK"] += 1
 
     def send_local_position(self, t_boot_s: float, ned, vel_ned) -> None:
         """LOCAL_POSITION_NED (the vehicle side: the MAVLink sim server)."""
         n, e, d = (float(x) for x in ned)
         vn, ve, vd = (float(x) for x in vel_ned)
         self.mav.local_position_ned_send(int(t_boot_s * 1000.0) & 0xFFFFFFFF, n, e, d, vn, ve, vd)
-        self._count("LOCAL_POSITION_NED")
+        self.sent["LOCAL_POSITION_NED"] += 1
 
     def send_setpoint(self, *, target_system: int, t: float, accel_world) -> None:
         """SET_POSITION_TARGET_LOCAL_NED to ``target_system``'s autopilot, accel only, packed by
         protocol.wire (which refuses non-finite values; it addresses "follower" f's vehicle as
         system f + 1, so the target is passed as that follower index)."""
         self.write(wire.encode_setpoint(self.endpoint, follower=target_system - 1, t=t, accel=accel_world))
-        self._count("SET_POSITION_TARGET_LOCAL_NED")
+        self.sent["SET_POSITION_TARGET_LOCAL_NED"] += 1
 
     def write(self, buf: bytes) -> None:
         self.conn.write(buf)

@@ -26,7 +26,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 __all__ = ["stream_windows", "STREAM_BREAK_S", "VehicleLink", "Vehicles", "VehiclesError", "parse_vehicles", "load_vehicles", "parse_link",
-           "vehicles_file_for", "URL_SCHEMES", "DETECTION_SOURCES", "Fault", "FAULT_KINDS", "load_faults"]
+           "vehicles_file_for", "DETECTION_SOURCES", "Fault", "FAULT_KINDS", "load_faults"]
 
 _VEHICLES_DIR = Path(__file__).resolve().parent.parent / "scenarios" / "vehicles"
 
@@ -44,7 +44,6 @@ PosFloat = Annotated[float, Field(gt=0, allow_inf_nan=False)]
 NonNegFloat = Annotated[float, Field(ge=0, allow_inf_nan=False)]
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 
-URL_SCHEMES = ("udpin", "udpout", "tcp", "tcpin")
 DETECTION_SOURCES = ("sim", "vehicles")
 """``vehicles.detections`` (and ``corral agent --detections``): see Vehicles.detections."""
 _HOSTPORT = re.compile(r"^(udpin|udpout|tcp|tcpin):([A-Za-z0-9_.\-\[\]:]+):([0-9]{1,5})$")

@@ -204,7 +204,6 @@ class SimVehicle:
         self.failsafes = 0
         self.offboard_since: float | None = None
         self.over_limit = 0
-        self.peers_seen = False
         self._ep = wire.MavlinkEndpoint(system=system_id, component=wire.AUTOPILOT_COMPONENT)
         self.faults: list[Injected] = list(faults)
         self.mute = self.deaf = False
@@ -245,7 +244,6 @@ class SimVehicle:
                 continue
             kind = msg.get_type()
             if kind == "HEARTBEAT":
-                self.peers_seen = True
                 continue
             if kind == "SET_POSITION_TARGET_LOCAL_NED":
                 try:

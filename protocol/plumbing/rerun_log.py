@@ -120,10 +120,6 @@ def recording_stats(path: Path) -> str:
 
 
 # ---- blueprint ---------------------------------------------------------------------------
-EVENT_ROWS = 12
-"""Rows the Events view is sized for (the main job logs 9 near misses)."""
-
-
 AXIS_MARGIN = 0.03
 """Past the run's end on a plot's time axis, as a fraction of the run: the last tick's label is not clipped."""
 
