@@ -274,17 +274,13 @@ class ConsensusEstimator:
 
     def update(self, t: float, received: list[ConsensusMessage]) -> np.ndarray:
         """Advance p_i^d from t to t + dt given the neighbours' messages of this exchange (eq. 2)."""
-        self._update(t, received)
-        return self.estimate
-
-    def _update(self, t: float, received: list[ConsensusMessage]) -> None:
-        """:meth:`update` without building the returned array."""
         est, dri, deg = self._nb_estimate, self._nb_drift, self._nb_degree
         for r, msg in enumerate(received):
             est[r] = msg.estimate
             dri[r] = msg.drift
             deg[r] = msg.degree
         self._update_arrays(t)
+        return self.estimate
 
     def _update_arrays(self, t: float) -> None:
         """:meth:`update` from the neighbours' messages already in ``_nb_estimate``, ``_nb_drift``, ``_nb_degree``."""

@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from agents.baselines import check_exponent_condition
+from launch.analysis.figures import FIGURES, agg_figure, make_figures
 from launch.analysis.outputs import clean_json, write_outputs
 from protocol.scenario import ScenarioError, load_scenario
 
@@ -317,20 +318,11 @@ def render_markdown(result: dict) -> str:
 
 
 # ---- figures ----------------------------------------------------------------------------------
-def _figure(size):
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=size, dpi=110, layout="constrained")
-    FigureCanvasAgg(fig)
-    return fig
-
-
 def _fig10(path: Path, series: dict, title: str) -> None:
     """Fig. 10: the baseline's x-coordinate containment errors (blue) inside +-rho (red), per follower."""
     t, e, r = series["t"], series["coordinate_error"][:, :, 0], series["coordinate_funnel"][:, :, 0]
     n = e.shape[1]
-    fig = _figure((10, 6.5))
+    fig = agg_figure((10, 6.5))
     fig.suptitle(f"Fig. 10: x-coordinate errors $e^x_i$ (blue) inside $\\pm\\rho^x_i$ (red)\n{title}", fontsize=10)
     for i in range(n):
         ax = fig.add_subplot(math.ceil(n / 2), 2, i + 1)
@@ -346,7 +338,7 @@ def _fig10(path: Path, series: dict, title: str) -> None:
 
 def _fig12(path: Path, results: dict, consts: dict, title: str) -> None:
     """Fig. 12: repulsion on a fixed funnel: min distance, worst e/rho, |u|; failures marked."""
-    fig = _figure((8, 8))
+    fig = agg_figure((8, 8))
     fig.suptitle(f"Fig. 12: repulsion on a fixed funnel\n{title}", fontsize=10)
     axes = [fig.add_subplot(3, 1, k + 1) for k in range(3)]
     colours = {"prescribed_time_repulsive": "tab:red", "proposed_gamma0": "tab:orange", "proposed": "tab:green"}
@@ -383,23 +375,18 @@ def _figures(out: Path, results: dict, consts: dict, title: str) -> list[str]:
     figdir = out / "figures"
     figdir.mkdir(parents=True, exist_ok=True)
     made = []
-    try:
-        from launch.analysis.figures import FIGURES, make_figures
-    except ImportError:
-        make_figures = None
-    if make_figures is not None:
-        copies = {"proposed": {"fig5": "fig05", "fig6": "fig06", "fig7": "fig07"},
-                  "prescribed_time": {"fig5": "fig09", "fig7": "fig11"}}
-        for name, wanted in copies.items():
-            run_dir = out / "runs" / name
-            if not run_dir.is_dir():
-                continue
-            make_figures(run_dir, radius_m=consts["radius_m"], inradius_m=consts["inradius_m"])
-            for key, number in wanted.items():
-                src = run_dir / "figures" / FIGURES[key]
-                dst = figdir / f"{number}_{name}_{FIGURES[key].split('_', 1)[1]}"
-                shutil.copyfile(src, dst)
-                made.append(dst.name)
+    copies = {"proposed": {"fig5": "fig05", "fig6": "fig06", "fig7": "fig07"},
+              "prescribed_time": {"fig5": "fig09", "fig7": "fig11"}}
+    for name, wanted in copies.items():
+        run_dir = out / "runs" / name
+        if not run_dir.is_dir():
+            continue
+        make_figures(run_dir, radius_m=consts["radius_m"], inradius_m=consts["inradius_m"])
+        for key, number in wanted.items():
+            src = run_dir / "figures" / FIGURES[key]
+            dst = figdir / f"{number}_{name}_{FIGURES[key].split('_', 1)[1]}"
+            shutil.copyfile(src, dst)
+            made.append(dst.name)
     if "prescribed_time" in results:
         _fig10(figdir / "fig10_prescribed_time_x_errors.png", results["prescribed_time"][1], title)
         made.append("fig10_prescribed_time_x_errors.png")

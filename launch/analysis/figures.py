@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["make_figures", "run_constants", "load_run", "FIGURES", "RunFilesError"]
+__all__ = ["make_figures", "run_constants", "load_run", "agg_figure", "FIGURES", "RunFilesError"]
 
 FIGURES = {
     "fig4": "fig4_snapshots.png",
@@ -106,10 +106,6 @@ def make_figures(out: Path, *, radius_m: float | None = None, inradius_m: float 
     ``radius_m`` / ``inradius_m`` override what the summary and its scenario say;
     ``snapshot_times`` [s] override Fig. 4's instants; ``dpi`` sets the resolution.
     """
-    # the Agg canvas directly: no pyplot, no global backend switch
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
     out = Path(out)
     ts, summary = load_run(out)
     consts = run_constants(summary, radius_m=radius_m, inradius_m=inradius_m)
@@ -124,14 +120,23 @@ def make_figures(out: Path, *, radius_m: float | None = None, inradius_m: float 
     paths = []
     for key, (heading, paint) in _PAINTERS.items():
         big = key in ("fig4", "fig6", "velocity")
-        fig = Figure(figsize=(10, 6.5) if big else (7.5, 4.2), dpi=dpi, layout=None if key == "fig4" else "constrained")
-        FigureCanvasAgg(fig)
+        fig = agg_figure((10, 6.5) if big else (7.5, 4.2), dpi=dpi, layout=None if key == "fig4" else "constrained")
         fig.suptitle(f"{heading}\n{title}", fontsize=10)
         paint(fig, d, consts, snapshot_times)
         path = figdir / FIGURES[key]
         fig.savefig(path, dpi=dpi)
         paths.append(path)
     return paths
+
+
+def agg_figure(size, *, dpi: int = DPI, layout: str | None = "constrained"):
+    """A matplotlib Figure on its own Agg canvas: no pyplot, no global backend switch."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=size, dpi=dpi, layout=layout)
+    FigureCanvasAgg(fig)
+    return fig
 
 
 # ---- data -----------------------------------------------------------------------------------

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from launch.analysis.figures import DPI
+from launch.analysis.figures import agg_figure
 
 __all__ = ["sweep_figures", "sweep_markdown", "heatmap_axes", "breached"]
 
@@ -24,15 +24,6 @@ def breached(r: dict) -> bool:
     """A collision or any funnel breach in this cell's run."""
     keys = ("collisions", "consensus_breaches", "distance_breaches", "velocity_breaches")
     return any((r.get(k) or 0) > 0 for k in keys)
-
-
-def _figure(size):
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=size, dpi=DPI, layout="constrained")
-    FigureCanvasAgg(fig)
-    return fig
 
 
 def _values(rows: list[dict], key: str) -> np.ndarray:
@@ -59,7 +50,7 @@ def _hist(ax, v: np.ndarray, *, log: bool = False) -> None:
 
 def _distributions(path: Path, rows: list[dict], title: str, two_r: float | None) -> None:
     ran = [r for r in rows if r["status"] in _RAN]
-    fig = _figure((7.5, 7.5))
+    fig = agg_figure((7.5, 7.5))
     fig.suptitle(f"{title}: {len(ran)} cells run", fontsize=10)
     axes = [fig.add_subplot(3, 1, k + 1) for k in range(3)]
     never = sum(r.get("contained_from_s") is None for r in ran)
@@ -83,7 +74,7 @@ def _breaches(path: Path, rows: list[dict], title: str, y: str, x: str) -> None:
     ys = list(dict.fromkeys(r.get(y) for r in rows))
     xs = list(dict.fromkeys(r.get(x) for r in rows))
     share = np.full((len(ys), len(xs)), np.nan)
-    fig = _figure((max(6.0, 2.0 + 0.9 * len(xs)), max(3.0, 1.2 + 0.5 * len(ys))))
+    fig = agg_figure((max(6.0, 2.0 + 0.9 * len(xs)), max(3.0, 1.2 + 0.5 * len(ys))))
     ax = fig.add_subplot(1, 1, 1)
     for i, yv in enumerate(ys):
         for j, xv in enumerate(xs):
