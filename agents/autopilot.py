@@ -191,11 +191,8 @@ class Px4Engagement(Engagement):
     kind = "px4"
     min_rate_hz: float = 2.0
     min_stream_s: float = 1.0
-
-    def __init__(self, *, engage: bool, retry_s: float = 1.0, heartbeat_timeout_s: float = 3.0):
-        super().__init__(engage=engage, retry_s=retry_s, heartbeat_timeout_s=heartbeat_timeout_s)
-        self._stream_since: float | None = None
-        self._last_sp: float | None = None
+    _stream_since: float | None = None  # set per instance by on_setpoint
+    _last_sp: float | None = None
 
     def _first_state(self) -> str:
         return "wait_stream"

@@ -173,14 +173,8 @@ class PrescribedTimeContainment:
         self._exchanged = False
         self._ff_prev: list | None = None
         self.dt = sc.dt
-        self.counters = {
-            "distance_breaches": 0,
-            "velocity_breaches": 0,
-            "consensus_breaches": 0,
-            "contacts": 0,
-            "nonfinite_commands": 0,
-            "rejected_observations": 0,
-        }
+        self.counters = dict.fromkeys(("distance_breaches", "velocity_breaches", "consensus_breaches", "contacts",
+                                       "nonfinite_commands", "rejected_observations"), 0)
         self.worst_ratio = 0.0
 
     cyber_ahead = False

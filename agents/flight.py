@@ -491,9 +491,7 @@ class FlightFollower:
         fresh = obs is not None and not any(r.startswith(("own state", "detections")) for r in reasons)
         self._obs = obs if fresh else None
         u_ctrl = None
-        if obs is None:
-            pass
-        elif self.ctrl is None:
+        if obs is not None and self.ctrl is None:
             begin(self._make(), self, *sensed(obs))  # a fresh controller announces p_i^d(0) so the neighbours can start
             heard = all(j in self.nb for j in self.neighbors)
             if not heard:
@@ -791,10 +789,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"refused: {err}", file=sys.stderr)
         return 2
     detections = args.detections or vehicles.detections
-    stopping = {"why": None, "level": 0}
+    stopping = {"level": 0}
 
-    def _on_signal(signum, _frame):
-        stopping["why"] = f"signal {signum}"
+    def _on_signal(_signum, _frame):
         stopping["level"] += 1  # the first one hands back, a second exits at once
 
     signal.signal(signal.SIGTERM, _on_signal)

@@ -31,12 +31,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["SafetyPolicy", "Decision", "OwnStateGate", "EstimateGate", "graph_after_loss", "brake",
-           "STATES"]
+__all__ = ["SafetyPolicy", "Decision", "OwnStateGate", "EstimateGate", "graph_after_loss", "brake"]
 
 STARTING, ENGAGED, DEGRADED, RECOVERED, HAND_BACK, HANDED_BACK = (
     "starting", "engaged", "degraded", "recovered", "hand_back", "handed_back")
-STATES = (STARTING, ENGAGED, DEGRADED, RECOVERED, HAND_BACK, HANDED_BACK)
 
 
 def brake(velocity, tau_s: float, limit: float, toward=(0.0, 0.0, 0.0)) -> tuple[float, float, float]:

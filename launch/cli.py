@@ -62,12 +62,7 @@ def _parser() -> argparse.ArgumentParser:
                           "one follower at a time; team: one process, every follower in one compiled pass")
     run.add_argument("--stall-timeout", type=flags.seconds, default=2.0,
                      help="processes: a follower silent this long has stalled and the run stops [s]")
-    run.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
-                     help="processes: run every process as a client of this Zenoh router (repeatable)")
-    run.add_argument("--zenoh-config", default=None, metavar="FILE",
-                     help="processes: a Zenoh configuration (JSON5) for every process")
-    run.add_argument("--listen", default=None, metavar="ENDPOINT",
-                     help="processes: the sim server's endpoint (default: a free port on 127.0.0.1)")
+    flags.add_zenoh(run, listen="one", gossip=False)  # processes: the sim server's --listen, every process's others
     run.add_argument("--rerun", choices=RERUN_MODES, default="save",
                      help="save: OUT/recording.rrd from every process (default); spawn: a viewer; "
                           "connect: stream to --rerun-url; off")

@@ -192,7 +192,6 @@ class SimVehicle:
         self._next_position = 0.0
         self._next_heartbeat = 0.0
         self.accepted = 0
-        self.first_setpoint_t: float | None = None
         self.setpoint_times: list[float] = []
         """When each accepted setpoint arrived [s of the run]: the kernel's stamp where the link has one."""
         self.clock_origin: float | None = None
@@ -256,8 +255,6 @@ class SimVehicle:
                 if self.last_setpoint_t is None or ts - self.last_setpoint_t >= 0.5:
                     self._stream_since = ts
                 self.last_setpoint_t = ts
-                if self.first_setpoint_t is None:
-                    self.first_setpoint_t = ts
                 self.setpoint_times.append(ts)
                 self.accepted += 1
                 self.setpoint = u

@@ -479,9 +479,6 @@ def run_reference(scenario, *, seed: int, progress=None, max_step: float = math.
         error = f"{type(exc).__name__}: {exc}"
     wall = time.perf_counter() - t_wall0
     if model is not None:
-        counters["worst_consensus_ratio"] = model.worst["consensus"]
-        counters["worst_distance_ratio"] = model.worst["distance"]
-        counters["worst_velocity_ratio"] = model.worst["velocity"]
-        counters["rhs_evaluations"] = model.rhs_evals
-        counters["peak_accel_solver_mps2"] = model.worst["accel"]
+        counters.update({f"worst_{k}_ratio": model.worst[k] for k in ("consensus", "distance", "velocity")},
+                        rhs_evaluations=model.rhs_evals, peak_accel_solver_mps2=model.worst["accel"])
     return rec, counters, wall, error
