@@ -475,7 +475,7 @@ class FlightFollower:
 
     def tick(self, t: float) -> None:
         """One control period at time ``t`` [s since start]."""
-        from agents.driver import begin, sensed
+        from agents.driver import advance, begin, sensed
         from protocol import wire
 
         vs = self.vehicles
@@ -506,7 +506,9 @@ class FlightFollower:
                 self._event(t, "controller started")
                 obs, reasons = self._observation(t)
         if obs is not None and self.ctrl is not None:
-            u_ctrl = self._control(t, obs, reasons)
+            self._period = (t, reasons)  # gather_estimates adds a neighbour too stale to use to the reasons
+            u_ctrl = advance(self.ctrl, self, *sensed(obs))
+            self.k += 1
         self._command(t, u_ctrl, reasons)
         if self.detections == "vehicles" and self.state is not None and t - self.state.arrived <= vs.state_stale_s:
             p, v = self.state.value
@@ -523,16 +525,7 @@ class FlightFollower:
             return 0.0, 0.0, 0.0
         return self._repulsive_velocity(o.position, o.detections, self._repulsion)[0]
 
-    # -- the controller: one period of agents/driver.py, this follower its link ------------
-    def _control(self, t: float, obs, reasons: list):
-        """u of the controller's period on ``obs``; a neighbour's estimate too stale to use adds to ``reasons``."""
-        from agents.driver import advance, sensed
-
-        self._period = (t, reasons)
-        u = advance(self.ctrl, self, *sensed(obs))
-        self.k += 1
-        return u
-
+    # -- the link of agents/driver.py: this follower's controller runs one period over it -------
     def publish_estimate(self, msg) -> None:
         from protocol import wire
 
@@ -826,9 +819,8 @@ def main(argv: list[str] | None = None) -> int:
         finally:
             summary = f.report(t_end)
             f.close()
-        cpu = time.process_time()
-        rss = peak_rss_mib()
-        summary.update(cpu_s=round(cpu, 3), peak_rss_mib=round(rss, 1), wall_s=round(t_end, 3))
+        summary.update(cpu_s=round(time.process_time(), 3), peak_rss_mib=round(peak_rss_mib(), 1),
+                       wall_s=round(t_end, 3))
         print(("done: " if code == 0 else "stopped: ") + json.dumps(summary), flush=True)
         return code
 

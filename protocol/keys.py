@@ -13,7 +13,9 @@ from __future__ import annotations
 
 import re
 
-__all__ = ["RunKeys", "follower_name", "parse_follower_name", "SERVER_ROLE", "RUN_ID_PATTERN"]
+__all__ = ["RunKeys", "follower_name", "parse_follower_name", "SERVER_ROLE", "RUN_ID_PATTERN", "leader_name",
+           "vehicle_state_key", "leader_state_key", "all_states_key", "agent_of_state_key", "status_key",
+           "all_status_key"]
 
 SERVER_ROLE = "server"
 RUN_ID_PATTERN = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
@@ -145,7 +147,3 @@ def agent_of_state_key(keys: RunKeys, key: str) -> tuple[str, int]:
     if m:
         return "l", int(m.group(1)) - 1
     return "f", parse_follower_name(name)
-
-
-__all__ += ["leader_name", "vehicle_state_key", "leader_state_key", "all_states_key", "agent_of_state_key", "status_key",
-            "all_status_key"]

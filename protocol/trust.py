@@ -23,7 +23,8 @@ from pathlib import Path
 
 from protocol.keys import SERVER_ROLE, RunKeys, follower_name
 
-__all__ = ["Identity", "identity_roles", "ROUTER_ROLE", "role_permissions", "access_control", "MECHANISMS"]
+__all__ = ["Identity", "Permissions", "Trust", "identity_roles", "ROUTER_ROLE", "role_permissions", "access_control",
+           "MECHANISMS"]
 
 ROUTER_ROLE = "router"
 MECHANISMS = ("tls", "usrpwd")
@@ -191,6 +192,3 @@ def _tls_endpoint(ep: str) -> str:
     if proto in ("tcp", "tls") and sep:
         return f"tls/{rest}"
     raise ValueError(f"endpoint {ep!r}: a secure run links over tcp or tls only")
-
-
-__all__ += ["Permissions", "Trust"]

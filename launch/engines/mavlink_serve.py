@@ -79,12 +79,8 @@ def main(argv: list[str] | None = None) -> int:
         run_keys = RunKeys(args.run_id)
         n = sc.team.followers
         ports = _ports(args, vehicles, n)
-        if args.signing_key_file:
-            key = read_key_file(args.signing_key_file)
-            keys_by_follower = [key] * n
-        else:
-            keys_by_follower = [read_key_file(vehicles.link_of(i).signing_key_file)
-                                if vehicles.link_of(i).signing_key_file else None for i in range(n)]
+        key_files = [args.signing_key_file or vehicles.link_of(i).signing_key_file for i in range(n)]
+        keys_by_follower = [read_key_file(f) if f else None for f in key_files]
     except (ScenarioError, VehiclesError, SigningError, ValueError) as err:
         print(f"refused: {err}", file=sys.stderr)
         return 2
