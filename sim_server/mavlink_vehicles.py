@@ -317,7 +317,6 @@ class SimVehicle:
             if main == _PX4_MAIN_AUTO and sub == _PX4_SUB_AUTO_LOITER or main == _PX4_MAIN_POSCTL:
                 self._set_mode(t, (main << 16) | (sub << 24 if main == _PX4_MAIN_AUTO else 0), "commanded")
                 return self._ack(msg, "ACCEPTED")
-            return self._ack(msg, "UNSUPPORTED")
         return self._ack(msg, "UNSUPPORTED")
 
     # -- physics input ------------------------------------------------------------------

@@ -100,11 +100,9 @@ class _Watch:
             ser = self.series
             ser["t"].append(t)
             ser["ratio"].append([s.distance_error / s.distance_funnel for s in statuses])
-            nan3 = np.full(3, np.nan)
-            ser["coordinate_error"].append([getattr(s, "coordinate_error", None) if self.baseline else nan3
-                                            for s in statuses])
-            ser["coordinate_funnel"].append([getattr(s, "coordinate_funnel", None) if self.baseline else nan3
-                                             for s in statuses])
+            if self.baseline:  # Fig. 10's coordinates (run_variant reads them for the baselines only)
+                ser["coordinate_error"].append([s.coordinate_error for s in statuses])
+                ser["coordinate_funnel"].append([s.coordinate_funnel for s in statuses])
 
 
 def _nearest_gap(ts: dict, t: float, follower: int, two_r: float) -> float | None:
