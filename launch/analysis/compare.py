@@ -193,9 +193,22 @@ def _run_job(args):
 
 
 # ---- aggregation and table ---------------------------------------------------------------------
-_NUMERIC = ("min_distance_m", "collisions", "first_collision_s", "contained_from_s", "spread_m", "centre_distance_tail_m",
-            "peak_accel_mps2", "distance_breaches", "velocity_breaches", "consensus_breaches", "contacts",
-            "nonfinite_commands")
+_ROWS = (
+    ("min distance [m] (2R = {two_r:g})", "min_distance_m"),
+    ("samples in collision (< 2R)", "collisions"),
+    ("first collision [s]", "first_collision_s"),
+    ("contained from [s] (to the end)", "contained_from_s"),
+    ("steady-state spread [m]", "spread_m"),
+    ("steady-state max distance from the hull centre [m]", "centre_distance_tail_m"),
+    ("peak abs(u) [m/s^2]", "peak_accel_mps2"),
+    ("distance/funnel breach samples", "distance_breaches"),
+    ("velocity funnel breaches", "velocity_breaches"),
+    ("consensus funnel breaches", "consensus_breaches"),
+    ("contacts (gap below the floor)", "contacts"),
+    ("non-finite commands", "nonfinite_commands"),
+)
+_NUMERIC = tuple(key for _, key in _ROWS)
+"""The metrics aggregated over the seeds: the table's rows."""
 
 
 def _stat(values: list) -> dict:
@@ -243,22 +256,6 @@ def _cell(st: dict, digits=3) -> str:
         return _fmt(st["median"], digits)
     missing = "" if st["n"] == st["of"] else f" ({st['n']}/{st['of']})"
     return f"{_fmt(st['median'], digits)} [{_fmt(st['min'], digits)}, {_fmt(st['max'], digits)}]{missing}"
-
-
-_ROWS = (
-    ("min distance [m] (2R = {two_r:g})", "min_distance_m"),
-    ("samples in collision (< 2R)", "collisions"),
-    ("first collision [s]", "first_collision_s"),
-    ("contained from [s] (to the end)", "contained_from_s"),
-    ("steady-state spread [m]", "spread_m"),
-    ("steady-state max distance from the hull centre [m]", "centre_distance_tail_m"),
-    ("peak abs(u) [m/s^2]", "peak_accel_mps2"),
-    ("distance/funnel breach samples", "distance_breaches"),
-    ("velocity funnel breaches", "velocity_breaches"),
-    ("consensus funnel breaches", "consensus_breaches"),
-    ("contacts (gap below the floor)", "contacts"),
-    ("non-finite commands", "nonfinite_commands"),
-)
 
 
 def render_markdown(result: dict) -> str:

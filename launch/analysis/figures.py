@@ -28,8 +28,6 @@ FIGURES = {
 SNAPSHOT_FRACTIONS = (0.0, 0.05, 0.1, 0.2, 0.5, 1.0)
 """Fig. 4's six instants, as fractions of the recorded span (the paper does not print its instants)."""
 DPI = 110
-_SERIES = ("t", "positions", "leaders", "centre", "estimates", "distance_error", "distance_funnel",
-           "velocity_error", "velocity_funnel", "min_distance", "max_centre_distance")
 
 
 class RunFilesError(ValueError):
@@ -153,13 +151,13 @@ def _normalised(ts: dict) -> dict:
               "distance_error": (T, n), "distance_funnel": (T, n), "velocity_error": (T, n),
               "velocity_funnel": (T, n), "min_distance": (T,), "max_centre_distance": (T,)}
     d = {"n": n, "m": m, "T": T}
-    for key in _SERIES:
+    for key, shape in shapes.items():
         a = ts.get(key)
-        a = np.full(shapes[key], np.nan) if a is None else np.asarray(a, dtype=np.float64)
+        a = np.full(shape, np.nan) if a is None else np.asarray(a, dtype=np.float64)
         if a.shape[:1] != (T,):  # a partial file: cut or pad to the time axis
-            fixed = np.full(shapes[key], np.nan)
+            fixed = np.full(shape, np.nan)
             k = min(T, a.shape[0]) if a.ndim else 0
-            if k and a.shape[1:] == shapes[key][1:]:
+            if k and a.shape[1:] == shape[1:]:
                 fixed[:k] = a[:k]
             a = fixed
         d[key] = a
