@@ -30,6 +30,7 @@ with one that verifies first and only then stores the timestamp (as the C librar
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import hashlib
 import hmac
@@ -97,10 +98,8 @@ def read_key_file(path: str | os.PathLike) -> bytes:
                            "chmod 600 it")
     text = raw.strip()
     if len(text) == 64:
-        try:
+        with contextlib.suppress(UnicodeDecodeError, ValueError):
             return bytes.fromhex(text.decode("ascii"))
-        except (UnicodeDecodeError, ValueError):
-            pass
     if len(raw) == 32:
         return raw
     raise SigningError(f"signing key file {p}: expected 64 hex digits or 32 raw bytes ({len(raw)} bytes found)")
@@ -236,11 +235,10 @@ class MavlinkLink:
         self._udp = url.startswith(("udpin:", "udpout:"))
         self._stamped = False
         if self._udp and _SO_TIMESTAMPNS is not None:
-            try:  # the kernel stamps each datagram as it arrives: arrival times free of this process's stalls
+            # the kernel stamps each datagram as it arrives: arrival times free of this process's stalls
+            with contextlib.suppress(AttributeError, OSError):
                 self.conn.port.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
                 self._stamped = True
-            except (AttributeError, OSError):
-                pass
         if url.startswith("udpout:"):
             host, port = url.split(":")[1:]
             self.peer = (socket.gethostbyname(host), int(port))
@@ -374,7 +372,5 @@ class MavlinkLink:
         self.conn.write(buf)
 
     def close(self) -> None:
-        try:
+        with contextlib.suppress(OSError):
             self.conn.close()
-        except OSError:
-            pass

@@ -468,16 +468,11 @@ def main(argv: list[str] | None = None) -> int:
             changes["run.duration_s"] = args.duration
         if changes:
             sc = sc.replace(**changes)
-    except ScenarioError as err:
-        print(f"corral compare: scenario refused: {err}", file=sys.stderr)
-        return 2
-    first = sc.seed if args.seed is None else args.seed
-    seeds = list(range(first, first + args.seeds))
-    command = "corral compare " + " ".join(argv)
-    try:
-        result = compare(sc, seeds=seeds, out=args.out, variants=args.variants, singular_accel=args.singular_accel,
-                         jobs=args.jobs, figures=not args.no_figures, command=command)
-    except ScenarioError as err:  # a baseline the graph refuses (the exponent condition)
+        first = sc.seed if args.seed is None else args.seed
+        result = compare(sc, seeds=list(range(first, first + args.seeds)), out=args.out, variants=args.variants,
+                         singular_accel=args.singular_accel, jobs=args.jobs, figures=not args.no_figures,
+                         command="corral compare " + " ".join(argv))
+    except ScenarioError as err:  # a field or --set refused, or a baseline the graph refuses (the exponent condition)
         print(f"corral compare: scenario refused: {err}", file=sys.stderr)
         return 2
     print((args.out / "compare.md").read_text())

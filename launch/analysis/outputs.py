@@ -16,6 +16,7 @@ never per step. ``corral report`` reads either form (:func:`launch.analysis.figu
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -93,11 +94,9 @@ def read_series_stream(path: Path) -> dict[str, np.ndarray]:
     with pa.OSFile(str(path), "rb") as f:
         reader = pa.ipc.open_stream(f)
         batches = []
-        try:
+        with contextlib.suppress(pa.ArrowInvalid, OSError):  # the last batch was being written when the writer died
             for batch in reader:
                 batches.append(batch)
-        except (pa.ArrowInvalid, OSError):  # the last batch was being written when the writer died
-            pass
         table = pa.Table.from_batches(batches, schema=reader.schema)
     out = {}
     for field in table.schema:
@@ -168,10 +167,8 @@ class RunWriter:
             return
         self._queue.put(None)
         self._thread.join()
-        try:
+        with contextlib.suppress(OSError):
             self.stream.close()
-        except OSError:
-            pass
         self.stream = None
 
     def finish(self, summary: dict, series: dict[str, np.ndarray]) -> None:

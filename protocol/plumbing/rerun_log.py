@@ -17,6 +17,7 @@ Entity paths and timelines: protocol.recording.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import subprocess
@@ -72,14 +73,12 @@ def close_recording(rec: rr.RecordingStream) -> None:
 
 def rerun_binary() -> Path:
     """The ``rerun`` CLI shipped in the rerun-sdk wheel (not looked up on PATH)."""
-    try:
+    with contextlib.suppress(ImportError):
         import rerun_cli
 
         exe = Path(rerun_cli.__file__).resolve().parent / ("rerun.exe" if sys.platform.startswith("win") else "rerun")
         if exe.is_file():
             return exe
-    except ImportError:
-        pass
     exe = Path(sys.executable).parent / "rerun"  # the wheel's launcher script
     if exe.is_file():
         return exe
