@@ -55,11 +55,7 @@ COPTER_BRAKE = 17
 
 def recognise(autopilot: int) -> str | None:
     """``"px4"``, ``"ardupilot"`` or None from HEARTBEAT.autopilot."""
-    if autopilot == MAV_AUTOPILOT_PX4:
-        return "px4"
-    if autopilot == MAV_AUTOPILOT_ARDUPILOTMEGA:
-        return "ardupilot"
-    return None
+    return {MAV_AUTOPILOT_PX4: "px4", MAV_AUTOPILOT_ARDUPILOTMEGA: "ardupilot"}.get(autopilot)
 
 
 @dataclass(frozen=True, slots=True)
