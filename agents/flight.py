@@ -355,10 +355,8 @@ class FlightFollower:
 
     def _engagement_events(self) -> None:
         """Report what the engagement machine logged."""
-        e = self.engagement
-        while e.events:
-            t, text = e.events.pop(0)
-            self._event(t, text)
+        while self.engagement.events:
+            self._event(*self.engagement.events.pop(0))
 
     def _request_interval(self, t: float) -> None:
         from pymavlink.dialects.v20 import common as mav2

@@ -382,16 +382,12 @@ class ReferenceModel:
 
     def statuses(self, ev: _Eval) -> list[FollowerStatus]:
         axi = np.abs(ev.xi)
-        out = []
-        for i in range(self.n):
-            inc = self.incident[i]
-            out.append(FollowerStatus(
-                estimate=ev.pd[i].copy(), leader_average=ev.z[i].copy(), distance_error=float(ev.e_d[i]),
-                distance_funnel=float(ev.rho_d[i]), velocity_error=float(ev.e_v[i]),
-                velocity_funnel=float(ev.rho_v[i]), command=ev.u[i].copy(), repulsive_velocity=ev.v_col[i].copy(),
-                consensus_ratio=float(axi[inc].max()) if inc.size else 0.0,
-            ))
-        return out
+        return [FollowerStatus(
+            estimate=ev.pd[i].copy(), leader_average=ev.z[i].copy(), distance_error=float(ev.e_d[i]),
+            distance_funnel=float(ev.rho_d[i]), velocity_error=float(ev.e_v[i]),
+            velocity_funnel=float(ev.rho_v[i]), command=ev.u[i].copy(), repulsive_velocity=ev.v_col[i].copy(),
+            consensus_ratio=float(axi[inc].max()) if inc.size else 0.0,
+        ) for i, inc in enumerate(self.incident)]
 
 
 def run_reference(scenario, *, seed: int, progress=None, max_step: float = math.inf,
