@@ -55,11 +55,7 @@ COPTER_BRAKE = 17
 
 def recognise(autopilot: int) -> str | None:
     """``"px4"``, ``"ardupilot"`` or None from HEARTBEAT.autopilot."""
-    if autopilot == MAV_AUTOPILOT_PX4:
-        return "px4"
-    if autopilot == MAV_AUTOPILOT_ARDUPILOTMEGA:
-        return "ardupilot"
-    return None
+    return {MAV_AUTOPILOT_PX4: "px4", MAV_AUTOPILOT_ARDUPILOTMEGA: "ardupilot"}.get(autopilot)
 
 
 @dataclass(frozen=True, slots=True)
@@ -191,11 +187,8 @@ class Px4Engagement(Engagement):
     kind = "px4"
     min_rate_hz: float = 2.0
     min_stream_s: float = 1.0
-
-    def __init__(self, *, engage: bool, retry_s: float = 1.0, heartbeat_timeout_s: float = 3.0):
-        super().__init__(engage=engage, retry_s=retry_s, heartbeat_timeout_s=heartbeat_timeout_s)
-        self._stream_since: float | None = None
-        self._last_sp: float | None = None
+    _stream_since: float | None = None  # set per instance by on_setpoint
+    _last_sp: float | None = None
 
     def _first_state(self) -> str:
         return "wait_stream"

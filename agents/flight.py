@@ -355,10 +355,8 @@ class FlightFollower:
 
     def _engagement_events(self) -> None:
         """Report what the engagement machine logged."""
-        e = self.engagement
-        while e.events:
-            t, text = e.events.pop(0)
-            self._event(t, text)
+        while self.engagement.events:
+            self._event(*self.engagement.events.pop(0))
 
     def _request_interval(self, t: float) -> None:
         from pymavlink.dialects.v20 import common as mav2
@@ -475,7 +473,7 @@ class FlightFollower:
 
     def tick(self, t: float) -> None:
         """One control period at time ``t`` [s since start]."""
-        from agents.driver import begin, sensed
+        from agents.driver import advance, begin, sensed
         from protocol import wire
 
         vs = self.vehicles
@@ -491,9 +489,7 @@ class FlightFollower:
         fresh = obs is not None and not any(r.startswith(("own state", "detections")) for r in reasons)
         self._obs = obs if fresh else None
         u_ctrl = None
-        if obs is None:
-            pass
-        elif self.ctrl is None:
+        if obs is not None and self.ctrl is None:
             begin(self._make(), self, *sensed(obs))  # a fresh controller announces p_i^d(0) so the neighbours can start
             heard = all(j in self.nb for j in self.neighbors)
             if not heard:
@@ -508,7 +504,9 @@ class FlightFollower:
                 self._event(t, "controller started")
                 obs, reasons = self._observation(t)
         if obs is not None and self.ctrl is not None:
-            u_ctrl = self._control(t, obs, reasons)
+            self._period = (t, reasons)  # gather_estimates adds a neighbour too stale to use to the reasons
+            u_ctrl = advance(self.ctrl, self, *sensed(obs))
+            self.k += 1
         self._command(t, u_ctrl, reasons)
         if self.detections == "vehicles" and self.state is not None and t - self.state.arrived <= vs.state_stale_s:
             p, v = self.state.value
@@ -525,16 +523,7 @@ class FlightFollower:
             return 0.0, 0.0, 0.0
         return self._repulsive_velocity(o.position, o.detections, self._repulsion)[0]
 
-    # -- the controller: one period of agents/driver.py, this follower its link ------------
-    def _control(self, t: float, obs, reasons: list):
-        """u of the controller's period on ``obs``; a neighbour's estimate too stale to use adds to ``reasons``."""
-        from agents.driver import advance, sensed
-
-        self._period = (t, reasons)
-        u = advance(self.ctrl, self, *sensed(obs))
-        self.k += 1
-        return u
-
+    # -- the link of agents/driver.py: this follower's controller runs one period over it -------
     def publish_estimate(self, msg) -> None:
         from protocol import wire
 
@@ -791,10 +780,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"refused: {err}", file=sys.stderr)
         return 2
     detections = args.detections or vehicles.detections
-    stopping = {"why": None, "level": 0}
+    stopping = {"level": 0}
 
-    def _on_signal(signum, _frame):
-        stopping["why"] = f"signal {signum}"
+    def _on_signal(_signum, _frame):
         stopping["level"] += 1  # the first one hands back, a second exits at once
 
     signal.signal(signal.SIGTERM, _on_signal)
@@ -829,9 +817,8 @@ def main(argv: list[str] | None = None) -> int:
         finally:
             summary = f.report(t_end)
             f.close()
-        cpu = time.process_time()
-        rss = peak_rss_mib()
-        summary.update(cpu_s=round(cpu, 3), peak_rss_mib=round(rss, 1), wall_s=round(t_end, 3))
+        summary.update(cpu_s=round(time.process_time(), 3), peak_rss_mib=round(peak_rss_mib(), 1),
+                       wall_s=round(t_end, 3))
         print(("done: " if code == 0 else "stopped: ") + json.dumps(summary), flush=True)
         return code
 

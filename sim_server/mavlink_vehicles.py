@@ -192,7 +192,6 @@ class SimVehicle:
         self._next_position = 0.0
         self._next_heartbeat = 0.0
         self.accepted = 0
-        self.first_setpoint_t: float | None = None
         self.setpoint_times: list[float] = []
         """When each accepted setpoint arrived [s of the run]: the kernel's stamp where the link has one."""
         self.clock_origin: float | None = None
@@ -204,7 +203,6 @@ class SimVehicle:
         self.failsafes = 0
         self.offboard_since: float | None = None
         self.over_limit = 0
-        self.peers_seen = False
         self._ep = wire.MavlinkEndpoint(system=system_id, component=wire.AUTOPILOT_COMPONENT)
         self.faults: list[Injected] = list(faults)
         self.mute = self.deaf = False
@@ -245,7 +243,6 @@ class SimVehicle:
                 continue
             kind = msg.get_type()
             if kind == "HEARTBEAT":
-                self.peers_seen = True
                 continue
             if kind == "SET_POSITION_TARGET_LOCAL_NED":
                 try:
@@ -258,8 +255,6 @@ class SimVehicle:
                 if self.last_setpoint_t is None or ts - self.last_setpoint_t >= 0.5:
                     self._stream_since = ts
                 self.last_setpoint_t = ts
-                if self.first_setpoint_t is None:
-                    self.first_setpoint_t = ts
                 self.setpoint_times.append(ts)
                 self.accepted += 1
                 self.setpoint = u
@@ -322,7 +317,6 @@ class SimVehicle:
             if main == _PX4_MAIN_AUTO and sub == _PX4_SUB_AUTO_LOITER or main == _PX4_MAIN_POSCTL:
                 self._set_mode(t, (main << 16) | (sub << 24 if main == _PX4_MAIN_AUTO else 0), "commanded")
                 return self._ack(msg, "ACCEPTED")
-            return self._ack(msg, "UNSUPPORTED")
         return self._ack(msg, "UNSUPPORTED")
 
     # -- physics input ------------------------------------------------------------------

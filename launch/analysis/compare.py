@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from agents.baselines import check_exponent_condition
+from launch.analysis.figures import FIGURES, agg_figure, make_figures
 from launch.analysis.outputs import clean_json, write_outputs
 from protocol.scenario import ScenarioError, load_scenario
 
@@ -99,11 +100,9 @@ class _Watch:
             ser = self.series
             ser["t"].append(t)
             ser["ratio"].append([s.distance_error / s.distance_funnel for s in statuses])
-            nan3 = np.full(3, np.nan)
-            ser["coordinate_error"].append([getattr(s, "coordinate_error", None) if self.baseline else nan3
-                                            for s in statuses])
-            ser["coordinate_funnel"].append([getattr(s, "coordinate_funnel", None) if self.baseline else nan3
-                                             for s in statuses])
+            if self.baseline:  # Fig. 10's coordinates (run_variant reads them for the baselines only)
+                ser["coordinate_error"].append([s.coordinate_error for s in statuses])
+                ser["coordinate_funnel"].append([s.coordinate_funnel for s in statuses])
 
 
 def _nearest_gap(ts: dict, t: float, follower: int, two_r: float) -> float | None:
@@ -194,9 +193,22 @@ def _run_job(args):
 
 
 # ---- aggregation and table ---------------------------------------------------------------------
-_NUMERIC = ("min_distance_m", "collisions", "first_collision_s", "contained_from_s", "spread_m", "centre_distance_tail_m",
-            "peak_accel_mps2", "distance_breaches", "velocity_breaches", "consensus_breaches", "contacts",
-            "nonfinite_commands")
+_ROWS = (
+    ("min distance [m] (2R = {two_r:g})", "min_distance_m"),
+    ("samples in collision (< 2R)", "collisions"),
+    ("first collision [s]", "first_collision_s"),
+    ("contained from [s] (to the end)", "contained_from_s"),
+    ("steady-state spread [m]", "spread_m"),
+    ("steady-state max distance from the hull centre [m]", "centre_distance_tail_m"),
+    ("peak abs(u) [m/s^2]", "peak_accel_mps2"),
+    ("distance/funnel breach samples", "distance_breaches"),
+    ("velocity funnel breaches", "velocity_breaches"),
+    ("consensus funnel breaches", "consensus_breaches"),
+    ("contacts (gap below the floor)", "contacts"),
+    ("non-finite commands", "nonfinite_commands"),
+)
+_NUMERIC = tuple(key for _, key in _ROWS)
+"""The metrics aggregated over the seeds: the table's rows."""
 
 
 def _stat(values: list) -> dict:
@@ -244,22 +256,6 @@ def _cell(st: dict, digits=3) -> str:
         return _fmt(st["median"], digits)
     missing = "" if st["n"] == st["of"] else f" ({st['n']}/{st['of']})"
     return f"{_fmt(st['median'], digits)} [{_fmt(st['min'], digits)}, {_fmt(st['max'], digits)}]{missing}"
-
-
-_ROWS = (
-    ("min distance [m] (2R = {two_r:g})", "min_distance_m"),
-    ("samples in collision (< 2R)", "collisions"),
-    ("first collision [s]", "first_collision_s"),
-    ("contained from [s] (to the end)", "contained_from_s"),
-    ("steady-state spread [m]", "spread_m"),
-    ("steady-state max distance from the hull centre [m]", "centre_distance_tail_m"),
-    ("peak abs(u) [m/s^2]", "peak_accel_mps2"),
-    ("distance/funnel breach samples", "distance_breaches"),
-    ("velocity funnel breaches", "velocity_breaches"),
-    ("consensus funnel breaches", "consensus_breaches"),
-    ("contacts (gap below the floor)", "contacts"),
-    ("non-finite commands", "nonfinite_commands"),
-)
 
 
 def render_markdown(result: dict) -> str:
@@ -317,20 +313,11 @@ def render_markdown(result: dict) -> str:
 
 
 # ---- figures ----------------------------------------------------------------------------------
-def _figure(size):
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=size, dpi=110, layout="constrained")
-    FigureCanvasAgg(fig)
-    return fig
-
-
 def _fig10(path: Path, series: dict, title: str) -> None:
     """Fig. 10: the baseline's x-coordinate containment errors (blue) inside +-rho (red), per follower."""
     t, e, r = series["t"], series["coordinate_error"][:, :, 0], series["coordinate_funnel"][:, :, 0]
     n = e.shape[1]
-    fig = _figure((10, 6.5))
+    fig = agg_figure((10, 6.5))
     fig.suptitle(f"Fig. 10: x-coordinate errors $e^x_i$ (blue) inside $\\pm\\rho^x_i$ (red)\n{title}", fontsize=10)
     for i in range(n):
         ax = fig.add_subplot(math.ceil(n / 2), 2, i + 1)
@@ -346,7 +333,7 @@ def _fig10(path: Path, series: dict, title: str) -> None:
 
 def _fig12(path: Path, results: dict, consts: dict, title: str) -> None:
     """Fig. 12: repulsion on a fixed funnel: min distance, worst e/rho, |u|; failures marked."""
-    fig = _figure((8, 8))
+    fig = agg_figure((8, 8))
     fig.suptitle(f"Fig. 12: repulsion on a fixed funnel\n{title}", fontsize=10)
     axes = [fig.add_subplot(3, 1, k + 1) for k in range(3)]
     colours = {"prescribed_time_repulsive": "tab:red", "proposed_gamma0": "tab:orange", "proposed": "tab:green"}
@@ -383,23 +370,18 @@ def _figures(out: Path, results: dict, consts: dict, title: str) -> list[str]:
     figdir = out / "figures"
     figdir.mkdir(parents=True, exist_ok=True)
     made = []
-    try:
-        from launch.analysis.figures import FIGURES, make_figures
-    except ImportError:
-        make_figures = None
-    if make_figures is not None:
-        copies = {"proposed": {"fig5": "fig05", "fig6": "fig06", "fig7": "fig07"},
-                  "prescribed_time": {"fig5": "fig09", "fig7": "fig11"}}
-        for name, wanted in copies.items():
-            run_dir = out / "runs" / name
-            if not run_dir.is_dir():
-                continue
-            make_figures(run_dir, radius_m=consts["radius_m"], inradius_m=consts["inradius_m"])
-            for key, number in wanted.items():
-                src = run_dir / "figures" / FIGURES[key]
-                dst = figdir / f"{number}_{name}_{FIGURES[key].split('_', 1)[1]}"
-                shutil.copyfile(src, dst)
-                made.append(dst.name)
+    copies = {"proposed": {"fig5": "fig05", "fig6": "fig06", "fig7": "fig07"},
+              "prescribed_time": {"fig5": "fig09", "fig7": "fig11"}}
+    for name, wanted in copies.items():
+        run_dir = out / "runs" / name
+        if not run_dir.is_dir():
+            continue
+        make_figures(run_dir, radius_m=consts["radius_m"], inradius_m=consts["inradius_m"])
+        for key, number in wanted.items():
+            src = run_dir / "figures" / FIGURES[key]
+            dst = figdir / f"{number}_{name}_{FIGURES[key].split('_', 1)[1]}"
+            shutil.copyfile(src, dst)
+            made.append(dst.name)
     if "prescribed_time" in results:
         _fig10(figdir / "fig10_prescribed_time_x_errors.png", results["prescribed_time"][1], title)
         made.append("fig10_prescribed_time_x_errors.png")
@@ -486,16 +468,11 @@ def main(argv: list[str] | None = None) -> int:
             changes["run.duration_s"] = args.duration
         if changes:
             sc = sc.replace(**changes)
-    except ScenarioError as err:
-        print(f"corral compare: scenario refused: {err}", file=sys.stderr)
-        return 2
-    first = sc.seed if args.seed is None else args.seed
-    seeds = list(range(first, first + args.seeds))
-    command = "corral compare " + " ".join(argv)
-    try:
-        result = compare(sc, seeds=seeds, out=args.out, variants=args.variants, singular_accel=args.singular_accel,
-                         jobs=args.jobs, figures=not args.no_figures, command=command)
-    except ScenarioError as err:  # a baseline the graph refuses (the exponent condition)
+        first = sc.seed if args.seed is None else args.seed
+        result = compare(sc, seeds=list(range(first, first + args.seeds)), out=args.out, variants=args.variants,
+                         singular_accel=args.singular_accel, jobs=args.jobs, figures=not args.no_figures,
+                         command="corral compare " + " ".join(argv))
+    except ScenarioError as err:  # a field or --set refused, or a baseline the graph refuses (the exponent condition)
         print(f"corral compare: scenario refused: {err}", file=sys.stderr)
         return 2
     print((args.out / "compare.md").read_text())

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["make_figures", "run_constants", "load_run", "FIGURES", "RunFilesError"]
+__all__ = ["make_figures", "run_constants", "load_run", "agg_figure", "FIGURES", "RunFilesError"]
 
 FIGURES = {
     "fig4": "fig4_snapshots.png",
@@ -28,8 +28,6 @@ FIGURES = {
 SNAPSHOT_FRACTIONS = (0.0, 0.05, 0.1, 0.2, 0.5, 1.0)
 """Fig. 4's six instants, as fractions of the recorded span (the paper does not print its instants)."""
 DPI = 110
-_SERIES = ("t", "positions", "leaders", "centre", "estimates", "distance_error", "distance_funnel",
-           "velocity_error", "velocity_funnel", "min_distance", "max_centre_distance")
 
 
 class RunFilesError(ValueError):
@@ -106,10 +104,6 @@ def make_figures(out: Path, *, radius_m: float | None = None, inradius_m: float 
     ``radius_m`` / ``inradius_m`` override what the summary and its scenario say;
     ``snapshot_times`` [s] override Fig. 4's instants; ``dpi`` sets the resolution.
     """
-    # the Agg canvas directly: no pyplot, no global backend switch
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
     out = Path(out)
     ts, summary = load_run(out)
     consts = run_constants(summary, radius_m=radius_m, inradius_m=inradius_m)
@@ -124,14 +118,23 @@ def make_figures(out: Path, *, radius_m: float | None = None, inradius_m: float 
     paths = []
     for key, (heading, paint) in _PAINTERS.items():
         big = key in ("fig4", "fig6", "velocity")
-        fig = Figure(figsize=(10, 6.5) if big else (7.5, 4.2), dpi=dpi, layout=None if key == "fig4" else "constrained")
-        FigureCanvasAgg(fig)
+        fig = agg_figure((10, 6.5) if big else (7.5, 4.2), dpi=dpi, layout=None if key == "fig4" else "constrained")
         fig.suptitle(f"{heading}\n{title}", fontsize=10)
         paint(fig, d, consts, snapshot_times)
         path = figdir / FIGURES[key]
         fig.savefig(path, dpi=dpi)
         paths.append(path)
     return paths
+
+
+def agg_figure(size, *, dpi: int = DPI, layout: str | None = "constrained"):
+    """A matplotlib Figure on its own Agg canvas: no pyplot, no global backend switch."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=size, dpi=dpi, layout=layout)
+    FigureCanvasAgg(fig)
+    return fig
 
 
 # ---- data -----------------------------------------------------------------------------------
@@ -148,13 +151,13 @@ def _normalised(ts: dict) -> dict:
               "distance_error": (T, n), "distance_funnel": (T, n), "velocity_error": (T, n),
               "velocity_funnel": (T, n), "min_distance": (T,), "max_centre_distance": (T,)}
     d = {"n": n, "m": m, "T": T}
-    for key in _SERIES:
+    for key, shape in shapes.items():
         a = ts.get(key)
-        a = np.full(shapes[key], np.nan) if a is None else np.asarray(a, dtype=np.float64)
+        a = np.full(shape, np.nan) if a is None else np.asarray(a, dtype=np.float64)
         if a.shape[:1] != (T,):  # a partial file: cut or pad to the time axis
-            fixed = np.full(shapes[key], np.nan)
+            fixed = np.full(shape, np.nan)
             k = min(T, a.shape[0]) if a.ndim else 0
-            if k and a.shape[1:] == shapes[key][1:]:
+            if k and a.shape[1:] == shape[1:]:
                 fixed[:k] = a[:k]
             a = fixed
         d[key] = a

@@ -382,16 +382,12 @@ class ReferenceModel:
 
     def statuses(self, ev: _Eval) -> list[FollowerStatus]:
         axi = np.abs(ev.xi)
-        out = []
-        for i in range(self.n):
-            inc = self.incident[i]
-            out.append(FollowerStatus(
-                estimate=ev.pd[i].copy(), leader_average=ev.z[i].copy(), distance_error=float(ev.e_d[i]),
-                distance_funnel=float(ev.rho_d[i]), velocity_error=float(ev.e_v[i]),
-                velocity_funnel=float(ev.rho_v[i]), command=ev.u[i].copy(), repulsive_velocity=ev.v_col[i].copy(),
-                consensus_ratio=float(axi[inc].max()) if inc.size else 0.0,
-            ))
-        return out
+        return [FollowerStatus(
+            estimate=ev.pd[i].copy(), leader_average=ev.z[i].copy(), distance_error=float(ev.e_d[i]),
+            distance_funnel=float(ev.rho_d[i]), velocity_error=float(ev.e_v[i]),
+            velocity_funnel=float(ev.rho_v[i]), command=ev.u[i].copy(), repulsive_velocity=ev.v_col[i].copy(),
+            consensus_ratio=float(axi[inc].max()) if inc.size else 0.0,
+        ) for i, inc in enumerate(self.incident)]
 
 
 def run_reference(scenario, *, seed: int, progress=None, max_step: float = math.inf,
@@ -479,9 +475,6 @@ def run_reference(scenario, *, seed: int, progress=None, max_step: float = math.
         error = f"{type(exc).__name__}: {exc}"
     wall = time.perf_counter() - t_wall0
     if model is not None:
-        counters["worst_consensus_ratio"] = model.worst["consensus"]
-        counters["worst_distance_ratio"] = model.worst["distance"]
-        counters["worst_velocity_ratio"] = model.worst["velocity"]
-        counters["rhs_evaluations"] = model.rhs_evals
-        counters["peak_accel_solver_mps2"] = model.worst["accel"]
+        counters.update({f"worst_{k}_ratio": model.worst[k] for k in ("consensus", "distance", "velocity")},
+                        rhs_evaluations=model.rhs_evals, peak_accel_solver_mps2=model.worst["accel"])
     return rec, counters, wall, error
