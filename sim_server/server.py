@@ -19,6 +19,7 @@ even while it waits.
 
 from __future__ import annotations
 
+import os
 import threading
 import time
 from collections import Counter
@@ -35,7 +36,7 @@ from protocol.reports import Refusals, refusals_by_kind
 from protocol.transport import subscriber_channel, undeclare_all
 from sim_server.world import World
 
-__all__ = ["LockstepServer", "RunStopped", "ServerStats", "FLOOD_REFUSALS"]
+__all__ = ["LockstepServer", "RunStopped", "ServerStats", "FLOOD_REFUSALS", "STAGES", "StageClock"]
 
 DUPLICATE_QUERY_S = 1.0
 """How long the server asks the network whether its run id is taken, before declaring its own token [s]."""
@@ -43,6 +44,45 @@ DUPLICATE_QUERY_S = 1.0
 FLOOD_REFUSALS = 1000
 """Refused messages within one step's wait past which a stall is a flood's doing: the stall is then
 reported against the flooded key, never against the follower that was merely late behind it."""
+
+
+STAGES = ("receive", "decode", "world", "sensors", "encode", "send", "record", "other")
+"""The server tick's stages, in tick order: the CPU of receiving the setpoints (waiting excluded), reading
+and checking them, integrating the plant, building the sensors (leader samples and noise, detections,
+float32 rounding), encoding them, putting them, recording the sample (recorder, progress), the rest."""
+
+
+class StageClock:
+    """Main-thread CPU (time.thread_time) per stage of the tick, when ``CORRAL_STAGE_CPU=1``.
+
+    ``mark(stage)`` charges the CPU since the previous mark to ``stage``; off, ``mark`` is a no-op and
+    the run pays one call per stage.
+    """
+
+    def __init__(self, stages=STAGES, *, enabled: bool | None = None):
+        self.enabled = os.environ.get("CORRAL_STAGE_CPU") == "1" if enabled is None else enabled
+        self.total = dict.fromkeys(stages, 0.0)
+        self._last = time.thread_time()
+        self.mark = self._mark if self.enabled else _no_mark
+
+    def _mark(self, stage: str, _clock=time.thread_time) -> None:
+        now = _clock()
+        self.total[stage] += now - self._last
+        self._last = now
+
+    def restart(self) -> None:
+        """Forget the CPU since the last mark (the time before the first step)."""
+        self._last = time.thread_time()
+
+    def per_step_us(self, steps: int) -> dict[str, float] | None:
+        """Mean microseconds per step of each stage, in tick order; None when off or before a step."""
+        if not self.enabled or steps <= 0:
+            return None
+        return {k: v / steps * 1e6 for k, v in self.total.items()}
+
+
+def _no_mark(stage: str) -> None:
+    pass
 
 
 class RunStopped(RuntimeError):
@@ -97,6 +137,10 @@ class LockstepServer:
         """A protocol.plumbing.lifetime.StopSignals (its ``received``), or None."""
         self._ep = wire.MavlinkEndpoint(system=wire.vehicle_system_id(0), component=wire.AUTOPILOT_COMPONENT)
         self._declared = []
+        self.stages = StageClock()
+        """The tick's CPU per stage (on with CORRAL_STAGE_CPU=1)."""
+        self.served = 0
+        """Steps whose setpoints were all in and whose sample was handed out."""
 
     # -- transport -------------------------------------------------------------
     # Setpoints come through one FIFO channel read by the main thread (no Python on Zenoh's
@@ -143,6 +187,9 @@ class LockstepServer:
         self._declared += [*self._pubs, self._sub, self._waker]
         self._declared.append(s.liveliness().declare_subscriber(k.all_alive(), self._on_alive, history=True))
         self._refuse_duplicate_run()
+        # step 0's sensors once before the clock starts: the world's compiled kernels load from numba's cache
+        # here, not inside the lockstep (the world caches the step: the same numbers are sent at step 0)
+        self.world.observe_team(ahead=self.sc.steps > 0)
         self._watchdog = threading.Thread(target=self._watch, name="server-watchdog", daemon=True)
         self._watchdog.start()
 
@@ -207,10 +254,13 @@ class LockstepServer:
         read_setpoint, check_status = wire.read_setpoint, wire.check_status
         wake_key = keys.server_wake()
         WAKE = wire.WAKE
+        mark = self.stages.mark
         while pending:
             smp = recv()
             payload = smp.payload.to_bytes()
             key = str(smp.key_expr)
+            att = smp.attachment
+            mark("receive")
             if key == wake_key and payload == WAKE:
                 self._check_stop(f"at step {k}")
                 if self._lost:
@@ -219,8 +269,8 @@ class LockstepServer:
                                      follower=_follower_index(role), step=k)
                 if time.monotonic() > self._deadline:
                     raise self._stall(k, [follower_name(i) for i in range(n) if us[i] is None])
+                mark("other")
                 continue
-            att = smp.attachment
             i = index.get(key)
             kind = "setpoint"
             try:
@@ -244,8 +294,11 @@ class LockstepServer:
             statuses[i] = status
             self._last_status[i] = status
             pending -= 1
+            mark("decode")
         self._deadline = None
-        return np.array(us), wire.decode_team_status(statuses)
+        team = np.array(us), wire.decode_team_status(statuses)
+        mark("decode")
+        return team
 
     def _refuse(self, sender: str, kind: str, reason: str, key: str) -> None:
         self.stats.rejected[reason] += 1
@@ -274,25 +327,37 @@ class LockstepServer:
         pubs = self._pubs
         enc = wire.encode_sensors_team
         walls = self.stats.step_wall_s
+        mark = self.stages.mark
 
         def send_sensors(k: int) -> None:  # step k's, with the leaders of k + 1 if it is served
-            for pub, buf in zip(pubs, enc(world.observe_team(ahead=k < steps), ep)):
+            team = world.observe_team(ahead=k < steps)
+            mark("sensors")
+            bufs = enc(team, ep)
+            mark("encode")
+            for pub, buf in zip(pubs, bufs):
                 pub.put(buf)
+            mark("send")
 
         # The sample of step k is handed out after the sensors of step k + 1 are sent: recording is
         # then done while the followers compute, off the lockstep's critical path.
+        self.stages.restart()
         t0 = time.perf_counter()
         send_sensors(0)
         for k in range(steps + 1):
             t, positions, leaders = world.t, world.positions, world.leader_positions_true()
+            mark("other")
             u, statuses = self._collect(k)
             t1 = time.perf_counter()
             walls.append(t1 - t0)
             t0 = t1
+            mark("other")
             if k < steps:
                 world.step_plant(u)
+                mark("world")
                 send_sensors(k + 1)
             on_sample(k, t, positions, leaders, statuses, u)
+            self.served += 1
+            mark("record")
 
     @property
     def counters(self) -> list[dict]:

@@ -233,6 +233,13 @@ class Recorder:
         self._accel_on: list = []
         self._deferred: list = []  # (sample in the buffer, its index in the series) of recorded samples
 
+    def warm(self) -> None:
+        """Load the compiled kernels :meth:`record` and :meth:`flush` call (from numba's cache: tenths of a
+        second at the first call), so a run's first flush does not stall its lockstep. Records nothing."""
+        n, m = self.n, self.sc.team.leaders
+        min_distances(np.zeros((1, n, 3)), np.zeros((1, m, 3)))
+        _estimate_target(*self._target_sets, np.zeros((m, 3)))
+
     @property
     def finite(self) -> bool:
         """Every position and command so far was finite."""

@@ -135,6 +135,7 @@ def serve(sc, *, seed: int, run_id: str, out: Path, zenoh_cfg, stall_timeout_s: 
                              name="heartbeat", daemon=True).start()
         try:
             server.open()
+            rec.warm()
             server.wait_for_followers()
             _line(progress_out or sys.stdout, f"all {sc.team.followers} followers joined; serving {sc.steps} steps")
             if progress is not None:
@@ -171,6 +172,7 @@ def serve(sc, *, seed: int, run_id: str, out: Path, zenoh_cfg, stall_timeout_s: 
         "step_latency_us": ({"p50": float(np.percentile(lat, 50)), "p90": float(np.percentile(lat, 90)),
                              "p99": float(np.percentile(lat, 99)), "max": float(lat.max())} if lat.size else None),
         "server_loop_cpu_s": time.process_time() - cpu0 if cpu0 is not None else None,
+        "stage_cpu_us": server.stages.per_step_us(server.served),
     }
     if error and parent_pid is not None and parent_gone(parent_pid):
         error = f"the launcher (pid {parent_pid}) died; {error}"
