@@ -11,6 +11,11 @@ fixed numbers: the wire's own cost without the control law or the world). Option
 busy loop of a given CPU time, stands in for the control code where a real run does
 it (the split below, measured in docs/performance.md).
 
+The floor's links are the real run's: secure by default (mTLS with a fresh identity per role, each process
+enforcing the run's access rules: protocol.trust, as `corral run`), ``secure=False`` for an ``--insecure``
+run's open links. A floor on other links than its run's would not be that run's floor (TLS alone costs
+~20 us per message hop: docs/performance.md).
+
 What it answers: what the transport alone costs on this machine, and how much CPU per
 step the Python of the control step may take for a given RTF. A busy loop stays in a
 few cache lines, while the real step walks the interpreter, numpy and pymavlink with
@@ -25,13 +30,15 @@ import json
 import os
 import subprocess
 import sys
+import tempfile
 import time
+from pathlib import Path
 
 import zenoh
 
 from launch.engines.processes import child_env, graph_endpoints
 from protocol import wire
-from protocol.keys import RunKeys, follower_name
+from protocol.keys import SERVER_ROLE, RunKeys, follower_name
 from protocol.messages import ConsensusMessage
 from protocol.scenario import load_scenario
 from protocol.plumbing.scheduling import SCHEDULING, restore_serving_thread, schedule_follower, schedule_server_threads
@@ -103,15 +110,25 @@ class _Step0:
         return wire.encode_estimate(self.msg, 0)
 
 
+def _trust(a, sc, keys: RunKeys, role: str):
+    """The role's trust from ``--secure`` (as a real run's process builds it), or None for open links."""
+    if not a.secure:
+        return None
+    from protocol.trust import Trust
+
+    return Trust.for_role(a.secure, role, keys=keys, neighbors=sc.neighbors)
+
+
 def _server(a) -> dict:
     keys = RunKeys(a.run_id)
-    step0 = _Step0(load_scenario(a.scenario))
+    sc = load_scenario(a.scenario)
+    step0 = _Step0(sc)
     n, steps = a.followers, a.steps
     pre, each, post = (f * a.server_work_us * 1e-6 for f in SERVER_SPLIT)
     each /= n
     sensors = step0.sensors()  # one per follower
     refused = schedule_server_threads(a.scheduling)  # as a real run's server
-    with zenoh.open(zenoh_config(listen=[a.listen], gossip=False)) as s:
+    with zenoh.open(zenoh_config(listen=[a.listen], gossip=False, trust=_trust(a, sc, keys, SERVER_ROLE))) as s:
         restore_serving_thread(a.scheduling, refused)
         pubs = [s.declare_publisher(keys.sensors(i), **_OPTS) for i in range(n)]
         sub = s.declare_subscriber(keys.all_setpoints())
@@ -148,11 +165,13 @@ def _follower(a) -> dict:
     keys = RunKeys(a.run_id)
     i, steps = a.follower, a.steps
     before, after = (f * a.follower_work_us * 1e-6 for f in FOLLOWER_SPLIT)
-    step0 = _Step0(load_scenario(a.scenario))  # before the clock starts
+    sc = load_scenario(a.scenario)
+    step0 = _Step0(sc)  # before the clock starts
     setpoint, status = step0.answer(step0.sensors()[i], [], 0)
     estimate = step0.estimate()
+    trust = _trust(a, sc, keys, follower_name(i))
     schedule_follower(a.scheduling, i)  # as a real run's follower
-    with zenoh.open(zenoh_config(listen=[a.listen], connect=[a.server, *a.peer], gossip=False)) as s:
+    with zenoh.open(zenoh_config(listen=[a.listen], connect=[a.server, *a.peer], gossip=False, trust=trust)) as s:
         pub_sp = s.declare_publisher(keys.setpoint(i), **_OPTS)
         pub_est = s.declare_publisher(keys.estimate(i), **_OPTS)
         sens = s.declare_subscriber(keys.sensors(i))
@@ -186,20 +205,36 @@ def _follower(a) -> dict:
 
 
 def run_floor(sc, *, scenario_arg: str, steps: int, server_work_us: float = 0.0, follower_work_us: float = 0.0,
-              codecs: bool = False, timeout_s: float = 60.0, scheduling: str = "pinned") -> dict:
+              codecs: bool = False, timeout_s: float = 60.0, scheduling: str = "pinned", secure: bool = True) -> dict:
     """One floor run of ``steps`` lockstep steps over ``sc``'s team and G^f; us per step and CPU per step.
 
     ``codecs``: every process also encodes and decodes its messages as a real run does (wire,
     pymavlink), from fixed numbers: the cost of the wire without the control law or the world.
-    ``scheduling``: as a real run's (protocol.plumbing.scheduling.SCHEDULING).
+    ``scheduling``: as a real run's (protocol.plumbing.scheduling.SCHEDULING). ``secure``: links as a
+    default run's (mTLS, a fresh identity per role, access rules); False: an --insecure run's.
     """
+    with tempfile.TemporaryDirectory(prefix="corral-floor-") as tmp:
+        identities = None
+        if secure:
+            from launch.secure import issue_identities
+            from protocol.trust import identity_roles
+
+            identities = issue_identities(Path(tmp) / "identities", identity_roles(sc.team.followers), label="floor")
+        return _run_floor(sc, scenario_arg=scenario_arg, steps=steps, server_work_us=server_work_us,
+                          follower_work_us=follower_work_us, codecs=codecs, timeout_s=timeout_s,
+                          scheduling=scheduling, identities=identities)
+
+
+def _run_floor(sc, *, scenario_arg: str, steps: int, server_work_us: float, follower_work_us: float, codecs: bool,
+               timeout_s: float, scheduling: str, identities: Path | None) -> dict:
     n = sc.team.followers
     run_id = f"floor-{os.getpid()}-{time.monotonic_ns()}"
     server_ep = free_loopback_endpoint()
     own, peers = graph_endpoints(sc.neighbors)
     common = [sys.executable, "-m", "launch.bench.floor", "--run-id", run_id, "--steps", str(steps),
               "--timeout", repr(timeout_s), "--parent-pid", str(os.getpid()), "--scenario", scenario_arg,
-              "--scheduling", scheduling, *(["--codecs"] if codecs else [])]
+              "--scheduling", scheduling, *(["--codecs"] if codecs else []),
+              *(["--secure", str(identities)] if identities is not None else [])]
     env = child_env(os.environ, lockstep=True)
     cmds = [common + ["--role", "server", "--followers", str(n), "--listen", server_ep,
                       "--server-work-us", repr(server_work_us)]]
@@ -237,6 +272,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--listen", required=True)
     ap.add_argument("--scenario", required=True)
     ap.add_argument("--codecs", action="store_true")
+    ap.add_argument("--secure", default=None, metavar="DIR", help="the run's identities: mTLS and access rules")
     ap.add_argument("--scheduling", choices=SCHEDULING, default="pinned")
     ap.add_argument("--followers", type=int, default=0)
     ap.add_argument("--follower", type=int, default=0)

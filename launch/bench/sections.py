@@ -7,9 +7,12 @@ Sections (``--only`` picks some):
              check against the in-process engine; the default topology (graph) ``repeats`` times,
              its median run shown with the RTF spread; then each lockstep scheduling (pinned, the
              default; batch; normal, the kernel's), alternated;
-  floor      the transport floor: the processes run's messages with no control math (launch/bench/floor.py), then
-             with synthetic work per step at fractions of what the real run spends above that floor:
-             how much CPU per step the control step may cost for RTF 1 on this machine;
+  floor      the transport floor: the processes run's messages over its own links (the default security) with no
+             control math (launch/bench/floor.py) beside the real run (paper-tuned N = 5 at 1 kHz, generated
+             teams of N = 20 and 50 at 100 Hz): the run's fraction of its floor, CPU per step above it, and
+             per role the CPU per step of every stage of the tick (CORRAL_STAGE_CPU=1, a run of its own);
+             at N = 5 also with synthetic work per step at fractions of what the real run spends above that
+             floor: how much CPU per step the control step may cost for RTF 1 on this machine;
   scale      the team engine against the in-process one at N = 5, 20, 100 and 1000 followers (generated
              connected G^f, leaders as in the paper) at 1 kHz: follower-steps/s, RTF, peak RSS, digests equal;
              then N = 20 and N = 50 with processes at 100 Hz: RTF, latency and peak RSS per process (N = 20
@@ -70,14 +73,14 @@ def _inprocess(duration: float, repeats: int) -> None:
 
 
 def _processes_run(scenario_arg: str, *, duration: float, topology: str, seed: int, out: Path,
-                   scheduling: str = "pinned", insecure: bool = False) -> dict:
+                   scheduling: str = "pinned", insecure: bool = False, env: dict | None = None) -> dict:
     from launch.engines.processes import LaunchOptions, run_processes
 
     sc = load_scenario(scenario_arg, duration_s=duration)
     code, summary = run_processes(sc, scenario_arg=scenario_arg, seed=seed, duration=duration, out=out, quiet=True,
                                   options=LaunchOptions(topology=topology, startup_timeout_s=300.0,
                                                         follower_timeout_s=300.0, stall_timeout_s=30.0,
-                                                        scheduling=scheduling, insecure=insecure))
+                                                        scheduling=scheduling, insecure=insecure, env=env))
     summary["_code"] = code
     return summary
 
@@ -159,33 +162,88 @@ def _scheduling(duration: float, repeats: int, root: Path, *, seed: int) -> None
           + ", ".join(parts))
 
 
+def _stage_cpu(s: dict, out: Path) -> str:
+    """Per role, the CPU per step [us] of every stage of its tick (the server's from its summary, the followers'
+    means from their reports, when they have them), each role's stages summed."""
+    import json
+
+    parts = []
+    srv = s.get("stage_cpu_us")
+    if srv:
+        parts.append("server " + ", ".join(f"{k} {v:.0f}" for k, v in srv.items()) + f" (sum {sum(srv.values()):.0f})")
+    stages = []
+    for path in sorted((out / "reports").glob("f*.json")):
+        try:
+            stages.append(json.loads(path.read_text()).get("stage_cpu_us"))
+        except (OSError, ValueError):
+            stages.append(None)
+    if stages and all(stages):
+        mean = {k: statistics.mean(st.get(k, 0.0) for st in stages) for k in stages[0]}
+        parts.append("follower (mean) " + ", ".join(f"{k} {v:.0f}" for k, v in mean.items())
+                     + f" (sum {sum(mean.values()):.0f})")
+    else:
+        parts.append(f"follower total {_follower_cpu_us(s):.0f} (no per-stage report)")
+    return "; ".join(parts)
+
+
+def _floor_case(label: str, scenario_arg: str, sc, duration: float, out: Path) -> tuple[dict, dict] | None:
+    """A real run (graph, the default security), the same run with the stage clocks on, and their floor
+    (the same processes, links and messages, no control math); printed: the run's fraction of its floor and
+    the CPU per step above it, then every stage. Returns (real summary, floor) or None if the run failed."""
+    from launch.bench.floor import run_floor
+
+    steps = sc.steps + 1
+    real = _processes_run(scenario_arg, duration=duration, topology="graph", seed=sc.seed, out=out / "real")
+    # the stage clocks (~0.3 us a mark) in a run of their own: the real run's RTF is the clocks' free
+    staged = _processes_run(scenario_arg, duration=duration, topology="graph", seed=sc.seed, out=out / "staged",
+                            env=dict(os.environ, CORRAL_STAGE_CPU="1"))
+    if not completed(real):
+        print(f"floor      {label}: the real run failed ({real.get('error')})")
+        return None
+    base = run_floor(sc, scenario_arg=scenario_arg, steps=steps)
+    real_srv = real["server_loop_cpu_s"] / steps * 1e6
+    real_fol = _follower_cpu_us(real)
+    print(f"floor      {label} graph, {real.get('security')}: floor (no control math, the same links) RTF "
+          f"{base['rtf']:.2f} ({base['us_per_step']:.0f} us/step), CPU per step server {base['server_cpu_us']:.0f} us, "
+          f"follower {base['follower_cpu_us']:.0f} us; the real run RTF {real['rtf']:.2f} = "
+          f"{real['rtf'] / base['rtf']:.2f} of its floor, CPU per step server {real_srv:.0f} us, follower "
+          f"{real_fol:.0f} us: above the floor server {real_srv - base['server_cpu_us']:.0f} us, follower "
+          f"{real_fol - base['follower_cpu_us']:.0f} us")
+    if completed(staged):
+        print(f"floor      {label} stages (main thread CPU per step, us; a run of its own with CORRAL_STAGE_CPU=1, "
+              f"RTF {staged['rtf']:.2f}): {_stage_cpu(staged, out / 'staged')}")
+    return real, base
+
+
 def _floor(duration: float, root: Path) -> None:
     from launch.bench.floor import run_floor
+    from launch.bench.teams import generated_team, write_scenario
 
     sc = load_scenario("paper-tuned", duration_s=duration)
     steps = sc.steps + 1
-    real = _processes_run("paper-tuned", duration=duration, topology="graph", seed=sc.seed, out=root / "floor-real")
-    if not completed(real):
-        print(f"floor      the real run failed ({real.get('error')})")
-        return
-    real_srv = real["server_loop_cpu_s"] / steps * 1e6
-    real_fol = _follower_cpu_us(real)
-    base = run_floor(sc, scenario_arg="paper-tuned", steps=steps)
-    wire_only = run_floor(sc, scenario_arg="paper-tuned", steps=steps, codecs=True)
-    above_srv, above_fol = real_srv - base["server_cpu_us"], real_fol - base["follower_cpu_us"]
-    print(f"floor      paper-tuned N={sc.team.followers} 1 kHz graph, no control math: RTF {base['rtf']:.2f} "
-          f"({base['us_per_step']:.0f} us/step), CPU per step server {base['server_cpu_us']:.0f} us, follower "
-          f"{base['follower_cpu_us']:.0f} us; the real run: RTF {real['rtf']:.2f}, CPU per step server "
-          f"{real_srv:.0f} us, follower {real_fol:.0f} us, so its control step costs {above_srv:.0f} + "
-          f"{above_fol:.0f} us above the floor")
-    print(f"floor      + every message encoded and decoded (wire, pymavlink), no control law, no world: RTF "
-          f"{wire_only['rtf']:.2f} ({wire_only['us_per_step']:.0f} us/step), CPU per step server "
-          f"{wire_only['server_cpu_us']:.0f} us, follower {wire_only['follower_cpu_us']:.0f} us")
-    for frac in (0.25, 0.5, 0.75, 1.0):
-        r = run_floor(sc, scenario_arg="paper-tuned", steps=steps, server_work_us=frac * above_srv,
-                      follower_work_us=frac * above_fol)
-        print(f"floor      + synthetic work {frac:4.0%} of that (server {frac * above_srv:.0f} us, follower "
-              f"{frac * above_fol:.0f} us per step): RTF {r['rtf']:.2f} ({r['us_per_step']:.0f} us/step)")
+    case = _floor_case(f"paper-tuned N={sc.team.followers} 1 kHz", "paper-tuned", sc, duration, root / "floor-n5")
+    if case is not None:
+        real, base = case
+        above_srv = real["server_loop_cpu_s"] / steps * 1e6 - base["server_cpu_us"]
+        above_fol = _follower_cpu_us(real) - base["follower_cpu_us"]
+        wire_only = run_floor(sc, scenario_arg="paper-tuned", steps=steps, codecs=True)
+        print(f"floor      + every message encoded and decoded (wire, pymavlink), no control law, no world: RTF "
+              f"{wire_only['rtf']:.2f} ({wire_only['us_per_step']:.0f} us/step), CPU per step server "
+              f"{wire_only['server_cpu_us']:.0f} us, follower {wire_only['follower_cpu_us']:.0f} us")
+        for frac in (0.25, 0.5, 0.75, 1.0):
+            r = run_floor(sc, scenario_arg="paper-tuned", steps=steps, server_work_us=frac * above_srv,
+                          follower_work_us=frac * above_fol)
+            print(f"floor      + synthetic work {frac:4.0%} of the real run's above the floor (server "
+                  f"{frac * above_srv:.0f} us, follower {frac * above_fol:.0f} us per step): RTF {r['rtf']:.2f} "
+                  f"({r['us_per_step']:.0f} us/step)")
+    base_sc = load_scenario("paper-tuned")
+    for n in (20, 50):
+        team = generated_team(base_sc, followers=n, seed=n, control_rate_hz=100.0)
+        path = write_scenario(team, root / f"floor-team-n{n}.toml")
+        _floor_case(f"N={n} 100 Hz", str(path), load_scenario(str(path), duration_s=duration), duration,
+                    root / f"floor-n{n}")
+    print("  targets: every run >= 0.9 of its floor's RTF; at N = 5, 1 kHz the server <= 100 us and a follower "
+          "<= 60 us of CPU per step above the floor")
 
 
 def _engines_at_scale(duration: float) -> None:
