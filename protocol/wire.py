@@ -544,13 +544,31 @@ def check_status(buf: bytes, *, follower: int, step: int, limits: WireLimits | N
     """
     if len(buf) != _STATUS_SIZE or buf[:4] != _STATUS_PREFIX:
         decode_status(buf)  # it raises, naming what is wrong (length, magic, version or kind)
-    _magic, _version, _kind, f, k, _exchange = _HEADER.unpack_from(buf)
-    if f != follower:
-        raise WireError("wrong_follower", f"status of follower {f}, expected {follower}")
-    check_step(k, step, "status", None if limits is None else limits.steps)
-    if limits is not None:
-        _check_status_values(limits, _STATUS.unpack_from(buf, _HEADER.size))
+    f = _STATUS_MSG.unpack(buf)
+    if f[3] != follower:
+        raise WireError("wrong_follower", f"status of follower {f[3]}, expected {follower}")
+    if f[4] != step or (limits is not None and step > limits.steps):
+        check_step(f[4], step, "status", None if limits is None else limits.steps)
+    if limits is not None and not _status_values_ok(limits, f):
+        _check_status_values(limits, f[6:])  # raises, naming the first number that is not possible
     return buf
+
+
+# the whole STATUS message in one call: header (magic, version, kind, follower, step, exchange), then _STATUS
+_STATUS_MSG = struct.Struct(_HEADER.format + _STATUS.format[1:])
+_isfinite, _isinf = math.isfinite, math.isinf
+
+
+def _status_values_ok(lim: WireLimits, f: tuple) -> bool:
+    """Whether :func:`_check_status_values` accepts the numbers of :data:`_STATUS_MSG`'s fields ``f``: the same
+    tests written out (the sim server reads N of these a step); False also for any doubt (it then decides)."""
+    box = lim.position_m
+    _m, _v, _k, _f, _s, _x, e0, e1, e2, a0, a1, a2, ed, rd, ev, rv, u0, u1, u2, w0, w1, w2, cr = f[:23]
+    return (-box <= e0 <= box and -box <= e1 <= box and -box <= e2 <= box and -box <= a0 <= box
+            and -box <= a1 <= box and -box <= a2 <= box and u0 * u0 + u1 * u1 + u2 * u2 <= lim.accel_mps2 ** 2
+            and _isfinite(w0) and _isfinite(w1) and _isfinite(w2) and not (
+                _isinf(ed) or _isinf(rd) or _isinf(ev) or _isinf(rv) or _isinf(cr))
+            and f[-3] >= 0 and f[-2] >= 0 and f[-1] >= 0)
 
 
 def check_step(step: int, expected: int, what: str, last: int | None = None) -> None:
