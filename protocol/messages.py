@@ -91,21 +91,22 @@ class TeamObservation:
     """v^f, shape (N, 3) [m/s; world], float32-rounded."""
     detections: np.ndarray
     """Follower 0's detections, then follower 1's, ..., shape (sum of detection_counts, 3) [m; world]."""
-    detection_counts: list
-    """How many rows of ``detections`` are follower i's, (N,) ints."""
+    detection_counts: np.ndarray
+    """How many rows of ``detections`` are follower i's, (N,) int64."""
     leader_rows: np.ndarray
     """Per follower in id order: its observed leaders' positions, their velocities, then (with the
     look-ahead) the same two of step k + 1; shape (sum of leader_counts, 3) [m, m/s; world]."""
-    leader_counts: list
-    """Per follower, the row counts of those blocks: (|N_i^l|, velocities, next positions, next velocities)."""
+    leader_counts: np.ndarray
+    """Per follower, the row counts of those blocks: (|N_i^l|, velocities, next positions, next velocities),
+    (N, 4) int64."""
     ahead_t: float | None = None
     """t_{k+1} [s] when the rows carry the look-ahead, else None (the last step)."""
 
     def observation(self, i: int) -> FollowerObservation:
         """Follower i's observation, as its own FollowerObservation (views of the stacked rows)."""
-        d0 = sum(self.detection_counts[:i])
-        r0 = sum(sum(c) for c in self.leader_counts[:i])
-        n_lp, n_lv, n_lp1, n_lv1 = self.leader_counts[i]
+        d0 = int(self.detection_counts[:i].sum())
+        r0 = int(self.leader_counts[:i].sum())
+        n_lp, n_lv, n_lp1, n_lv1 = self.leader_counts[i].tolist()
         r1 = r0 + n_lp
         r2 = r1 + n_lv
         r3 = r2 + n_lp1

@@ -19,7 +19,6 @@ from __future__ import annotations
 import math
 import struct
 from dataclasses import dataclass
-from functools import lru_cache
 
 import numpy as np
 from pymavlink.dialects.v20 import common as _mav2
@@ -180,14 +179,12 @@ def encode_sensors(obs: FollowerObservation, endpoint: MavlinkEndpoint) -> bytes
                      counts, *[b.tobytes() for b in blocks]))
 
 
-# The sim server's encoder for the whole team. It frames LOCAL_POSITION_NED itself, as pymavlink's
-# pack does (MAVLink 2, unsigned: header, the payload without its trailing zero bytes, CRC-16/MCRF4XX
-# of all but the magic plus the message's CRC extra): building and packing a pymavlink message
-# costs ~3.4 us a follower, this ~0.3. The message's id, layout and CRC extra come from pymavlink.
+# The sim server's encoder for the whole team (protocol.wire_team) frames LOCAL_POSITION_NED itself, as
+# pymavlink's pack does (MAVLink 2, unsigned: header, the payload without its trailing zero bytes,
+# CRC-16/MCRF4XX of all but the magic plus the message's CRC extra): building and packing a pymavlink
+# message costs ~3.4 us a follower. The message's id, layout and CRC extra come from pymavlink.
 _LPN = _mav2.MAVLink_local_position_ned_message  # payload <Iffffff: time_boot_ms, x, y, z, vx, vy, vz
 _MAV2_HEAD = struct.Struct("<BBBBBBBHB")  # magic 0xFD, payload length, incompat, compat, seq, system, component, id
-_SENSORS_TAIL = struct.Struct("<H" + _BLOCKS.format[1:])  # the frame's CRC, then the row counts
-_NED6 = np.array([1, 0, 2, 4, 3, 5])  # world (position, velocity) columns in NED order; z's sign flips after
 if _mav2.mcrf4xx is not None:
     _crc16 = _mav2.mcrf4xx
 else:  # pymavlink without fastcrc: its pure-Python CRC
@@ -198,48 +195,27 @@ else:  # pymavlink without fastcrc: its pure-Python CRC
         return acc.crc
 
 
-@lru_cache(maxsize=256)
-def _mav2_head(msg_id: int, length: int, seq: int, system: int, component: int) -> tuple[bytes, int]:
-    """An unsigned MAVLink 2 header, and the CRC-16 state after it (the CRC covers all but its magic)."""
-    head = _MAV2_HEAD.pack(0xFD, length, 0, 0, seq, system, component, msg_id & 0xFFFF, msg_id >> 16)
-    return head, _crc16(head[1:], 0xFFFF)
-
-
 def encode_sensors_team(team: TeamObservation, endpoint: MavlinkEndpoint) -> list[bytes]:
     """:func:`encode_sensors` of every follower's observation in ``team``, byte for byte, in follower order.
 
-    One numpy pass builds the N LOCAL_POSITION_NED payloads (float32, NED); each follower's message is
-    then three struct packs and one join over slices of the team's row blocks.
+    One compiled pass (protocol.wire_team, imported here: a follower never calls this) writes the N
+    messages into one buffer; each is then a slice of it.
     """
+    from protocol.wire_team import frame_team
+
     mav = endpoint.mav
     n = team.position.shape[0]
     if mav.signing.sign_outgoing:  # a signed frame: pymavlink signs it
         return [encode_sensors(team.observation(i), endpoint) for i in range(n)]
-    pay = np.empty((n, 7), dtype="<f4")
-    pay.view("<u4")[:, 0] = int(round(team.t * 1000.0)) & 0xFFFFFFFF  # time_boot_ms
-    pay[:, 1:] = np.concatenate((team.position, team.velocity), axis=1)[:, _NED6]  # exact: float32 values
-    down = pay[:, 3::3]
-    np.negative(down, out=down)  # a sign flip, as world_to_ned's -z
-    payloads = pay.tobytes()
-    det = _rows(team.detections).tobytes()
-    rows = _rows(team.leader_rows).tobytes()
     ahead, t1 = (0, 0.0) if team.ahead_t is None else (1, team.ahead_t)
-    step, t, n_det = team.step, team.t, team.detection_counts
-    seq, system, component = mav.seq, mav.srcSystem, mav.srcComponent
-    head, sensors, tail, extra = _SENSORS_HEAD.pack, Kind.SENSORS, _SENSORS_TAIL.pack, bytes((_LPN.crc_extra,))
-    size = _LPN.unpacker.size
-    out = []
-    d0 = r0 = 0
-    for i, (n_lp, n_lv, n_lp1, n_lv1) in enumerate(team.leader_counts):
-        p = payloads[size * i:size * (i + 1)].rstrip(b"\0") or b"\0"  # MAVLink 2 keeps at least one byte
-        mav_head, crc = _mav2_head(_LPN.id, len(p), seq, system, component)
-        d1 = d0 + 24 * n_det[i]
-        r1 = r0 + 24 * (n_lp + n_lv + n_lp1 + n_lv1)
-        out.append(b"".join((head(_MAGIC, WIRE_VERSION, sensors, i, step, 0, t, len(p) + 12), mav_head, p,
-                             tail(_crc16(p + extra, crc), n_det[i], n_lp, n_lv, ahead, t1, n_lp1, n_lv1),
-                             det[d0:d1], rows[r0:r1])))
-        d0, r0 = d1, r1
-    return out
+    buf, ends = frame_team(WIRE_VERSION, team.step, team.t, ahead, t1, int(round(team.t * 1000.0)) & 0xFFFFFFFF,
+                           mav.seq, mav.srcSystem, mav.srcComponent, _LPN.id, _LPN.crc_extra,
+                           _rows(team.position), _rows(team.velocity), _rows(team.detections),
+                           np.asarray(team.detection_counts, dtype=np.int64), _rows(team.leader_rows),
+                           np.asarray(team.leader_counts, dtype=np.int64).reshape(n, 4))  # no copy: the world's are
+    data = buf.tobytes()
+    e = ends.tolist()
+    return [data[e[i]:e[i + 1]] for i in range(n)]
 
 
 def decode_sensors(buf: bytes, endpoint: MavlinkEndpoint, *, limits: WireLimits | None = None,

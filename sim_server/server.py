@@ -187,9 +187,10 @@ class LockstepServer:
         self._declared += [*self._pubs, self._sub, self._waker]
         self._declared.append(s.liveliness().declare_subscriber(k.all_alive(), self._on_alive, history=True))
         self._refuse_duplicate_run()
-        # step 0's sensors once before the clock starts: the world's compiled kernels load from numba's cache
-        # here, not inside the lockstep (the world caches the step: the same numbers are sent at step 0)
-        self.world.observe_team(ahead=self.sc.steps > 0)
+        # step 0's sensors once before the clock starts: the world's and the encoder's compiled kernels load from
+        # numba's cache here, not inside the lockstep (the world caches the step; unsigned, the encoder keeps no
+        # state: the same bytes are sent at step 0)
+        wire.encode_sensors_team(self.world.observe_team(ahead=self.sc.steps > 0), self._ep)
         self._watchdog = threading.Thread(target=self._watch, name="server-watchdog", daemon=True)
         self._watchdog.start()
 

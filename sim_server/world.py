@@ -14,7 +14,7 @@ import numpy as np
 from scipy.interpolate import CubicSpline
 
 from protocol.formations import halfspaces, tetrahedron_offsets
-from protocol.messages import FollowerObservation, TeamObservation, mavlink_float
+from protocol.messages import FollowerObservation, TeamObservation
 from protocol.scenario import Scenario
 
 __all__ = [
@@ -36,6 +36,9 @@ _NOISE_BLOCK = 1024  # leader-noise samples drawn per follower per refill
 # tens of microseconds, nearly all of it overhead, and the points are evaluated one by one
 # either way, so a block gives the same numbers as per-step calls.
 _LEADER_BLOCK = 1024
+# Follower rows (steps x N) of disturbance increments one numpy pass evaluates: ~20 ufunc calls a step on
+# (N, 3) arrays cost more than the numbers; the block bounds the memory (3 MiB, dv and dp) at any N.
+_DISTURBANCE_BLOCK_ROWS = 1 << 16
 
 
 class LeaderTrajectory:
@@ -167,6 +170,63 @@ def detections_within(pos, centres, d_r, counts, columns) -> int:
     return found
 
 
+@numba.njit(cache=True, nogil=True)
+def _sensed(pos, vel, lp, d_r, columns):
+    """The step's shared sensor numbers: p^f and v^f rounded to float32 (MAVLink's fields, as
+    protocol.messages.mavlink_float), the detections (rows of the centres: followers by id, then the true
+    leaders ``lp`` by id) and each follower's count, as :func:`detections_within` finds them."""
+    n, m = pos.shape[0], lp.shape[0]
+    pos32, vel32 = np.empty((n, 3)), np.empty((n, 3))
+    centres = np.empty((n + m, 3))
+    for i in range(n):
+        for k in range(3):
+            pos32[i, k] = np.float32(pos[i, k])
+            vel32[i, k] = np.float32(vel[i, k])
+            centres[i, k] = pos[i, k]
+    centres[n:] = lp
+    counts = np.empty(n, dtype=np.int64)
+    found = detections_within(pos, centres, d_r, counts, columns)
+    det = np.empty((found, 3))
+    for r in range(found):
+        det[r] = centres[columns[r]]
+    return pos32, vel32, det, counts
+
+
+@numba.njit(cache=True, nogil=True)
+def _leader_rows(c, off, noise, c1, noise1, cv, cv1, pick):
+    """Observed leader rows: source row r < L is (c + off_r) + noise_r (numpy's order), L + r the same of step
+    k + 1 (c1, noise1), 2L the leaders' velocity cv, 2L + 1 that of step k + 1; row i of the result is source
+    row pick[i] (World._team_rows_init)."""
+    n_rows = off.shape[0]
+    src = np.empty((2 * n_rows + 2, 3))
+    for r in range(n_rows):
+        for k in range(3):
+            src[r, k] = (c[k] + off[r, k]) + noise[r, k]
+            src[n_rows + r, k] = (c1[k] + off[r, k]) + noise1[r, k]
+    src[2 * n_rows] = cv
+    src[2 * n_rows + 1] = cv1
+    out = np.empty((pick.shape[0], 3))
+    for i in range(pick.shape[0]):
+        out[i] = src[pick[i]]
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _integrate(pos, vel, u, h, dv, dp):
+    """(every u finite, p + h v + (h^2 / 2) u + dp, v + h u + dv), in that order of operations (World.step_plant),
+    as fresh arrays (meaningless unless every u is finite)."""
+    n = pos.shape[0]
+    p1, v1 = np.empty((n, 3)), np.empty((n, 3))
+    hh = 0.5 * h * h
+    finite = True
+    for i in range(n):
+        for k in range(3):
+            finite &= math.isfinite(u[i, k])
+            p1[i, k] = ((pos[i, k] + h * vel[i, k]) + hh * u[i, k]) + dp[i, k]
+            v1[i, k] = (vel[i, k] + h * u[i, k]) + dv[i, k]
+    return finite, p1, v1
+
+
 def initial_follower_positions(
     scenario: Scenario, rng: np.random.Generator, leader_positions_t0: np.ndarray
 ) -> np.ndarray:
@@ -281,6 +341,8 @@ class World:
 
         self._detected = np.empty(self.n * (self.n + self.m), dtype=np.int64)  # detections_within's columns
         self._leader_blk = -1
+        self._dist_blk = -1
+        self._dist_block = max(1, min(_LEADER_BLOCK, _DISTURBANCE_BLOCK_ROWS // self.n))
 
         self._cache_step = -1
         given = scenario.followers.initial_positions_m
@@ -356,9 +418,11 @@ class World:
             counts.append((a, vel, 0, 0))
             counts_ahead.append((a, vel, a, vel))
             start += a
-        self._team_pick = np.array(pick, dtype=np.intp)
-        self._team_pick_ahead = np.array(pick_ahead, dtype=np.intp)
-        self._team_counts, self._team_counts_ahead = counts, counts_ahead
+        # _leader_rows' source layout: step k's rows, step k + 1's, v_k, v_{k+1}
+        self._team_pick = np.array([2 * n_rows if r == n_rows else r for r in pick], dtype=np.int64)
+        self._team_pick_ahead = np.array(pick_ahead, dtype=np.int64)
+        self._team_counts = np.array(counts, dtype=np.int64).reshape(-1, 4)
+        self._team_counts_ahead = np.array(counts_ahead, dtype=np.int64).reshape(-1, 4)
         self._team_noise_blocks: dict[int, np.ndarray] = {}
 
     def _leader_sample(self, step: int) -> tuple[np.ndarray, np.ndarray]:
@@ -374,20 +438,25 @@ class World:
         r = step - blk * _LEADER_BLOCK
         return self._leader_c[r], self._leader_v[r]
 
+    def _disturbance_sample(self, step: int) -> tuple[np.ndarray, np.ndarray]:
+        """Disturbance.increments over [step dt, (step + 1) dt], (N, 3) each, from a block of steps evaluated
+        at once: the same elementwise operations (t = step * dt as self.t), one numpy pass per block."""
+        blk = step // self._dist_block
+        if blk != self._dist_blk:
+            k0 = blk * self._dist_block
+            ts = np.arange(k0, k0 + self._dist_block, dtype=np.float64) * self.dt
+            self._dist_dv, self._dist_dp = self.disturbance.increments(ts[:, None, None], self.dt)
+            self._dist_blk = blk
+        r = step - blk * self._dist_block
+        return self._dist_dv[r], self._dist_dp[r]
+
     def _refresh(self) -> None:
         """Evaluate everything shared by the step's observations once."""
         self._t = t = self.t
         n = self.n
         self._lp, self._lv = self._leader_frame(self._step)
-        self._pos32 = mavlink_float(self._pos)
-        self._vel32 = mavlink_float(self._vel)
-        centres = np.empty((n + self.m, 3))  # followers by id, then leaders by id
-        centres[:n] = self._pos
-        centres[n:] = self._lp
-        counts = np.empty(n, dtype=np.int64)
-        found = detections_within(self._pos, centres, self._d_r, counts, self._detected)
-        self._detections = centres[self._detected[:found]]
-        self._detection_counts = counts.tolist()
+        self._pos32, self._vel32, self._detections, self._detection_counts = _sensed(
+            self._pos, self._vel, self._lp, self._d_r, self._detected)
         self._sensor_s = self._sensor_sample(t)
         self._cache_step = self._step
 
@@ -461,18 +530,17 @@ class World:
         if self._cache_step != self._step:
             self._refresh()
         c, cv = self._leader_sample(self._step)
-        off = self._team_offsets
-        now = c + off + self._team_noise(self._sensor_s)
+        noise = self._team_noise(self._sensor_s)
         t1 = None
         if ahead:
             step1 = self._step + 1
             t1 = step1 * self.dt  # = self.t at the next step
             c1, cv1 = self._leader_sample(step1)
-            nxt = c1 + off + self._team_noise(self._sensor_sample(t1))
-            rows = np.concatenate((now, nxt, cv[None], cv1[None]))[self._team_pick_ahead]
+            rows = _leader_rows(c, self._team_offsets, noise, c1, self._team_noise(self._sensor_sample(t1)), cv, cv1,
+                                self._team_pick_ahead)
             counts = self._team_counts_ahead
         else:
-            rows = np.concatenate((now, cv[None]))[self._team_pick]
+            rows = _leader_rows(c, self._team_offsets, noise, c, noise, cv, cv, self._team_pick)
             counts = self._team_counts
         return TeamObservation(
             step=self._step, t=self._t, position=self._pos32, velocity=self._vel32, detections=self._detections,
@@ -500,16 +568,14 @@ class World:
 
         u: (N, 3) [m/s^2; world]. Non-finite u is refused (ValueError).
         """
-        u = np.asarray(u, dtype=np.float64)
+        u = np.ascontiguousarray(u, dtype=np.float64)
         if u.shape != (self.n, 3):
             raise ValueError(f"step_plant: u must be ({self.n}, 3), got {u.shape}")
-        if not np.isfinite(u).all():
+        dv, dp = self._disturbance_sample(self._step)
+        finite, pos, vel = _integrate(self._pos, self._vel, u, self.dt, dv, dp)
+        if not finite:
             bad = sorted({int(r) for r in np.argwhere(~np.isfinite(u))[:, 0]})
             raise ValueError(f"step_plant: non-finite control for follower(s) {bad} at step {self._step}")
-        h = self.dt
-        dv, dp = self.disturbance.increments(self.t, h)
-        pos = self._pos + h * self._vel + (0.5 * h * h) * u + dp
-        vel = self._vel + h * u + dv
         self._step += 1
         # pos and vel are fresh (N, 3) float64 arrays owned here: no copy or check needed
         pos.flags.writeable = False

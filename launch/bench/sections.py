@@ -186,6 +186,10 @@ def _stage_cpu(s: dict, out: Path) -> str:
     return "; ".join(parts)
 
 
+_FLOOR_JOIN_S = 300.0
+"""How long a floor's processes may take to join (as the real runs' startup timeout here) [s]."""
+
+
 def _floor_case(label: str, scenario_arg: str, sc, duration: float, out: Path) -> tuple[dict, dict] | None:
     """A real run (graph, the default security), the same run with the stage clocks on, and their floor
     (the same processes, links and messages, no control math); printed: the run's fraction of its floor and
@@ -200,7 +204,11 @@ def _floor_case(label: str, scenario_arg: str, sc, duration: float, out: Path) -
     if not completed(real):
         print(f"floor      {label}: the real run failed ({real.get('error')})")
         return None
-    base = run_floor(sc, scenario_arg=scenario_arg, steps=steps)
+    try:  # the joins of 21 or 51 processes over TLS take a while on a loaded machine
+        base = run_floor(sc, scenario_arg=scenario_arg, steps=steps, timeout_s=_FLOOR_JOIN_S)
+    except (RuntimeError, OSError, subprocess.SubprocessError) as err:
+        print(f"floor      {label}: the floor FAILED ({err})")
+        return None
     real_srv = real["server_loop_cpu_s"] / steps * 1e6
     real_fol = _follower_cpu_us(real)
     print(f"floor      {label} graph, {real.get('security')}: floor (no control math, the same links) RTF "
@@ -226,13 +234,13 @@ def _floor(duration: float, root: Path) -> None:
         real, base = case
         above_srv = real["server_loop_cpu_s"] / steps * 1e6 - base["server_cpu_us"]
         above_fol = _follower_cpu_us(real) - base["follower_cpu_us"]
-        wire_only = run_floor(sc, scenario_arg="paper-tuned", steps=steps, codecs=True)
+        wire_only = run_floor(sc, scenario_arg="paper-tuned", steps=steps, codecs=True, timeout_s=_FLOOR_JOIN_S)
         print(f"floor      + every message encoded and decoded (wire, pymavlink), no control law, no world: RTF "
               f"{wire_only['rtf']:.2f} ({wire_only['us_per_step']:.0f} us/step), CPU per step server "
               f"{wire_only['server_cpu_us']:.0f} us, follower {wire_only['follower_cpu_us']:.0f} us")
         for frac in (0.25, 0.5, 0.75, 1.0):
             r = run_floor(sc, scenario_arg="paper-tuned", steps=steps, server_work_us=frac * above_srv,
-                          follower_work_us=frac * above_fol)
+                          follower_work_us=frac * above_fol, timeout_s=_FLOOR_JOIN_S)
             print(f"floor      + synthetic work {frac:4.0%} of the real run's above the floor (server "
                   f"{frac * above_srv:.0f} us, follower {frac * above_fol:.0f} us per step): RTF {r['rtf']:.2f} "
                   f"({r['us_per_step']:.0f} us/step)")
