@@ -38,7 +38,7 @@ __all__ = [
     "read_sensors", "read_estimate", "estimate_message",
     "encode_setpoint", "decode_setpoint",
     "encode_sensors_team", "read_setpoint", "check_status", "decode_team_status", "check_step",
-    "check_estimate_values",
+    "check_estimate_values", "answer_spec", "answer_bounds",
 ]
 
 WIRE_VERSION = 3
@@ -495,6 +495,26 @@ def _read_setpoint(buf: bytes, endpoint: MavlinkEndpoint, follower: int) -> tupl
                 and math.isfinite(afx) and math.isfinite(afy) and math.isfinite(afz)):
             return afy, afx, -afz  # ned_to_world
     return tuple(decode_setpoint(buf, endpoint, follower=follower).tolist())
+
+
+def answer_spec() -> np.ndarray:
+    """What protocol.wire_team.read_answer (the sim server's compiled reader of a follower's answer) checks
+    against, from pymavlink's layout of SET_POSITION_TARGET_LOCAL_NED and this module's STATUS: the frame's
+    size, payload length, message id and CRC extra; the offsets of afx, type_mask, target_system and
+    coordinate_frame in the frame; the STATUS's size, version and kind; the frame, mask and component due."""
+    fmt, names = _SP.unpacker.format[1:], list(_SP.ordered_fieldnames)
+
+    def at(name: str) -> int:
+        return _MAV2_HEAD.size + struct.calcsize("<" + fmt[:names.index(name)])
+
+    return np.array([_SP_FRAME.size, _SP.unpacker.size, _SP.id, _SP.crc_extra, at("afx"), at("type_mask"),
+                     at("target_system"), at("coordinate_frame"), _STATUS_SIZE, WIRE_VERSION, Kind.STATUS,
+                     MAV_FRAME_LOCAL_NED, ACCEL_ONLY_TYPE_MASK, AUTOPILOT_COMPONENT], dtype=np.int64)
+
+
+def answer_bounds(limits: WireLimits) -> np.ndarray:
+    """read_answer's bounds: the arena half-width [m], the squared acceleration limit, the run's last step."""
+    return np.array([limits.position_m, limits.accel_mps2 ** 2, limits.steps], dtype=np.float64)
 
 
 def _read_local_position(frame: bytes) -> tuple | None:

@@ -9,10 +9,12 @@ plus the message's CRC extra), the row counts, then the rows.
 
 from __future__ import annotations
 
+import math
+
 import numba
 import numpy as np
 
-__all__ = ["frame_team"]
+__all__ = ["frame_team", "read_answer"]
 
 
 @numba.njit(cache=True, nogil=True)
@@ -102,3 +104,66 @@ def frame_team(version, step, t, ahead, t1, boot_ms, seq, system, component, msg
         d0, r0 = d1, r1
         ends[i + 1] = at
     return buf[:at], ends
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _uint(buf, at, width):
+    value = 0
+    for b in range(width):
+        value |= np.int64(buf[at + b]) << (8 * b)
+    return value
+
+
+@numba.njit(cache=True, nogil=True)
+def _floats(buf, at, count, width):
+    """``count`` little-endian IEEE floats of ``width`` bytes (4 or 8) from ``buf[at:]``, as float64."""
+    raw = np.empty(count * width, dtype=np.uint8)
+    for b in range(count * width):
+        raw[b] = buf[at + b]
+    return raw.view(np.float32).astype(np.float64) if width == 4 else raw.view(np.float64).copy()
+
+
+@numba.njit(cache=True, nogil=True)
+def read_answer(setpoint, status, follower, step, spec, bounds, out):
+    """Whether one follower's answer (its SET_POSITION_TARGET_LOCAL_NED and STATUS bytes) is accepted; its
+    acceleration u [m/s^2; world] goes to ``out`` (3,) (meaningless if not accepted).
+
+    Accepted only if protocol.wire.read_setpoint and check_status (with limits) would accept both; anything
+    else is False, and the caller asks them (they name the refusal). ``spec``: the layouts' numbers
+    (protocol.wire.answer_spec); ``bounds``: the arena half-width [m], the squared acceleration limit
+    [m^2/s^4] and the run's last step.
+    """
+    u = out
+    (size, length, msg_id, crc_extra, off_af, off_mask, off_target, off_frame, status_size, version, kind,
+     ned_frame, type_mask, autopilot) = (spec[0], spec[1], spec[2], spec[3], spec[4], spec[5], spec[6], spec[7],
+                                         spec[8], spec[9], spec[10], spec[11], spec[12], spec[13])
+    if (len(setpoint) != size or setpoint[0] != 0xFD or setpoint[1] != length or setpoint[2] != 0
+            or _uint(setpoint, 7, 3) != msg_id):
+        return False
+    crc = _crc(setpoint, 1, size - 2, 0xFFFF)
+    tmp = (crc_extra ^ (crc & 0xFF)) & 0xFF
+    tmp = (tmp ^ (tmp << 4)) & 0xFF
+    crc = ((crc >> 8) ^ (tmp << 8) ^ (tmp << 3) ^ (tmp >> 4)) & 0xFFFF
+    if (crc != _uint(setpoint, size - 2, 2) or setpoint[off_frame] != ned_frame
+            or _uint(setpoint, off_mask, 2) != type_mask or setpoint[off_target] != follower + 1
+            or setpoint[off_target + 1] != autopilot):
+        return False
+    af = _floats(setpoint, off_af, 3, 4)
+    u[0], u[1], u[2] = af[1], af[0], -af[2]  # NED -> world
+    box, accel2, last = bounds[0], bounds[1], bounds[2]
+    if not (math.isfinite(u[0]) and math.isfinite(u[1]) and math.isfinite(u[2])
+            and u[0] * u[0] + u[1] * u[1] + u[2] * u[2] <= accel2):
+        return False
+    if (len(status) != status_size or status[0] != 67 or status[1] != 90 or status[2] != version
+            or status[3] != kind or _uint(status, 4, 2) != follower or _uint(status, 6, 4) != step or step > last):
+        return False
+    f = _floats(status, 12, 17, 8)
+    r = _floats(status, status_size - 24, 3, 8)
+    for j in range(6):  # estimate, leader average: inside the arena
+        if not abs(f[j]) <= box:
+            return False
+    ok = (f[10] * f[10] + f[11] * f[11] + f[12] * f[12] <= accel2 and math.isfinite(f[13]) and math.isfinite(f[14])
+          and math.isfinite(f[15]) and not (math.isinf(f[6]) or math.isinf(f[7]) or math.isinf(f[8])
+                                            or math.isinf(f[9]) or math.isinf(f[16]))
+          and r[0] >= 0 and r[1] >= 0 and r[2] >= 0)
+    return ok

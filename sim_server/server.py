@@ -34,6 +34,7 @@ from protocol.limits import WireLimits
 from protocol.messages import TeamStatus, merge_counters
 from protocol.reports import Refusals, refusals_by_kind
 from protocol.transport import subscriber_channel, undeclare_all
+from protocol import wire_team
 from sim_server.world import World
 
 __all__ = ["LockstepServer", "RunStopped", "ServerStats", "FLOOD_REFUSALS", "STAGES", "StageClock"]
@@ -136,6 +137,7 @@ class LockstepServer:
         self.stop = stop
         """A protocol.plumbing.lifetime.StopSignals (its ``received``), or None."""
         self._ep = wire.MavlinkEndpoint(system=wire.vehicle_system_id(0), component=wire.AUTOPILOT_COMPONENT)
+        self._answer_spec, self._answer_bounds = wire.answer_spec(), wire.answer_bounds(self.limits)
         self._declared = []
         self.stages = StageClock()
         """The tick's CPU per stage (on with CORRAL_STAGE_CPU=1)."""
@@ -191,6 +193,7 @@ class LockstepServer:
         # numba's cache here, not inside the lockstep (the world caches the step; unsigned, the encoder keeps no
         # state: the same bytes are sent at step 0)
         wire.encode_sensors_team(self.world.observe_team(ahead=self.sc.steps > 0), self._ep)
+        wire_team.read_answer(b"", b"", 0, 0, self._answer_spec, self._answer_bounds, np.empty(3))
         self._watchdog = threading.Thread(target=self._watch, name="server-watchdog", daemon=True)
         self._watchdog.start()
 
@@ -236,14 +239,15 @@ class LockstepServer:
             time.sleep(0.01)
 
     # -- the loop ----------------------------------------------------------------
-    def _collect(self, k: int) -> tuple[np.ndarray, TeamStatus]:
-        """Step k's setpoints u (N, 3) [m/s^2; world] and statuses, once every follower's valid one is in.
+    def _collect(self, k: int) -> tuple[np.ndarray, list[bytes]]:
+        """Step k's setpoints u (N, 3) [m/s^2; world] and STATUS messages, once every follower's valid one is in.
 
-        Each message is checked on its own (a refused one is counted and never touches the others);
-        the statuses are decoded together once all are in.
+        Each message is checked on its own (a refused one is counted and never touches the others): by
+        protocol.wire_team.read_answer's compiled accepting pass, and what it does not accept by
+        wire.read_setpoint and wire.check_status, which accept it or name the refusal.
         """
         n = self.n
-        us: list = [None] * n
+        u = np.empty((n + 1, 3))  # row n: where a duplicate's numbers go, never read
         statuses: list = [None] * n
         pending = n
         self._deadline = time.monotonic() + self.stall_timeout_s
@@ -252,7 +256,7 @@ class LockstepServer:
         keys = self.keys
         limits = self.limits
         index = self._setpoint_keys
-        read_setpoint, check_status = wire.read_setpoint, wire.check_status
+        read_answer, spec, bounds = wire_team.read_answer, self._answer_spec, self._answer_bounds
         wake_key = keys.server_wake()
         WAKE = wire.WAKE
         mark = self.stages.mark
@@ -261,6 +265,7 @@ class LockstepServer:
             payload = smp.payload.to_bytes()
             key = str(smp.key_expr)
             att = smp.attachment
+            status = att.to_bytes() if att is not None else b""
             mark("receive")
             if key == wake_key and payload == WAKE:
                 self._check_stop(f"at step {k}")
@@ -269,37 +274,38 @@ class LockstepServer:
                     raise RunStopped(f"follower {role} died: its liveliness token vanished at step {k}",
                                      follower=_follower_index(role), step=k)
                 if time.monotonic() > self._deadline:
-                    raise self._stall(k, [follower_name(i) for i in range(n) if us[i] is None])
+                    raise self._stall(k, [follower_name(i) for i in range(n) if statuses[i] is None])
                 mark("other")
                 continue
             i = index.get(key)
-            kind = "setpoint"
-            try:
-                if i is None:  # not a follower's setpoint key: parse it for the reason
-                    i = keys.follower_of(key)
-                    if i >= n:
-                        raise wire.WireError("unknown_follower", f"{key}: no such follower")
-                u = read_setpoint(payload, self._ep, follower=i, limits=limits)
-                kind = "status"
-                status = check_status(att.to_bytes() if att is not None else b"", follower=i, step=k, limits=limits)
-            except wire.WireError as err:
-                self._refuse(follower_name(i) if i is not None else "unknown", kind, err.reason, key)
-                continue
-            except ValueError:
-                self._refuse("unknown", kind, "bad_key", key)
-                continue
-            if us[i] is not None:
+            row = n if i is None or statuses[i] is not None else i
+            if i is None or not read_answer(payload, status, i, k, spec, bounds, u[row]):
+                kind = "setpoint"
+                try:
+                    if i is None:  # not a follower's setpoint key: parse it for the reason
+                        i = keys.follower_of(key)
+                        if i >= n:
+                            raise wire.WireError("unknown_follower", f"{key}: no such follower")
+                    u[n] = wire.read_setpoint(payload, self._ep, follower=i, limits=limits)
+                    kind = "status"
+                    wire.check_status(status, follower=i, step=k, limits=limits)
+                except wire.WireError as err:
+                    self._refuse(follower_name(i) if i is not None else "unknown", kind, err.reason, key)
+                    continue
+                except ValueError:
+                    self._refuse("unknown", kind, "bad_key", key)
+                    continue
+                if statuses[i] is None:
+                    u[i] = u[n]
+            if statuses[i] is not None:
                 self._refuse(follower_name(i), "setpoint", "duplicate", key)
                 continue
-            us[i] = u
             statuses[i] = status
             self._last_status[i] = status
             pending -= 1
             mark("decode")
         self._deadline = None
-        team = np.array(us), wire.decode_team_status(statuses)
-        mark("decode")
-        return team
+        return u[:n], statuses
 
     def _refuse(self, sender: str, kind: str, reason: str, key: str) -> None:
         self.stats.rejected[reason] += 1
@@ -347,7 +353,7 @@ class LockstepServer:
         for k in range(steps + 1):
             t, positions, leaders = world.t, world.positions, world.leader_positions_true()
             mark("other")
-            u, statuses = self._collect(k)
+            u, answers = self._collect(k)
             t1 = time.perf_counter()
             walls.append(t1 - t0)
             t0 = t1
@@ -356,7 +362,8 @@ class LockstepServer:
                 world.step_plant(u)
                 mark("world")
                 send_sensors(k + 1)
-            on_sample(k, t, positions, leaders, statuses, u)
+            # the statuses are read only now: the plant needs only u, the followers wait for their sensors
+            on_sample(k, t, positions, leaders, wire.decode_team_status(answers), u)
             self.served += 1
             mark("record")
 

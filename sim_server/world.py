@@ -171,11 +171,17 @@ def detections_within(pos, centres, d_r, counts, columns) -> int:
 
 
 @numba.njit(cache=True, nogil=True)
-def _sensed(pos, vel, lp, d_r, columns):
+def _sensed(pos, vel, c, cv, offsets, d_r, columns):
     """The step's shared sensor numbers: p^f and v^f rounded to float32 (MAVLink's fields, as
     protocol.messages.mavlink_float), the detections (rows of the centres: followers by id, then the true
-    leaders ``lp`` by id) and each follower's count, as :func:`detections_within` finds them."""
-    n, m = pos.shape[0], lp.shape[0]
+    leaders by id) and each follower's count, as :func:`detections_within` finds them, and the true leader
+    positions c + offsets and velocities (cv each: the formation translates), (M, 3) each."""
+    n, m = pos.shape[0], offsets.shape[0]
+    lp, lv = np.empty((m, 3)), np.empty((m, 3))
+    for j in range(m):
+        for k in range(3):
+            lp[j, k] = c[k] + offsets[j, k]
+            lv[j, k] = cv[k]
     pos32, vel32 = np.empty((n, 3)), np.empty((n, 3))
     centres = np.empty((n + m, 3))
     for i in range(n):
@@ -189,7 +195,7 @@ def _sensed(pos, vel, lp, d_r, columns):
     det = np.empty((found, 3))
     for r in range(found):
         det[r] = centres[columns[r]]
-    return pos32, vel32, det, counts
+    return pos32, vel32, det, counts, lp, lv
 
 
 @numba.njit(cache=True, nogil=True)
@@ -453,22 +459,13 @@ class World:
     def _refresh(self) -> None:
         """Evaluate everything shared by the step's observations once."""
         self._t = t = self.t
-        n = self.n
-        self._lp, self._lv = self._leader_frame(self._step)
-        self._pos32, self._vel32, self._detections, self._detection_counts = _sensed(
-            self._pos, self._vel, self._lp, self._d_r, self._detected)
+        c, cv = self._leader_sample(self._step)
+        self._pos32, self._vel32, self._detections, self._detection_counts, self._lp, self._lv = _sensed(
+            self._pos, self._vel, c, cv, self.leaders.offsets, self._d_r, self._detected)
+        self._lp.flags.writeable = False  # handed out as copies only
+        self._lv.flags.writeable = False
         self._sensor_s = self._sensor_sample(t)
         self._cache_step = self._step
-
-    def _leader_frame(self, step: int) -> tuple[np.ndarray, np.ndarray]:
-        """True leader positions and velocities at t = step * dt, (M, 3) each, read-only."""
-        c, cv = self._leader_sample(step)
-        lp = c + self.leaders.offsets
-        lv = np.empty((self.m, 3))
-        lv[:] = cv
-        lp.flags.writeable = False
-        lv.flags.writeable = False
-        return lp, lv
 
     def _sensor_sample(self, t: float) -> int:
         """Index of the leader-sensor sample held at time t."""

@@ -350,3 +350,63 @@ def test_a_child_reports_its_own_peak_rss_not_its_parents():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
     own, inherited = (float(x) for x in out.stdout.split())
     assert len(ballast) and own < 200.0 < 400.0 <= inherited
+
+
+def test_the_servers_compiled_answer_reader_accepts_exactly_what_the_python_readers_accept():
+    """protocol.wire_team.read_answer (the sim server's pass over one follower's setpoint and STATUS) against
+    wire.read_setpoint + wire.check_status with the scenario's limits, on valid answers, every malformed
+    setpoint of tests/mavlink_samples, single-byte corruptions and random numbers (NaN, inf, out of bounds):
+    it never accepts what they refuse, accepts what they accept (so the fast path is the one taken), and
+    reads the same acceleration, bit for bit."""
+    from protocol.limits import WireLimits
+    from protocol.wire_team import read_answer
+
+    sc = load_scenario("paper-tuned")
+    lim = WireLimits.from_scenario(sc)
+    spec, bounds = wire.answer_spec(), wire.answer_bounds(lim)
+    server = wire.MavlinkEndpoint(system=1, component=wire.AUTOPILOT_COMPONENT)
+    rng = np.random.default_rng(18)
+    special = [np.nan, np.inf, -np.inf, 0.0, -0.0, 1e300, lim.position_m, lim.accel_mps2 / 2, lim.accel_mps2 * 2]
+
+    def number(scale: float) -> float:
+        return float(rng.choice(special)) if spice and rng.random() < 0.1 else float(rng.normal() * scale)
+
+    answers = []
+    for trial in range(1500):
+        spice = rng.random() < 0.4  # some numbers of this answer special
+        i = int(rng.integers(3))
+        ep = wire.MavlinkEndpoint(system=i + 1, component=wire.ONBOARD_COMPONENT)
+        ep.mav.seq = int(rng.integers(256))
+        accel = [x if abs(x) < 1e30 or not np.isfinite(x) else 1e30 for x in (number(lim.accel_mps2 / 3) for _ in range(3))]
+        n, e, d = wire.world_to_ned(accel)
+        sp = ep.mav.set_position_target_local_ned_encode(
+            int(rng.integers(2 ** 32)), i + 1, wire.AUTOPILOT_COMPONENT, wire.MAV_FRAME_LOCAL_NED,
+            wire.ACCEL_ONLY_TYPE_MASK, 0, 0, 0, 0, 0, 0, n, e, d, 0, 0).pack(ep.mav)
+        values = [number(lim.position_m / 4) for _ in range(6)] + [number(1.0) for _ in range(11)]
+        counters = {"worst_distance_ratio": number(1.0)}
+        step = int(rng.integers(lim.steps + 2))
+        st = wire.encode_status_values(follower=int(rng.choice([i, i, i, i + 1])), step=step, values=values,
+                                       counters=counters)
+        if trial % 3 == 1:  # one byte of either message corrupted
+            which = rng.integers(2)
+            buf = bytearray(sp if which == 0 else st)
+            buf[int(rng.integers(len(buf)))] ^= 1 << int(rng.integers(8))
+            sp, st = (bytes(buf), st) if which == 0 else (sp, bytes(buf))
+        answers.append((sp, st, i, step if trial % 5 else step + 1))
+    answers += [(sp, answers[0][1], 0, answers[0][3]) for sp in bad_setpoints().values()]
+    answers.append((answers[0][0][:-1], answers[0][1], 0, answers[0][3]))  # truncated
+    accepted = 0
+    for sp, st, i, step in answers:
+        out = np.full(3, np.nan)
+        fast = read_answer(sp, st, i, step, spec, bounds, out)
+        try:
+            u = wire.read_setpoint(sp, server, follower=i, limits=lim)
+            wire.check_status(st, follower=i, step=step, limits=lim)
+            slow = True
+        except wire.WireError:
+            slow = False
+        assert fast == slow, (sp, st, i, step)
+        if fast:
+            accepted += 1
+            assert np.array(u).tobytes() == out.tobytes()
+    assert 200 < accepted < len(answers) - 200  # both outcomes well represented

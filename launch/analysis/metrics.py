@@ -178,6 +178,13 @@ def _estimate_target(members, starts, leaders) -> np.ndarray:
     return out
 
 
+@kernel
+def _estimate_targets(members, starts, leaders, out) -> None:
+    """:func:`_estimate_target` of each sample's leaders (B, M, 3) into ``out`` (B, 3)."""
+    for b in range(leaders.shape[0]):
+        out[b] = _estimate_target(members, starts, leaders[b])
+
+
 class Recorder:
     """Accumulates a run's measurements; ``summary()`` and ``timeseries()`` read them out.
 
@@ -231,6 +238,7 @@ class Recorder:
         self._t: list = []
         self._err_on: list = []  # the sample counts for the estimate-error tail
         self._accel_on: list = []
+        self._target_due: list = []  # the sample's default target is computed by the flush (batched)
         self._deferred: list = []  # (sample in the buffer, its index in the series) of recorded samples
 
     def warm(self) -> None:
@@ -238,7 +246,7 @@ class Recorder:
         second at the first call), so a run's first flush does not stall its lockstep. Records nothing."""
         n, m = self.n, self.sc.team.leaders
         min_distances(np.zeros((1, n, 3)), np.zeros((1, m, 3)))
-        _estimate_target(*self._target_sets, np.zeros((m, 3)))
+        _estimate_targets(*self._target_sets, np.zeros((1, m, 3)), np.empty((1, 3)))
 
     @property
     def finite(self) -> bool:
@@ -259,19 +267,20 @@ class Recorder:
         """
         if self.stop is not None and self.stop.received:
             self.stop.raise_at(t)
-        if target is None and estimates is not None and self.uses_target(k):
-            target = _estimate_target(*self._target_sets, np.asarray(leaders, dtype=np.float64))
+        due = target is None and estimates is not None and self.uses_target(k)  # the flush computes it
         self.samples += 1
         self.t_last = t
         b = len(self._t)
         self._pos[b] = positions
         self._lead[b] = leaders
         self._t.append(t)
-        on = estimates is not None and target is not None and k >= self.steps // 2
+        self._target_due.append(due)
+        on = estimates is not None and (due or target is not None) and k >= self.steps // 2
         self._err_on.append(on)
         if on:
             self._est[b] = estimates
-            self._target[b] = target
+            if not due:
+                self._target[b] = target
         self._accel_on.append(accel is not None)
         if accel is not None:
             self._accel[b] = accel
@@ -285,7 +294,7 @@ class Recorder:
             s["max_centre_distance"].append(float(np.linalg.norm(positions - c, axis=1).max()))
             nan = np.full(self.n, np.nan)
             s["estimates"].append(np.array(estimates) if estimates is not None else np.full((self.n, 3), np.nan))
-            s["target"].append(np.array(target) if target is not None else np.full(3, np.nan))
+            s["target"].append(None if due else np.array(target) if target is not None else np.full(3, np.nan))
             for key in _STATUS_SERIES:
                 if statuses is None:
                     s[key].append(nan)
@@ -306,6 +315,11 @@ class Recorder:
             return
         P, L = self._pos[:f], self._lead[:f]
         self._digest.update(P.tobytes())  # the samples' (N, 3) float64 blocks, one after the other
+        due = np.flatnonzero(self._target_due)
+        if due.size:
+            targets = np.empty((due.size, 3))
+            _estimate_targets(*self._target_sets, np.ascontiguousarray(L[due]), targets)
+            self._target[due] = targets
         with np.errstate(all="ignore"):  # non-finite samples are redone below, one by one
             pos_ok = np.isfinite(P).all(axis=(1, 2))
             ok = pos_ok & np.isfinite(L).all(axis=(1, 2))
@@ -349,10 +363,13 @@ class Recorder:
         s = self.series
         nan = np.full(self.n, np.nan)
         for b, i in self._deferred:
+            if self._target_due[b]:
+                s["target"][i] = self._target[b].copy()
             s["min_distance"][i] = float(mind[b])
             s["inside"][i] = inside[b].copy()
             s["accel_norm"][i] = a_norm[b].copy() if self._accel_on[b] else nan
         self._deferred.clear()
+        self._target_due.clear()
         self._t.clear()
         self._err_on.clear()
         self._accel_on.clear()
