@@ -348,7 +348,8 @@ class World:
         self._detected = np.empty(self.n * (self.n + self.m), dtype=np.int64)  # detections_within's columns
         self._leader_blk = -1
         self._dist_blk = -1
-        self._dist_block = max(1, min(_LEADER_BLOCK, _DISTURBANCE_BLOCK_ROWS // self.n))
+        # no more steps than the run has: a short run at 100 Hz would otherwise pay for 1024
+        self._dist_block = max(1, min(_LEADER_BLOCK, _DISTURBANCE_BLOCK_ROWS // self.n, scenario.steps + 1))
 
         self._cache_step = -1
         given = scenario.followers.initial_positions_m
