@@ -193,6 +193,7 @@ class LockstepServer:
         # numba's cache here, not inside the lockstep (the world caches the step; unsigned, the encoder keeps no
         # state: the same bytes are sent at step 0)
         wire.encode_sensors_team(self.world.observe_team(ahead=self.sc.steps > 0), self._ep)
+        self.world.warm()
         wire_team.read_answer(b"", b"", 0, 0, self._answer_spec, self._answer_bounds, np.empty(3))
         self._watchdog = threading.Thread(target=self._watch, name="server-watchdog", daemon=True)
         self._watchdog.start()

@@ -445,6 +445,12 @@ class World:
         r = step - blk * _LEADER_BLOCK
         return self._leader_c[r], self._leader_v[r]
 
+    def warm(self) -> None:
+        """Load the plant step's compiled kernel (numba's cache: tenths of a second at its first call) before a
+        lockstep's clock starts; the state does not change (the step's disturbance block is the one it uses)."""
+        dv, dp = self._disturbance_sample(self._step)
+        _integrate(self._pos, self._vel, np.zeros((self.n, 3)), self.dt, dv, dp)
+
     def _disturbance_sample(self, step: int) -> tuple[np.ndarray, np.ndarray]:
         """Disturbance.increments over [step dt, (step + 1) dt], (N, 3) each, from a block of steps evaluated
         at once: the same elementwise operations (t = step * dt as self.t), one numpy pass per block."""
@@ -519,7 +525,7 @@ class World:
         return [team.observation(i) for i in range(self.n)]
 
     def observe_team(self, *, ahead: bool = False) -> TeamObservation:
-        """Every follower's observation of the current step, stacked (TeamObservation): a few numpy calls.
+        """Every follower's observation of the current step, stacked (TeamObservation): two compiled passes.
 
         The sim server's encoder (protocol.wire.encode_sensors_team) reads the stacked rows directly;
         :meth:`observe_all` unstacks them. Observed leader j of follower i is (c + offset_j) + noise
