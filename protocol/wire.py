@@ -19,7 +19,6 @@ from __future__ import annotations
 import math
 import struct
 from dataclasses import dataclass
-from functools import lru_cache
 
 import numpy as np
 from pymavlink.dialects.v20 import common as _mav2
@@ -39,7 +38,7 @@ __all__ = [
     "read_sensors", "read_estimate", "estimate_message",
     "encode_setpoint", "decode_setpoint",
     "encode_sensors_team", "read_setpoint", "check_status", "decode_team_status", "check_step",
-    "check_estimate_values",
+    "check_estimate_values", "answer_spec", "answer_bounds",
 ]
 
 WIRE_VERSION = 3
@@ -181,15 +180,13 @@ def encode_sensors(obs: FollowerObservation, endpoint: MavlinkEndpoint) -> bytes
                      counts, *[b.tobytes() for b in blocks]))
 
 
-# The sim server's encoder for the whole team. It frames LOCAL_POSITION_NED itself, as pymavlink's
-# pack does (MAVLink 2, unsigned: header, the payload without its trailing zero bytes, CRC-16/MCRF4XX
-# of all but the magic plus the message's CRC extra): building and packing a pymavlink message
-# costs ~3.4 us a follower, this ~0.3. The message's id, layout and CRC extra come from pymavlink.
+# The sim server's encoder for the whole team (protocol.wire_team) frames LOCAL_POSITION_NED itself, as
+# pymavlink's pack does (MAVLink 2, unsigned: header, the payload without its trailing zero bytes,
+# CRC-16/MCRF4XX of all but the magic plus the message's CRC extra): building and packing a pymavlink
+# message costs ~3.4 us a follower. The message's id, layout and CRC extra come from pymavlink.
 _LPN = _mav2.MAVLink_local_position_ned_message  # payload <Iffffff: time_boot_ms, x, y, z, vx, vy, vz
 _SP = _mav2.MAVLink_set_position_target_local_ned_message  # payload <IfffffffffffHBBB (ordered_fieldnames)
 _MAV2_HEAD = struct.Struct("<BBBBBBBHB")  # magic 0xFD, payload length, incompat, compat, seq, system, component, id
-_SENSORS_TAIL = struct.Struct("<H" + _BLOCKS.format[1:])  # the frame's CRC, then the row counts
-_NED6 = np.array([1, 0, 2, 4, 3, 5])  # world (position, velocity) columns in NED order; z's sign flips after
 if _mav2.mcrf4xx is not None:
     _crc16 = _mav2.mcrf4xx
 else:  # pymavlink without fastcrc: its pure-Python CRC
@@ -200,48 +197,27 @@ else:  # pymavlink without fastcrc: its pure-Python CRC
         return acc.crc
 
 
-@lru_cache(maxsize=256)
-def _mav2_head(msg_id: int, length: int, seq: int, system: int, component: int) -> tuple[bytes, int]:
-    """An unsigned MAVLink 2 header, and the CRC-16 state after it (the CRC covers all but its magic)."""
-    head = _MAV2_HEAD.pack(0xFD, length, 0, 0, seq, system, component, msg_id & 0xFFFF, msg_id >> 16)
-    return head, _crc16(head[1:], 0xFFFF)
-
-
 def encode_sensors_team(team: TeamObservation, endpoint: MavlinkEndpoint) -> list[bytes]:
     """:func:`encode_sensors` of every follower's observation in ``team``, byte for byte, in follower order.
 
-    One numpy pass builds the N LOCAL_POSITION_NED payloads (float32, NED); each follower's message is
-    then three struct packs and one join over slices of the team's row blocks.
+    One compiled pass (protocol.wire_team, imported here: a follower never calls this) writes the N
+    messages into one buffer; each is then a slice of it.
     """
+    from protocol.wire_team import frame_team
+
     mav = endpoint.mav
     n = team.position.shape[0]
     if mav.signing.sign_outgoing:  # a signed frame: pymavlink signs it
         return [encode_sensors(team.observation(i), endpoint) for i in range(n)]
-    pay = np.empty((n, 7), dtype="<f4")
-    pay.view("<u4")[:, 0] = int(round(team.t * 1000.0)) & 0xFFFFFFFF  # time_boot_ms
-    pay[:, 1:] = np.concatenate((team.position, team.velocity), axis=1)[:, _NED6]  # exact: float32 values
-    down = pay[:, 3::3]
-    np.negative(down, out=down)  # a sign flip, as world_to_ned's -z
-    payloads = pay.tobytes()
-    det = _rows(team.detections).tobytes()
-    rows = _rows(team.leader_rows).tobytes()
     ahead, t1 = (0, 0.0) if team.ahead_t is None else (1, team.ahead_t)
-    step, t, n_det = team.step, team.t, team.detection_counts
-    seq, system, component = mav.seq, mav.srcSystem, mav.srcComponent
-    head, sensors, tail, extra = _SENSORS_HEAD.pack, Kind.SENSORS, _SENSORS_TAIL.pack, bytes((_LPN.crc_extra,))
-    size = _LPN.unpacker.size
-    out = []
-    d0 = r0 = 0
-    for i, (n_lp, n_lv, n_lp1, n_lv1) in enumerate(team.leader_counts):
-        p = payloads[size * i:size * (i + 1)].rstrip(b"\0") or b"\0"  # MAVLink 2 keeps at least one byte
-        mav_head, crc = _mav2_head(_LPN.id, len(p), seq, system, component)
-        d1 = d0 + 24 * n_det[i]
-        r1 = r0 + 24 * (n_lp + n_lv + n_lp1 + n_lv1)
-        out.append(b"".join((head(_MAGIC, WIRE_VERSION, sensors, i, step, 0, t, len(p) + 12), mav_head, p,
-                             tail(_crc16(p + extra, crc), n_det[i], n_lp, n_lv, ahead, t1, n_lp1, n_lv1),
-                             det[d0:d1], rows[r0:r1])))
-        d0, r0 = d1, r1
-    return out
+    buf, ends = frame_team(WIRE_VERSION, team.step, team.t, ahead, t1, int(round(team.t * 1000.0)) & 0xFFFFFFFF,
+                           mav.seq, mav.srcSystem, mav.srcComponent, _LPN.id, _LPN.crc_extra,
+                           _rows(team.position), _rows(team.velocity), _rows(team.detections),
+                           np.asarray(team.detection_counts, dtype=np.int64), _rows(team.leader_rows),
+                           np.asarray(team.leader_counts, dtype=np.int64).reshape(n, 4))  # no copy: the world's are
+    data = buf.tobytes()
+    e = ends.tolist()
+    return [data[e[i]:e[i + 1]] for i in range(n)]
 
 
 def decode_sensors(buf: bytes, endpoint: MavlinkEndpoint, *, limits: WireLimits | None = None,
@@ -537,6 +513,26 @@ def _read_setpoint(buf: bytes, endpoint: MavlinkEndpoint, follower: int) -> tupl
     return tuple(decode_setpoint(buf, endpoint, follower=follower).tolist())
 
 
+def answer_spec() -> np.ndarray:
+    """What protocol.wire_team.read_answer (the sim server's compiled reader of a follower's answer) checks
+    against, from pymavlink's layout of SET_POSITION_TARGET_LOCAL_NED and this module's STATUS: the frame's
+    size, payload length, message id and CRC extra; the offsets of afx, type_mask, target_system and
+    coordinate_frame in the frame; the STATUS's size, version and kind; the frame, mask and component due."""
+    fmt, names = _SP.unpacker.format[1:], list(_SP.ordered_fieldnames)
+
+    def at(name: str) -> int:
+        return _MAV2_HEAD.size + struct.calcsize("<" + fmt[:names.index(name)])
+
+    return np.array([_SP_FRAME.size, _SP.unpacker.size, _SP.id, _SP.crc_extra, at("afx"), at("type_mask"),
+                     at("target_system"), at("coordinate_frame"), _STATUS_SIZE, WIRE_VERSION, Kind.STATUS,
+                     MAV_FRAME_LOCAL_NED, ACCEL_ONLY_TYPE_MASK, AUTOPILOT_COMPONENT], dtype=np.int64)
+
+
+def answer_bounds(limits: WireLimits) -> np.ndarray:
+    """read_answer's bounds: the arena half-width [m], the squared acceleration limit, the run's last step."""
+    return np.array([limits.position_m, limits.accel_mps2 ** 2, limits.steps], dtype=np.float64)
+
+
 def _read_local_position(frame: bytes) -> tuple | None:
     """(x, y, z, vx, vy, vz) [NED] of a whole, unsigned, CRC-valid LOCAL_POSITION_NED frame; None otherwise
     (the follower's own state: a trimmed payload, a signed frame or another message go to pymavlink)."""
@@ -560,13 +556,31 @@ def check_status(buf: bytes, *, follower: int, step: int, limits: WireLimits | N
     """
     if len(buf) != _STATUS_SIZE or buf[:4] != _STATUS_PREFIX:
         decode_status(buf)  # it raises, naming what is wrong (length, magic, version or kind)
-    _magic, _version, _kind, f, k, _exchange = _HEADER.unpack_from(buf)
-    if f != follower:
-        raise WireError("wrong_follower", f"status of follower {f}, expected {follower}")
-    check_step(k, step, "status", None if limits is None else limits.steps)
-    if limits is not None:
-        _check_status_values(limits, _STATUS.unpack_from(buf, _HEADER.size))
+    f = _STATUS_MSG.unpack(buf)
+    if f[3] != follower:
+        raise WireError("wrong_follower", f"status of follower {f[3]}, expected {follower}")
+    if f[4] != step or (limits is not None and step > limits.steps):
+        check_step(f[4], step, "status", None if limits is None else limits.steps)
+    if limits is not None and not _status_values_ok(limits, f):
+        _check_status_values(limits, f[6:])  # raises, naming the first number that is not possible
     return buf
+
+
+# the whole STATUS message in one call: header (magic, version, kind, follower, step, exchange), then _STATUS
+_STATUS_MSG = struct.Struct(_HEADER.format + _STATUS.format[1:])
+_isfinite, _isinf = math.isfinite, math.isinf
+
+
+def _status_values_ok(lim: WireLimits, f: tuple) -> bool:
+    """Whether :func:`_check_status_values` accepts the numbers of :data:`_STATUS_MSG`'s fields ``f``: the same
+    tests written out (the sim server reads N of these a step); False also for any doubt (it then decides)."""
+    box = lim.position_m
+    _m, _v, _k, _f, _s, _x, e0, e1, e2, a0, a1, a2, ed, rd, ev, rv, u0, u1, u2, w0, w1, w2, cr = f[:23]
+    return (-box <= e0 <= box and -box <= e1 <= box and -box <= e2 <= box and -box <= a0 <= box
+            and -box <= a1 <= box and -box <= a2 <= box and u0 * u0 + u1 * u1 + u2 * u2 <= lim.accel_mps2 ** 2
+            and _isfinite(w0) and _isfinite(w1) and _isfinite(w2) and not (
+                _isinf(ed) or _isinf(rd) or _isinf(ev) or _isinf(rv) or _isinf(cr))
+            and f[-3] >= 0 and f[-2] >= 0 and f[-1] >= 0)
 
 
 def check_step(step: int, expected: int, what: str, last: int | None = None) -> None:

@@ -19,6 +19,7 @@ even while it waits.
 
 from __future__ import annotations
 
+import os
 import threading
 import time
 from collections import Counter
@@ -33,9 +34,10 @@ from protocol.limits import WireLimits
 from protocol.messages import TeamStatus, merge_counters
 from protocol.reports import Refusals, refusals_by_kind
 from protocol.transport import subscriber_channel, undeclare_all
+from protocol import wire_team
 from sim_server.world import World
 
-__all__ = ["LockstepServer", "RunStopped", "ServerStats", "FLOOD_REFUSALS"]
+__all__ = ["LockstepServer", "RunStopped", "ServerStats", "FLOOD_REFUSALS", "STAGES", "StageClock"]
 
 DUPLICATE_QUERY_S = 1.0
 """How long the server asks the network whether its run id is taken, before declaring its own token [s]."""
@@ -43,6 +45,45 @@ DUPLICATE_QUERY_S = 1.0
 FLOOD_REFUSALS = 1000
 """Refused messages within one step's wait past which a stall is a flood's doing: the stall is then
 reported against the flooded key, never against the follower that was merely late behind it."""
+
+
+STAGES = ("receive", "decode", "world", "sensors", "encode", "send", "record", "other")
+"""The server tick's stages, in tick order: the CPU of receiving the setpoints (waiting excluded), reading
+and checking them, integrating the plant, building the sensors (leader samples and noise, detections,
+float32 rounding), encoding them, putting them, recording the sample (recorder, progress), the rest."""
+
+
+class StageClock:
+    """Main-thread CPU (time.thread_time) per stage of the tick, when ``CORRAL_STAGE_CPU=1``.
+
+    ``mark(stage)`` charges the CPU since the previous mark to ``stage``; off, ``mark`` is a no-op and
+    the run pays one call per stage.
+    """
+
+    def __init__(self, stages=STAGES, *, enabled: bool | None = None):
+        self.enabled = os.environ.get("CORRAL_STAGE_CPU") == "1" if enabled is None else enabled
+        self.total = dict.fromkeys(stages, 0.0)
+        self._last = time.thread_time()
+        self.mark = self._mark if self.enabled else _no_mark
+
+    def _mark(self, stage: str, _clock=time.thread_time) -> None:
+        now = _clock()
+        self.total[stage] += now - self._last
+        self._last = now
+
+    def restart(self) -> None:
+        """Forget the CPU since the last mark (the time before the first step)."""
+        self._last = time.thread_time()
+
+    def per_step_us(self, steps: int) -> dict[str, float] | None:
+        """Mean microseconds per step of each stage, in tick order; None when off or before a step."""
+        if not self.enabled or steps <= 0:
+            return None
+        return {k: v / steps * 1e6 for k, v in self.total.items()}
+
+
+def _no_mark(stage: str) -> None:
+    pass
 
 
 class RunStopped(RuntimeError):
@@ -96,7 +137,12 @@ class LockstepServer:
         self.stop = stop
         """A protocol.plumbing.lifetime.StopSignals (its ``received``), or None."""
         self._ep = wire.MavlinkEndpoint(system=wire.vehicle_system_id(0), component=wire.AUTOPILOT_COMPONENT)
+        self._answer_spec, self._answer_bounds = wire.answer_spec(), wire.answer_bounds(self.limits)
         self._declared = []
+        self.stages = StageClock()
+        """The tick's CPU per stage (on with CORRAL_STAGE_CPU=1)."""
+        self.served = 0
+        """Steps whose setpoints were all in and whose sample was handed out."""
 
     # -- transport -------------------------------------------------------------
     # Setpoints come through one FIFO channel read by the main thread (no Python on Zenoh's
@@ -143,6 +189,12 @@ class LockstepServer:
         self._declared += [*self._pubs, self._sub, self._waker]
         self._declared.append(s.liveliness().declare_subscriber(k.all_alive(), self._on_alive, history=True))
         self._refuse_duplicate_run()
+        # step 0's sensors once before the clock starts: the world's and the encoder's compiled kernels load from
+        # numba's cache here, not inside the lockstep (the world caches the step; unsigned, the encoder keeps no
+        # state: the same bytes are sent at step 0)
+        wire.encode_sensors_team(self.world.observe_team(ahead=self.sc.steps > 0), self._ep)
+        self.world.warm()
+        wire_team.read_answer(b"", b"", 0, 0, self._answer_spec, self._answer_bounds, np.empty(3))
         self._watchdog = threading.Thread(target=self._watch, name="server-watchdog", daemon=True)
         self._watchdog.start()
 
@@ -188,14 +240,15 @@ class LockstepServer:
             time.sleep(0.01)
 
     # -- the loop ----------------------------------------------------------------
-    def _collect(self, k: int) -> tuple[np.ndarray, TeamStatus]:
-        """Step k's setpoints u (N, 3) [m/s^2; world] and statuses, once every follower's valid one is in.
+    def _collect(self, k: int) -> tuple[np.ndarray, list[bytes]]:
+        """Step k's setpoints u (N, 3) [m/s^2; world] and STATUS messages, once every follower's valid one is in.
 
-        Each message is checked on its own (a refused one is counted and never touches the others);
-        the statuses are decoded together once all are in.
+        Each message is checked on its own (a refused one is counted and never touches the others): by
+        protocol.wire_team.read_answer's compiled accepting pass, and what it does not accept by
+        wire.read_setpoint and wire.check_status, which accept it or name the refusal.
         """
         n = self.n
-        us: list = [None] * n
+        u = np.empty((n + 1, 3))  # row n: where a duplicate's numbers go, never read
         statuses: list = [None] * n
         pending = n
         self._deadline = time.monotonic() + self.stall_timeout_s
@@ -204,13 +257,17 @@ class LockstepServer:
         keys = self.keys
         limits = self.limits
         index = self._setpoint_keys
-        read_setpoint, check_status = wire.read_setpoint, wire.check_status
+        read_answer, spec, bounds = wire_team.read_answer, self._answer_spec, self._answer_bounds
         wake_key = keys.server_wake()
         WAKE = wire.WAKE
+        mark = self.stages.mark
         while pending:
             smp = recv()
             payload = smp.payload.to_bytes()
             key = str(smp.key_expr)
+            att = smp.attachment
+            status = att.to_bytes() if att is not None else b""
+            mark("receive")
             if key == wake_key and payload == WAKE:
                 self._check_stop(f"at step {k}")
                 if self._lost:
@@ -218,34 +275,38 @@ class LockstepServer:
                     raise RunStopped(f"follower {role} died: its liveliness token vanished at step {k}",
                                      follower=_follower_index(role), step=k)
                 if time.monotonic() > self._deadline:
-                    raise self._stall(k, [follower_name(i) for i in range(n) if us[i] is None])
+                    raise self._stall(k, [follower_name(i) for i in range(n) if statuses[i] is None])
+                mark("other")
                 continue
-            att = smp.attachment
             i = index.get(key)
-            kind = "setpoint"
-            try:
-                if i is None:  # not a follower's setpoint key: parse it for the reason
-                    i = keys.follower_of(key)
-                    if i >= n:
-                        raise wire.WireError("unknown_follower", f"{key}: no such follower")
-                u = read_setpoint(payload, self._ep, follower=i, limits=limits)
-                kind = "status"
-                status = check_status(att.to_bytes() if att is not None else b"", follower=i, step=k, limits=limits)
-            except wire.WireError as err:
-                self._refuse(follower_name(i) if i is not None else "unknown", kind, err.reason, key)
-                continue
-            except ValueError:
-                self._refuse("unknown", kind, "bad_key", key)
-                continue
-            if us[i] is not None:
+            row = n if i is None or statuses[i] is not None else i
+            if i is None or not read_answer(payload, status, i, k, spec, bounds, u[row]):
+                kind = "setpoint"
+                try:
+                    if i is None:  # not a follower's setpoint key: parse it for the reason
+                        i = keys.follower_of(key)
+                        if i >= n:
+                            raise wire.WireError("unknown_follower", f"{key}: no such follower")
+                    u[n] = wire.read_setpoint(payload, self._ep, follower=i, limits=limits)
+                    kind = "status"
+                    wire.check_status(status, follower=i, step=k, limits=limits)
+                except wire.WireError as err:
+                    self._refuse(follower_name(i) if i is not None else "unknown", kind, err.reason, key)
+                    continue
+                except ValueError:
+                    self._refuse("unknown", kind, "bad_key", key)
+                    continue
+                if statuses[i] is None:
+                    u[i] = u[n]
+            if statuses[i] is not None:
                 self._refuse(follower_name(i), "setpoint", "duplicate", key)
                 continue
-            us[i] = u
             statuses[i] = status
             self._last_status[i] = status
             pending -= 1
+            mark("decode")
         self._deadline = None
-        return np.array(us), wire.decode_team_status(statuses)
+        return u[:n], statuses
 
     def _refuse(self, sender: str, kind: str, reason: str, key: str) -> None:
         self.stats.rejected[reason] += 1
@@ -274,25 +335,38 @@ class LockstepServer:
         pubs = self._pubs
         enc = wire.encode_sensors_team
         walls = self.stats.step_wall_s
+        mark = self.stages.mark
 
         def send_sensors(k: int) -> None:  # step k's, with the leaders of k + 1 if it is served
-            for pub, buf in zip(pubs, enc(world.observe_team(ahead=k < steps), ep)):
+            team = world.observe_team(ahead=k < steps)
+            mark("sensors")
+            bufs = enc(team, ep)
+            mark("encode")
+            for pub, buf in zip(pubs, bufs):
                 pub.put(buf)
+            mark("send")
 
         # The sample of step k is handed out after the sensors of step k + 1 are sent: recording is
         # then done while the followers compute, off the lockstep's critical path.
+        self.stages.restart()
         t0 = time.perf_counter()
         send_sensors(0)
         for k in range(steps + 1):
             t, positions, leaders = world.t, world.positions, world.leader_positions_true()
-            u, statuses = self._collect(k)
+            mark("other")
+            u, answers = self._collect(k)
             t1 = time.perf_counter()
             walls.append(t1 - t0)
             t0 = t1
+            mark("other")
             if k < steps:
                 world.step_plant(u)
+                mark("world")
                 send_sensors(k + 1)
-            on_sample(k, t, positions, leaders, statuses, u)
+            # the statuses are read only now: the plant needs only u, the followers wait for their sensors
+            on_sample(k, t, positions, leaders, wire.decode_team_status(answers), u)
+            self.served += 1
+            mark("record")
 
     @property
     def counters(self) -> list[dict]:
