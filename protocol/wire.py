@@ -19,6 +19,7 @@ from __future__ import annotations
 import math
 import struct
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 from pymavlink.dialects.v20 import common as _mav2
@@ -195,6 +196,13 @@ else:  # pymavlink without fastcrc: its pure-Python CRC
         acc.crc = crc
         acc.accumulate(bytes(data))
         return acc.crc
+
+
+@lru_cache(maxsize=256)
+def _mav2_head(msg_id: int, length: int, seq: int, system: int, component: int) -> tuple[bytes, int]:
+    """An unsigned MAVLink 2 header, and the CRC-16 state after it (the CRC covers all but its magic)."""
+    head = _MAV2_HEAD.pack(0xFD, length, 0, 0, seq, system, component, msg_id & 0xFFFF, msg_id >> 16)
+    return head, _crc16(head[1:], 0xFFFF)
 
 
 def encode_sensors_team(team: TeamObservation, endpoint: MavlinkEndpoint) -> list[bytes]:

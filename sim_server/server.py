@@ -19,7 +19,6 @@ even while it waits.
 
 from __future__ import annotations
 
-import os
 import threading
 import time
 from collections import Counter
@@ -31,13 +30,14 @@ import zenoh
 from protocol import wire
 from protocol.keys import SERVER_ROLE, RunKeys, follower_name, parse_follower_name
 from protocol.limits import WireLimits
-from protocol.messages import TeamStatus, merge_counters
+from protocol.messages import merge_counters
+from protocol.plumbing.resources import StageClock
 from protocol.reports import Refusals, refusals_by_kind
 from protocol.transport import subscriber_channel, undeclare_all
 from protocol import wire_team
 from sim_server.world import World
 
-__all__ = ["LockstepServer", "RunStopped", "ServerStats", "FLOOD_REFUSALS", "STAGES", "StageClock"]
+__all__ = ["LockstepServer", "RunStopped", "ServerStats", "FLOOD_REFUSALS", "STAGES"]
 
 DUPLICATE_QUERY_S = 1.0
 """How long the server asks the network whether its run id is taken, before declaring its own token [s]."""
@@ -51,39 +51,6 @@ STAGES = ("receive", "decode", "world", "sensors", "encode", "send", "record", "
 """The server tick's stages, in tick order: the CPU of receiving the setpoints (waiting excluded), reading
 and checking them, integrating the plant, building the sensors (leader samples and noise, detections,
 float32 rounding), encoding them, putting them, recording the sample (recorder, progress), the rest."""
-
-
-class StageClock:
-    """Main-thread CPU (time.thread_time) per stage of the tick, when ``CORRAL_STAGE_CPU=1``.
-
-    ``mark(stage)`` charges the CPU since the previous mark to ``stage``; off, ``mark`` is a no-op and
-    the run pays one call per stage.
-    """
-
-    def __init__(self, stages=STAGES, *, enabled: bool | None = None):
-        self.enabled = os.environ.get("CORRAL_STAGE_CPU") == "1" if enabled is None else enabled
-        self.total = dict.fromkeys(stages, 0.0)
-        self._last = time.thread_time()
-        self.mark = self._mark if self.enabled else _no_mark
-
-    def _mark(self, stage: str, _clock=time.thread_time) -> None:
-        now = _clock()
-        self.total[stage] += now - self._last
-        self._last = now
-
-    def restart(self) -> None:
-        """Forget the CPU since the last mark (the time before the first step)."""
-        self._last = time.thread_time()
-
-    def per_step_us(self, steps: int) -> dict[str, float] | None:
-        """Mean microseconds per step of each stage, in tick order; None when off or before a step."""
-        if not self.enabled or steps <= 0:
-            return None
-        return {k: v / steps * 1e6 for k, v in self.total.items()}
-
-
-def _no_mark(stage: str) -> None:
-    pass
 
 
 class RunStopped(RuntimeError):
@@ -139,7 +106,7 @@ class LockstepServer:
         self._ep = wire.MavlinkEndpoint(system=wire.vehicle_system_id(0), component=wire.AUTOPILOT_COMPONENT)
         self._answer_spec, self._answer_bounds = wire.answer_spec(), wire.answer_bounds(self.limits)
         self._declared = []
-        self.stages = StageClock()
+        self.stages = StageClock(STAGES)
         """The tick's CPU per stage (on with CORRAL_STAGE_CPU=1)."""
         self.served = 0
         """Steps whose setpoints were all in and whose sample was handed out."""

@@ -101,7 +101,8 @@ def _describe(label: str, s: dict) -> str:
     rss = s.get("peak_rss_mib") or {}
     f_rss = [v for k, v in rss.items() if k.startswith("f")]
     rss_txt = (f", peak RSS server {rss.get('server', float('nan')):.0f} MiB, followers mean "
-               f"{statistics.mean(f_rss):.0f} / max {max(f_rss):.0f} MiB") if f_rss else ""
+               f"{statistics.mean(f_rss):.0f} / max {max(f_rss):.0f} MiB, team total "
+               f"{sum(rss.values()):,.0f} MiB") if f_rss else ""
     return (f"{label}: RTF {s['rtf']:.2f}, step latency p50 {lat.get('p50', 0):.0f} / p90 {lat.get('p90', 0):.0f} / "
             f"p99 {lat.get('p99', 0):.0f} us, CPU per step server {srv:.0f} us, follower {f_cpu:.0f} us{rss_txt}; "
             f"launcher wall {s.get('launcher_wall_s', 0):.1f} s")
@@ -162,21 +163,14 @@ def _scheduling(duration: float, repeats: int, root: Path, *, seed: int) -> None
           + ", ".join(parts))
 
 
-def _stage_cpu(s: dict, out: Path) -> str:
-    """Per role, the CPU per step [us] of every stage of its tick (the server's from its summary, the followers'
-    means from their reports, when they have them), each role's stages summed."""
-    import json
-
+def _stage_cpu(s: dict) -> str:
+    """Per role, the CPU per step [us] of every stage of its tick (the server's and the followers' from the summary,
+    the followers' as their mean, when they have them), each role's stages summed."""
     parts = []
     srv = s.get("stage_cpu_us")
     if srv:
         parts.append("server " + ", ".join(f"{k} {v:.0f}" for k, v in srv.items()) + f" (sum {sum(srv.values()):.0f})")
-    stages = []
-    for path in sorted((out / "reports").glob("f*.json")):
-        try:
-            stages.append(json.loads(path.read_text()).get("stage_cpu_us"))
-        except (OSError, ValueError):
-            stages.append(None)
+    stages = list(s.get("follower_stage_cpu_us", {}).values())
     if stages and all(stages):
         mean = {k: statistics.mean(st.get(k, 0.0) for st in stages) for k in stages[0]}
         parts.append("follower (mean) " + ", ".join(f"{k} {v:.0f}" for k, v in mean.items())
@@ -219,7 +213,7 @@ def _floor_case(label: str, scenario_arg: str, sc, duration: float, out: Path) -
           f"{real_fol - base['follower_cpu_us']:.0f} us")
     if completed(staged):
         print(f"floor      {label} stages (main thread CPU per step, us; a run of its own with CORRAL_STAGE_CPU=1, "
-              f"RTF {staged['rtf']:.2f}): {_stage_cpu(staged, out / 'staged')}")
+              f"RTF {staged['rtf']:.2f}): {_stage_cpu(staged)}")
     return real, base
 
 
@@ -275,17 +269,21 @@ def _engines_at_scale(duration: float) -> None:
 
 def _scale(duration: float, repeats: int, root: Path) -> None:
     from launch.bench.teams import generated_team, write_scenario
+    from launch.engines.team import run_team
 
     _engines_at_scale(duration)
     base = load_scenario("paper-tuned")
-    for n in (20, 50):
+    for n in (20, 50, 100, 200):
         sc = generated_team(base, followers=n, seed=n, control_rate_hz=100.0)
         path = write_scenario(sc, root / f"team-n{n}.toml")
-        for topology in TOPOLOGIES:
+        # the digest each processes run must reproduce, from the team engine (equal to the in-process one)
+        ref = run_team(load_scenario(str(path), duration_s=duration), seed=sc.seed)[0].digest
+        for topology in (TOPOLOGIES if n <= 50 else ("graph",)):  # 100+ followers: the mesh of G^f only
             _runs(f"scale      N={n} 100 Hz {topology:6s}", str(path), duration=duration, topology=topology,
                   seed=sc.seed, out=root / f"scale-n{n}-{topology}",
-                  repeats=repeats if (topology == "graph" and n == 20) else 1)
-    print("  targets: N = 20 at 100 Hz RTF >= 1; N = 50 at 100 Hz completes")
+                  repeats=repeats if (topology == "graph" and n == 20) else 1, ref=ref)
+    print("  targets: N = 20 at 100 Hz RTF >= 1; N = 50 completes; N = 100 RTF >= 1 with followers <= 80 MiB peak "
+          "RSS; N = 200 reported")
 
 
 def _rerun(duration: float, repeats: int, root: Path) -> None:
