@@ -182,3 +182,26 @@ def test_the_kernels_compiled_ahead_give_the_jit_trajectory(name):
     rec, _, _, error = run_inprocess(load_scenario(name).replace(**{"run.duration_s": 1.0}), seed=1)
     assert error is None
     assert _with_aot(_AOT_DIGEST % name) == rec.digest
+
+
+@pytest.mark.slow
+def test_a_hundred_follower_processes_join_and_give_the_team_engines_trajectory(tmp_path):
+    """Issue 20 point 5: N = 100 follower processes at 100 Hz (secure, graph links) join and run in lockstep,
+    each within 80 MiB of peak RSS, and give the team engine's trajectory bit for bit. At a fixed join period
+    (0.02 s) 100 joining followers left the server too little CPU to complete their links (none joined in
+    300 s); launch.engines.processes scales it with N."""
+    from launch.engines.processes import LaunchOptions, run_processes
+
+    sc = generated_team(load_scenario("paper-tuned"), followers=100, seed=100, control_rate_hz=100.0)
+    path = write_scenario(sc.replace(**{"run.duration_s": 0.3}), tmp_path / "team-n100.toml")
+    sc = load_scenario(str(path))
+    code, summary = run_processes(sc, scenario_arg=str(path), seed=sc.seed, duration=None, out=tmp_path / "run",
+                                  quiet=True, options=LaunchOptions(stall_timeout_s=30.0))
+    assert summary.get("error") is None, summary.get("error")
+    assert summary["steps"] == sc.steps
+    rss = summary["peak_rss_mib"]
+    followers = [v for k, v in rss.items() if k.startswith("f")]
+    assert len(followers) == 100 and max(followers) <= 80.0, max(followers)
+    rec, _, _, error = run_team(sc, seed=sc.seed)
+    assert error is None
+    assert summary["trajectory_digest"] == rec.digest

@@ -312,7 +312,7 @@ def _security(duration: float, repeats: int, root: Path) -> None:
         for mode in runs:
             s = _processes_run("paper-tuned", duration=duration, topology="graph", seed=sc.seed,
                                out=root / f"security-{mode}-{r}", insecure=mode == "insecure")
-            if s.get("status") != "ok":
+            if not completed(s):  # a 2 s run is degraded by the verdict (its tail is too short): it still ran
                 print(f"security   {mode}: run failed ({s.get('error')})")
                 return
             runs[mode].append(s)

@@ -69,6 +69,17 @@ STARTUP_PER_FOLLOWER_S = 1.0
 imports, TLS links and join cost ~0.5 CPU s (100 followers under load on 2 cores took over 30 s to
 join), so the fixed allowances (60 s, a follower's 30 s) hold up to N ~ 60 and this one beyond."""
 
+STALL_PER_FOLLOWER_S = 0.02
+"""The stall timeout's floor per follower [s]: a lockstep step costs the machine ~1 ms of CPU per follower, so
+at N = 200 on 2 cores a step takes ~0.1 s and a follower descheduled for 2 s (the default) is not yet a stalled
+one (N = 200 under load: stopped at step 74 by the 2 s default); 0.02 N s is some 40 mean steps."""
+
+HELLO_PERIOD_PER_FOLLOWER_S = 0.002
+"""A follower's join handshake repeat period per follower in the team [s], and 0.02 s at least: every joining
+follower repeats its HELLO and polls its channels four times a period, so at a fixed period the join's CPU
+grows with N and, past ~100 followers on 2 cores, leaves the sim server too little to complete their links
+(N = 100 at 0.02 s: none joined in 300 s, load average 240; at 0.2 s a 2 s run took 63 s, the join included)."""
+
 
 @dataclass
 class LaunchOptions:
@@ -313,7 +324,9 @@ def run_processes(sc, *, scenario_arg: str, seed: int, duration: float | None, o
     n = sc.team.followers
     # N processes start at once and share the machine's cores: the startup and join allowances grow with N
     allowance = max(opt.startup_timeout_s, STARTUP_PER_FOLLOWER_S * n)
-    opt = replace(opt, startup_timeout_s=allowance, follower_timeout_s=max(opt.follower_timeout_s, allowance))
+    opt = replace(opt, startup_timeout_s=allowance, follower_timeout_s=max(opt.follower_timeout_s, allowance),
+                  stall_timeout_s=max(opt.stall_timeout_s, STALL_PER_FOLLOWER_S * n))
+    hello_period = max(0.02, HELLO_PERIOD_PER_FOLLOWER_S * n)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "summary.json").unlink(missing_ok=True)  # an earlier run's: never taken for this one's
@@ -397,7 +410,8 @@ def run_processes(sc, *, scenario_arg: str, seed: int, duration: float | None, o
                 for i in range(n):
                     children.append(_Child(follower_name(i), [py, "-m", "agents", *common, "--follower",
                                                               follower_name(i), "--timeout",
-                                                              repr(opt.follower_timeout_s), *net_follower,
+                                                              repr(opt.follower_timeout_s), "--hello-period",
+                                                              repr(hello_period), *net_follower,
                                                               *per_follower[i]],
                                            follower_env, log, lock, progress, reports / f"{follower_name(i)}.json"))
             followers = [c for c in children if c.role not in (SERVER_ROLE, "router")]
