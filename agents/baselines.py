@@ -49,7 +49,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from agents.funnels import error_map
-from agents.leader_filter import make_leader_filter, mean_rows
+from agents.leader_filter import leader_average, make_leader_filter
 from agents.tracking import repulsion, repulsive_velocity
 from protocol.messages import ConsensusMessage, FollowerStatus
 from protocol.scenario import ScenarioError
@@ -203,11 +203,7 @@ class PrescribedTimeContainment:
         lp = leader_positions.ravel().tolist()
         lv = leader_velocities.ravel().tolist()
         if all(map(_isfinite, lp + lv)):
-            filt = self.filter
-            if filt is None:
-                self._z, self._zdot = mean_rows(leader_positions.ravel()), mean_rows(leader_velocities.ravel())
-            else:
-                self._z, self._zdot = (filt.reset if step == 0 else filt.average)(leader_positions, leader_velocities)
+            self._z, self._zdot = leader_average(self.filter, step, leader_positions, leader_velocities)
             self._leaders_seen = True
         else:
             self.counters["rejected_observations"] += 1

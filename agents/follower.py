@@ -19,7 +19,7 @@ import numpy as np
 from agents.consensus import ConsensusEstimator, consensus_step
 from agents.funnels import exponential_funnel, funnel_decay, initial_funnel, recovered_funnel, transformed_distance
 from agents.jit import kernel, records
-from agents.leader_filter import make_leader_filter, mean_rows
+from agents.leader_filter import leader_average, make_leader_filter
 from agents.tracking import (TRACKING, distance_funnel_step, end_of_hold_command, reference_velocity,
                              repulsive_velocity, tracking_gains, unit)
 from protocol.messages import ConsensusMessage, FollowerStatus
@@ -232,13 +232,6 @@ class Follower:
                 "worst_distance_ratio": s["peak_d"], "worst_velocity_ratio": s["peak_v"]}
 
     # -- tick ------------------------------------------------------------------------
-    def _leader_average(self, step: int, lp: np.ndarray, lv: np.ndarray):
-        """z_i and its velocity from the observed leaders (L, 3) each, through the leader filter."""
-        filt = self.filter
-        if filt is None:
-            return mean_rows(lp.ravel()), mean_rows(lv.ravel())
-        return filt.reset(lp, lv) if step == 0 else filt.average(lp, lv)
-
     def sense(self, step: int, t: float, position: np.ndarray, velocity: np.ndarray,
               detections: np.ndarray) -> None:
         """The physical layer's inputs of step k: own position, velocity (3,) and detections (K, 3).
@@ -265,7 +258,7 @@ class Follower:
         """The cyber layer's inputs of step k (the observed leaders, (L, 3) each); its message (eq. 2)."""
         lp, lv = leader_positions, leader_velocities
         if all_finite_rows(lp, lv):
-            self._z, self._zdot = self._leader_average(step, lp, lv)
+            self._z, self._zdot = leader_average(self.filter, step, lp, lv)
             self._leaders_seen = True
         else:
             self.counters["rejected_observations"] += 1

@@ -19,7 +19,7 @@ import numpy as np
 
 from agents.jit import kernel, record
 
-__all__ = ["LeaderFilter", "TrackingDifferentiator", "ComplementaryFilter", "make_leader_filter",
+__all__ = ["LeaderFilter", "TrackingDifferentiator", "ComplementaryFilter", "make_leader_filter", "leader_average",
            "tracking_differentiator", "complementary_filter", "filter_start", "mean_rows", "differentiated_average",
            "complementary_average", "DIFFERENTIATOR", "COMPLEMENTARY"]
 
@@ -166,3 +166,10 @@ def make_leader_filter(sensing, dt: float):
     if spec.kind == "complementary":
         return ComplementaryFilter(bandwidth=spec.bandwidth_radps, dt=dt, measured=measured)
     return None
+
+
+def leader_average(filt, step: int, lp: np.ndarray, lv: np.ndarray):
+    """(z_i, z_dot_i) from the observed leaders of step k, (L, 3) each: their mean, or ``filt``'s (started at 0)."""
+    if filt is None:
+        return mean_rows(lp.ravel()), mean_rows(lv.ravel())
+    return filt.reset(lp, lv) if step == 0 else filt.average(lp, lv)

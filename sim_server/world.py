@@ -67,10 +67,6 @@ class LeaderTrajectory:
         """Formation centre at time t [s], (3,) [m; world]."""
         return self.spline(float(t))
 
-    def centre_velocity(self, t: float) -> np.ndarray:
-        """d/dt of the centre (the exact spline derivative), (3,) [m/s; world]."""
-        return self.spline(float(t), 1)
-
     def positions(self, t: float) -> np.ndarray:
         """Leader positions at time t [s], (M, 3) [m; world]."""
         return self.spline(float(t)) + self.offsets
