@@ -95,6 +95,7 @@ class LockstepServer:
         self.stats = ServerStats()
         self.limits = WireLimits.from_scenario(scenario)
         self._step_refused: Counter = Counter()  # refusals per key within the current wait
+        self._step_reasons: dict[str, set] = {}  # the (kind, reason)s of those refusals, per sender
         self._last_status: list[bytes | None] = [None] * self.n  # each follower's last accepted STATUS
         self._setpoint_keys = {keys.setpoint(i): i for i in range(self.n)}
         self._alive: set[str] = set()
@@ -221,6 +222,7 @@ class LockstepServer:
         self._deadline = time.monotonic() + self.stall_timeout_s
         recv = self._sub.recv
         self._step_refused.clear()
+        self._step_reasons.clear()
         keys = self.keys
         limits = self.limits
         index = self._setpoint_keys
@@ -279,6 +281,7 @@ class LockstepServer:
         self.stats.rejected[reason] += 1
         self.stats.refused[(sender, kind, reason)] += 1
         self._step_refused[key] += 1
+        self._step_reasons.setdefault(sender, set()).add(f"{kind} {reason}")
 
     def _stall(self, k: int, late: list[str]) -> RunStopped:
         """The stall of step k, against the flooded key if this step's wait refused a flood."""
@@ -287,8 +290,12 @@ class LockstepServer:
             key, count = flood[0]
             return RunStopped(f"flood on {key}: {count} messages refused while waiting for step {k} (not a stall of "
                               f"{', '.join(late)}: their setpoints were queued behind it)", step=k, flood_key=key)
-        return RunStopped(f"follower(s) {', '.join(late)} stalled: no setpoint for step {k} within "
-                          f"{self.stall_timeout_s:g} s", follower=_follower_index(late[0]), step=k)
+        # a follower whose answer of this step was refused has not stalled: say what was refused
+        refused = "; ".join(f"{f}'s refused: {', '.join(sorted(self._step_reasons[f]))}" for f in late
+                            if f in self._step_reasons)
+        return RunStopped(f"follower(s) {', '.join(late)} stalled: no valid setpoint for step {k} within "
+                          f"{self.stall_timeout_s:g} s" + (f" ({refused})" if refused else ""),
+                          follower=_follower_index(late[0]), step=k)
 
     def run(self, on_sample) -> None:
         """Serve every step; ``on_sample(k, t, positions, leaders, statuses, u)`` before each plant step.

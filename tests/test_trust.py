@@ -409,3 +409,17 @@ def test_refusals_are_kept_by_receiver_and_by_sender_and_decide_the_status():
     assert judge({**clean, "finite": False}, SC)[0] == "failed"
     assert judge({**clean, "duplicate_run_id": True}, SC)[:3:2] == ("failed", "another run holds this run id")
     assert judge({**clean, "error": "lost f2", "refused": received, "refused_from": sent}, SC)[0] == "failed"
+
+def test_a_stall_after_a_refused_setpoint_says_what_was_refused():
+    """A follower whose answer was refused (an implausible acceleration, say) and that sends no valid one is
+    reported as stalled with its refusal named, not as merely silent; a follower that sent nothing is not."""
+    from sim_server.server import LockstepServer
+
+    sc = load_scenario("paper-tuned")
+    keys = RunKeys("stall-reasons")
+    server = LockstepServer(sc, seed=1, session=None, keys=keys, stall_timeout_s=2.0, startup_timeout_s=2.0)
+    server._refuse("f2", "setpoint", "out_of_bounds", keys.setpoint(1))
+    err = str(server._stall(249, ["f2", "f3"]))
+    assert "no valid setpoint for step 249" in err
+    assert "f2's refused: setpoint out_of_bounds" in err and "f3's" not in err
+    assert "refused" not in str(server._stall(249, ["f3"]))

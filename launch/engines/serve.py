@@ -121,7 +121,8 @@ def serve(sc, *, seed: int, run_id: str, out: Path, zenoh_cfg, stall_timeout_s: 
     refused = schedule_server_threads(scheduling)  # Zenoh's threads, started by zenoh.open, inherit it
     for what in refused:
         _line(sys.stdout, f"scheduling: {what} refused here, the server's threads keep the kernel's default")
-    with zenoh.open(zenoh_cfg) as session:
+    session = zenoh.open(zenoh_cfg)
+    try:
         restore_serving_thread(scheduling, refused)
         server = LockstepServer(sc, seed=seed, session=session, keys=keys, stall_timeout_s=stall_timeout_s,
                                 startup_timeout_s=startup_timeout_s, stop=stop)
@@ -160,6 +161,11 @@ def serve(sc, *, seed: int, run_id: str, out: Path, zenoh_cfg, stall_timeout_s: 
                     world_log.event(rec.samples, rec.t_last, f"run stopped: {error}", level="ERROR")
                 world_log.close()
                 close_recording(stream)
+    finally:
+        try:
+            session.close()
+        except zenoh.ZError as err:  # 200 links under load can outlast Zenoh's close timeout: the run is done
+            _line(sys.stderr, f"zenoh session close: {err}")
     lat = np.array(server.stats.step_wall_s) * 1e6
     extra = {
         "scenario_file": scenario_file,
