@@ -79,14 +79,6 @@ class LeaderTrajectory:
         """Leader velocities at time t [s], (M, 3) [m/s; world]; all equal (rigid translation)."""
         return np.repeat(self.spline(float(t), 1)[None, :], self.count, axis=0)
 
-    def centre_many(self, ts) -> np.ndarray:
-        """Centre at each of K times [s], (K, 3) [m; world]."""
-        return self.spline(np.asarray(ts, dtype=np.float64).reshape(-1))
-
-    def positions_many(self, ts) -> np.ndarray:
-        """Leader positions at each of K times [s], (K, M, 3) [m; world]."""
-        return self.centre_many(ts)[:, None, :] + self.offsets[None, :, :]
-
 
 class Disturbance:
     """d_i(t): per follower and axis, a sin(w t + phi) [m/s^2; world].
@@ -561,10 +553,6 @@ class World:
         if self._cache_step != self._step:
             self._refresh()
         return self._lv.copy()
-
-    def leader_centre(self) -> np.ndarray:
-        """Formation centre at the current t, (3,) [m; world]."""
-        return self.leaders.centre(self.t)
 
     # ---- plant ------------------------------------------------------------
     def step_plant(self, u: np.ndarray) -> None:

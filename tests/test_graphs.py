@@ -159,7 +159,7 @@ def test_inside_hull_of_a_cube_and_the_world_moves_it_rigidly():
     w = World(sc, 1)
     for _ in range(50):
         w.step_plant(np.zeros((5, 3)))
-    np.testing.assert_allclose(w.leader_positions_true() - w.leader_centre(), sc.leader_offsets, atol=1e-12)
+    np.testing.assert_allclose(w.leader_positions_true() - w.leaders.centre(w.t), sc.leader_offsets, atol=1e-12)
 
 
 # ---- refusals: exit 2, one line naming the field ------------------------------------------------

@@ -49,7 +49,7 @@ def test_spline_closes(sc):
         np.testing.assert_allclose(lt.positions(t), lt.positions(t + 3 * T), rtol=0, atol=1e-10)
     W = sc.leaders.waypoints
     knots = np.arange(W) * T / W
-    np.testing.assert_allclose(lt.centre_many(knots), lt.waypoints, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(lt.spline(knots), lt.waypoints, rtol=0, atol=1e-12)
     b = sc.leaders.waypoint_box_m
     assert lt.waypoints.shape == (W, 3) and np.all(np.abs(lt.waypoints) <= b)
 
@@ -76,10 +76,6 @@ def test_tetrahedron_geometry(sc):
         np.testing.assert_allclose(p.mean(axis=0), lt.centre(t), rtol=0, atol=1e-12)
         for a, b in itertools.combinations(range(4), 2):
             assert abs(np.linalg.norm(p[a] - p[b]) - edge) < 1e-12
-    ts = np.linspace(0, 80, 17)
-    pm = lt.positions_many(ts)
-    assert pm.shape == (17, 4, 3)
-    np.testing.assert_array_equal(pm[5], lt.positions(ts[5]))
 
 
 # ---- disturbance and plant -------------------------------------------------
