@@ -189,27 +189,20 @@ class _Child:
                 self.alive_at = time.monotonic()
                 if line == wire.HEARTBEAT:
                     continue
-            if not urgent and self.role == SERVER_ROLE:
-                p = wire.parse_progress(line)
-                if p is not None:
-                    progress.update(*p)
-                    with lock:
-                        log.write(f"[{self.role}] {line}\n")
-                        log.flush()
-                    continue
-            if not urgent and line.startswith(("ready", "up:")):
-                self.ready.set()
-            refused = None if urgent else wire.parse_refusals(line)
-            if refused is not None:
+            # the server's progress lines and every @refused line go to the log only
+            bar = wire.parse_progress(line) if not urgent and self.role == SERVER_ROLE else None
+            refused = None if urgent or bar is not None else wire.parse_refusals(line)
+            if bar is not None:
+                progress.update(*bar)
+            elif refused is not None:
                 self.refused = refused
-                with lock:
-                    log.write(f"[{self.role}] {line}\n")
-                continue
+            elif not urgent and line.startswith(("ready", "up:")):
+                self.ready.set()
             text = f"[{self.role}] {line}"
             with lock:
                 log.write(text + "\n")
                 log.flush()
-                if urgent or not progress.quiet:
+                if bar is None and refused is None and (urgent or not progress.quiet):
                     if progress.drawn:
                         sys.stderr.write("\r\033[K")
                     print(text, file=sys.stderr, flush=True)
