@@ -42,11 +42,6 @@ def _norms(v: np.ndarray) -> np.ndarray:
     return np.sqrt(q[..., 0] + q[..., 1] + q[..., 2])
 
 
-def _max_rows(a: np.ndarray) -> np.ndarray:
-    """Per sample, the max over followers, NaN if any is NaN (as numpy's max)."""
-    return a.max(axis=1)
-
-
 @kernel
 def _least_squared_distances(P, L, ff, fl) -> None:
     """Per sample b (P (B, N, 3), L (B, M, 3)): the least squared centre distance over follower pairs
@@ -348,13 +343,14 @@ class Recorder:
             err_on = np.array(self._err_on)
             self.tail_samples += int(np.count_nonzero(err_on))
             if err_on.any():
-                err = _max_rows(_norms(self._est[:f][err_on] - self._target[:f][err_on][:, None, :]))
+                # per sample, the max over followers: NaN if any is NaN (as numpy's max)
+                err = _norms(self._est[:f][err_on] - self._target[:f][err_on][:, None, :]).max(axis=1)
                 self.error_tail = max(self.error_tail, float(err.max())) if np.isfinite(err).all() else math.inf
             accel_on = np.array(self._accel_on)
             self.accel_samples += int(np.count_nonzero(accel_on))
             a_norm = _norms(self._accel[:f])
             if accel_on.any():
-                a = _max_rows(a_norm[accel_on])
+                a = a_norm[accel_on].max(axis=1)
                 fin = np.isfinite(a)
                 if not fin.all():
                     self._finite = False
