@@ -16,7 +16,7 @@ from protocol.formations import halfspaces
 from protocol.messages import TeamStatus
 from sim_server.world import hull_centre, inside_hull
 
-__all__ = ["Recorder", "SUMMARY_KEYS", "true_estimate_target", "estimate_target", "min_distances", "inside_translated_hull"]
+__all__ = ["Recorder", "SUMMARY_KEYS", "true_estimate_target", "min_distances", "inside_translated_hull"]
 
 SUMMARY_KEYS = (
     "scenario", "engine", "seed", "duration_s", "dt_s", "steps", "wall_s", "rtf", "min_distance_m",
@@ -136,12 +136,7 @@ def true_estimate_target(scenario, leaders: np.ndarray) -> np.ndarray:
     On Python floats, summed in numpy's order (from 0, rows in turn, then divided by the count),
     so it equals ``np.mean([leaders[s].mean(axis=0) for s in leader_sets], axis=0)`` bit for bit.
     """
-    return estimate_target(scenario.leader_sets, leaders)
-
-
-def estimate_target(leader_sets: list[list[int]], rows) -> np.ndarray:
-    """:func:`true_estimate_target` from the 0-based leader sets and the leaders' rows (M, 3)."""
-    return _estimate_target(*_flat_sets(leader_sets), np.asarray(rows, dtype=np.float64))
+    return _estimate_target(*_flat_sets(scenario.leader_sets), np.asarray(leaders, dtype=np.float64))
 
 
 def _flat_sets(leader_sets: list[list[int]]) -> tuple[np.ndarray, np.ndarray]:
@@ -152,7 +147,7 @@ def _flat_sets(leader_sets: list[list[int]]) -> tuple[np.ndarray, np.ndarray]:
 
 @kernel
 def _estimate_target(members, starts, leaders) -> np.ndarray:
-    """:func:`estimate_target` over :func:`_flat_sets`: each set summed from 0 in order, / its size, then the
+    """:func:`true_estimate_target` over :func:`_flat_sets`: each set summed from 0 in order, / its size, then the
     sets' means summed in order, / their number (an empty set's mean is NaN, as numpy's)."""
     a0 = a1 = a2 = 0.0
     n = starts.shape[0] - 1
