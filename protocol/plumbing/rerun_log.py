@@ -240,20 +240,32 @@ def _send_strips(rec, path: str, idx: list, strips, per_frame: list[int]) -> Non
     rec.send_columns(path, indexes=idx, columns=cols)
 
 
-def _send_events(rec, path: str, events: list) -> None:
-    """events: (k, t, text, level) tuples."""
-    if not events:
-        return
-    ks, ts, texts, levels = zip(*events)
-    rec.send_columns(path, indexes=_indexes(ks, ts), columns=rr.TextLog.columns(text=list(texts), level=list(levels)))
-
-
 def _series_style(rec, path: str, names: list[str], colours: list) -> None:
     rec.log(path, rr.SeriesLines(names=names, colors=colours), static=True)
 
 
+class _PartLogger:
+    """What the world's and a follower's logger share: their events, and close()."""
+
+    def event(self, k: int, t: float, text: str, level: str = "WARN") -> None:
+        self._events.append((k, t, text, level))
+
+    def _send_events(self, path: str) -> None:
+        """Send the queued (k, t, text, level) events to ``path``, and forget them."""
+        if self._events:
+            ks, ts, texts, levels = zip(*self._events)
+            self.rec.send_columns(path, indexes=_indexes(ks, ts),
+                                  columns=rr.TextLog.columns(text=list(texts), level=list(levels)))
+            self._events = []
+
+    def close(self) -> None:
+        """Send what is buffered (the stream stays open: :func:`close_recording` closes it)."""
+        self.flush()
+        self.rec.flush()
+
+
 # ---- the world (sim server) ---------------------------------------------------------------
-class WorldLogger:
+class WorldLogger(_PartLogger):
     """Ground truth: leaders, hull, followers (spheres of radius R, with trails), the hull's centre
     and its path, the Fig. 5/7/8 metrics, and collision / near-miss events.
 
@@ -343,21 +355,12 @@ class WorldLogger:
             self._send(np.asarray(steps[s]), np.asarray(t[s]), np.asarray(positions[s], np.float32),
                        np.asarray(leaders[s], np.float32), None if est is None else est[s])
 
-    def event(self, k: int, t: float, text: str, level: str = "WARN") -> None:
-        self._events.append((k, t, text, level))
-
     def flush(self) -> None:
         if self._k:
             est = None if any(e is None for e in self._e) else np.stack(self._e)
             self._send(np.asarray(self._k), np.asarray(self._t), np.stack(self._p), np.stack(self._l), est)
             self._k, self._t, self._p, self._l, self._e = [], [], [], [], []
-        _send_events(self.rec, Paths.EVENTS, self._events)
-        self._events = []
-
-    def close(self) -> None:
-        """Send what is buffered (the stream stays open: :func:`close_recording` closes it)."""
-        self.flush()
-        self.rec.flush()
+        self._send_events(Paths.EVENTS)
 
     # -- one batch --------------------------------------------------------------------------
     def _send(self, ks, ts, P, L, E) -> None:
@@ -389,8 +392,7 @@ class WorldLogger:
             _send_scalars(rec, Paths.ESTIMATE_DISTANCE, idx,
                           np.linalg.norm(np.asarray(E, np.float64) - C[:, None, :], axis=-1))
         self._find_events(ks, ts, D, valid)
-        _send_events(rec, Paths.EVENTS, self._events)
-        self._events = []
+        self._send_events(Paths.EVENTS)
 
     def _send_trails(self, idx: list, P) -> None:
         """Each follower's last ``trail_s`` at ``trail_rate_hz``, ending at its current position.
@@ -432,7 +434,7 @@ class WorldLogger:
 _BREACHES = (("consensus_breaches", "consensus"), ("distance_breaches", "distance"), ("velocity_breaches", "velocity"))
 
 
-class FollowerLogger:
+class FollowerLogger(_PartLogger):
     """Follower i's internals: p^d (3D), its detections (3D), e^d with rho^d, e^v with rho^v, u,
     v_col, the consensus ratio, and funnel breach / recovery events.
 
@@ -508,9 +510,6 @@ class FollowerLogger:
         self.flush()
         self._send_fields(_indexes(steps, t), estimate, distance, velocity, command, repulsion, consensus_ratio)
 
-    def event(self, k: int, t: float, text: str, level: str = "WARN") -> None:
-        self._events.append((k, t, text, level))
-
     def flush(self) -> None:
         if self._k:
             idx = _indexes(self._k, self._t)
@@ -522,12 +521,7 @@ class FollowerLogger:
                     _send_scalars(self.rec, Paths.follower(self.i, f"consensus/f{j + 1}"), idx, per_edge[:, e, :])
             self._send_fields(idx, self._est, self._dist, self._vel, self._u, self._vcol, self._cons)
             self._reset()
-        _send_events(self.rec, self.paths["events"], self._events)
-        self._events = []
-
-    def close(self) -> None:
-        self.flush()
-        self.rec.flush()
+        self._send_events(self.paths["events"])
 
     def _send_fields(self, idx: list, est, dist, vel, u, vcol, cons) -> None:
         rec, p = self.rec, self.paths
