@@ -32,7 +32,6 @@ from protocol.keys import SERVER_ROLE, RunKeys, follower_name, parse_follower_na
 from protocol.limits import WireLimits
 from protocol.messages import merge_counters
 from protocol.plumbing.resources import StageClock
-from protocol.reports import Refusals, refusals_by_kind
 from protocol.transport import subscriber_channel, undeclare_all
 from protocol import wire_team
 from sim_server.world import World
@@ -73,10 +72,6 @@ class ServerStats:
     rejected: Counter = field(default_factory=Counter)
     refused: Counter = field(default_factory=Counter)
     """Refused messages by (sender: the follower whose key it came on, kind: setpoint | status, reason)."""
-
-    def refused_by_kind(self) -> Refusals:
-        """:attr:`refused` without the sender, kind -> reason -> count (the ProcessReport's shape)."""
-        return refusals_by_kind(self.refused)
     step_wall_s: list = field(default_factory=list)
 
 

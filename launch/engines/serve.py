@@ -90,7 +90,7 @@ def serve(sc, *, seed: int, run_id: str, out: Path, zenoh_cfg, stall_timeout_s: 
     from protocol.plumbing.lifetime import Interrupted, parent_gone
     from protocol.plumbing.resources import peak_rss_mib
     from protocol.plumbing.scheduling import restore_serving_thread, schedule_server_threads
-    from protocol.reports import ProcessReport
+    from protocol.reports import ProcessReport, refusals_by_kind
     from sim_server.server import LockstepServer, RunStopped
 
     keys = RunKeys(run_id)
@@ -164,7 +164,7 @@ def serve(sc, *, seed: int, run_id: str, out: Path, zenoh_cfg, stall_timeout_s: 
     extra = {
         "scenario_file": scenario_file,
         "run_id": run_id,
-        "refused": {SERVER_ROLE: server.stats.refused_by_kind()},
+        "refused": {SERVER_ROLE: refusals_by_kind(server.stats.refused)},  # kind -> reason -> count
         "rejected_setpoints": dict(server.stats.rejected),
         "server_refused": wire.parse_refusals(wire.format_refusals(server.stats.refused)),
         "duplicate_run_id": bool(stopped is not None and stopped.duplicate_run),
