@@ -37,7 +37,7 @@ __all__ = [
     "peek_kind", "WAKE", "format_progress", "parse_progress", "HEARTBEAT",
     "encode_status", "encode_status_values", "decode_status", "decode_status_sample", "COUNTER_FIELDS", "RATIO_FIELDS",
     "read_sensors", "read_estimate", "estimate_message",
-    "encode_setpoint", "decode_setpoint",
+    "encode_setpoint", "decode_setpoint", "encode_state", "decode_state", "format_refusals", "parse_refusals",
     "encode_sensors_team", "read_setpoint", "check_status", "decode_team_status", "check_step",
     "check_estimate_values", "answer_spec", "answer_bounds",
 ]
@@ -727,9 +727,6 @@ def parse_refusals(line: str) -> dict | None:
     return nested if ok else None
 
 
-__all__ += ["format_refusals", "parse_refusals"]
-
-
 # ---- real-time flight: an agent's own reported state (protocol/keys.py: vehicle_state_key) ----------
 Kind.STATE = 6
 _STATE = struct.Struct("<Bd6d")  # is-leader flag, t [s, the sender's clock], position (3), velocity (3)
@@ -754,6 +751,3 @@ def decode_state(buf: bytes) -> tuple[bool, int, int, float, np.ndarray, np.ndar
     if not all(math.isfinite(x) for x in f + [t]):
         raise WireError("nonfinite", "state: non-finite position, velocity or time")
     return bool(flag), h.follower, h.step, t, np.array(f[:3]), np.array(f[3:])
-
-
-__all__ += ["encode_state", "decode_state"]
