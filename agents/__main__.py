@@ -60,10 +60,7 @@ def main(argv: list[str] | None = None) -> int:
     if flight.routes_here(argv):
         return flight.main(argv)
     argv = flight.without_zenoh_link(argv)
-    args = _parser().parse_args(argv)
-    from protocol.plumbing.flags import supervise
-
-    supervise(args)
+    args = _parser().parse_supervised(argv)
     from protocol.keys import RunKeys, parse_follower_name
     from protocol.reports import ProcessReport
     from protocol.scenario import ScenarioError, load_scenario

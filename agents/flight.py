@@ -752,10 +752,7 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = _parser().parse_args(sys.argv[1:] if argv is None else argv)
-    from protocol.plumbing.flags import supervise
-
-    supervise(args)
+    args = _parser().parse_supervised(sys.argv[1:] if argv is None else argv)
     from protocol.keys import RunKeys, parse_follower_name
     from protocol.mavlink_link import MavlinkLink, SigningError, read_key_file
     from protocol.scenario import ScenarioError, load_scenario

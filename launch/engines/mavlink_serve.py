@@ -63,10 +63,7 @@ def _ports(args, vehicles, n: int) -> list[int]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = _parser().parse_args(sys.argv[1:] if argv is None else argv)
-    from protocol.plumbing.flags import supervise
-
-    supervise(args)
+    args = _parser().parse_supervised(sys.argv[1:] if argv is None else argv)
     from protocol.keys import RunKeys
     from protocol.mavlink_link import SigningError, read_key_file
     from protocol.scenario import ScenarioError, load_scenario

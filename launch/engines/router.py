@@ -27,8 +27,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--scenario", default="paper-tuned", help="with --secure: the team whose access rules apply")
     ap.add_argument("--run-id", default=None, help="with --secure: confine the rules to this run (default: any run)")
     flags.add_supervision(ap, report=False)
-    args = ap.parse_args(argv)
-    flags.supervise(args)
+    args = ap.parse_supervised(argv)
     import zenoh
 
     from protocol.keys import RunKeys

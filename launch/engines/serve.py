@@ -194,10 +194,9 @@ def main(argv: list[str] | None = None) -> int:
         from launch.engines.mavlink_serve import main as mavlink_main
 
         return mavlink_main(argv)
-    args = _parser().parse_args(argv)
+    args = _parser().parse_supervised(argv)
     from protocol.plumbing.lifetime import StopSignals
 
-    flags.supervise(args)
     with StopSignals() as stop:
         return _main(args, stop)
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 import argparse
 import math
 
-__all__ = ["Parser", "seed", "seconds", "workers", "add_zenoh", "add_secure", "add_supervision", "supervise"]
+__all__ = ["Parser", "seed", "seconds", "workers", "add_zenoh", "add_secure", "add_supervision"]
 
 
 class Parser(argparse.ArgumentParser):
@@ -14,6 +14,15 @@ class Parser(argparse.ArgumentParser):
 
     def error(self, message: str):
         self.exit(2, f"{self.prog}: {message} (see {self.prog} --help)\n")
+
+    def parse_supervised(self, argv):
+        """parse_args, then die with the launcher that started this process (its --parent-pid), if one did."""
+        args = self.parse_args(argv)
+        if getattr(args, "parent_pid", None) is not None:
+            from protocol.plumbing.lifetime import die_with_parent
+
+            die_with_parent(args.parent_pid)
+        return args
 
 
 def _integer(text: str, *, least: int, what: str) -> int:
@@ -77,11 +86,3 @@ def add_supervision(ap: argparse.ArgumentParser, *, report: bool = True) -> None
         ap.add_argument("--report", default=None, metavar="FILE",
                         help="write the end-of-run report here (JSON, protocol/reports.py), however the run ends")
     ap.add_argument("--parent-pid", type=int, default=None, help=argparse.SUPPRESS)
-
-
-def supervise(args) -> None:
-    """Die with the launcher that started this process (its --parent-pid), if one did."""
-    if getattr(args, "parent_pid", None) is not None:
-        from protocol.plumbing.lifetime import die_with_parent
-
-        die_with_parent(args.parent_pid)
