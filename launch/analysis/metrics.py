@@ -16,7 +16,7 @@ from protocol.formations import halfspaces
 from protocol.messages import TeamStatus
 from sim_server.world import hull_centre, inside_hull
 
-__all__ = ["Recorder", "SUMMARY_KEYS", "true_estimate_target", "estimate_target", "min_distances", "inside_translated_hull"]
+__all__ = ["Recorder", "SUMMARY_KEYS", "true_estimate_target", "min_distances", "inside_translated_hull"]
 
 SUMMARY_KEYS = (
     "scenario", "engine", "seed", "duration_s", "dt_s", "steps", "wall_s", "rtf", "min_distance_m",
@@ -40,11 +40,6 @@ def _norms(v: np.ndarray) -> np.ndarray:
     """|v| over the last axis as np.linalg.norm computes it: sqrt((v0^2 + v1^2) + v2^2)."""
     q = v * v
     return np.sqrt(q[..., 0] + q[..., 1] + q[..., 2])
-
-
-def _max_rows(a: np.ndarray) -> np.ndarray:
-    """Per sample, the max over followers, NaN if any is NaN (as numpy's max)."""
-    return a.max(axis=1)
 
 
 @kernel
@@ -141,12 +136,7 @@ def true_estimate_target(scenario, leaders: np.ndarray) -> np.ndarray:
     On Python floats, summed in numpy's order (from 0, rows in turn, then divided by the count),
     so it equals ``np.mean([leaders[s].mean(axis=0) for s in leader_sets], axis=0)`` bit for bit.
     """
-    return estimate_target(scenario.leader_sets, leaders)
-
-
-def estimate_target(leader_sets: list[list[int]], rows) -> np.ndarray:
-    """:func:`true_estimate_target` from the 0-based leader sets and the leaders' rows (M, 3)."""
-    return _estimate_target(*_flat_sets(leader_sets), np.asarray(rows, dtype=np.float64))
+    return _estimate_target(*_flat_sets(scenario.leader_sets), np.asarray(leaders, dtype=np.float64))
 
 
 def _flat_sets(leader_sets: list[list[int]]) -> tuple[np.ndarray, np.ndarray]:
@@ -157,7 +147,7 @@ def _flat_sets(leader_sets: list[list[int]]) -> tuple[np.ndarray, np.ndarray]:
 
 @kernel
 def _estimate_target(members, starts, leaders) -> np.ndarray:
-    """:func:`estimate_target` over :func:`_flat_sets`: each set summed from 0 in order, / its size, then the
+    """:func:`true_estimate_target` over :func:`_flat_sets`: each set summed from 0 in order, / its size, then the
     sets' means summed in order, / their number (an empty set's mean is NaN, as numpy's)."""
     a0 = a1 = a2 = 0.0
     n = starts.shape[0] - 1
@@ -348,13 +338,14 @@ class Recorder:
             err_on = np.array(self._err_on)
             self.tail_samples += int(np.count_nonzero(err_on))
             if err_on.any():
-                err = _max_rows(_norms(self._est[:f][err_on] - self._target[:f][err_on][:, None, :]))
+                # per sample, the max over followers: NaN if any is NaN (as numpy's max)
+                err = _norms(self._est[:f][err_on] - self._target[:f][err_on][:, None, :]).max(axis=1)
                 self.error_tail = max(self.error_tail, float(err.max())) if np.isfinite(err).all() else math.inf
             accel_on = np.array(self._accel_on)
             self.accel_samples += int(np.count_nonzero(accel_on))
             a_norm = _norms(self._accel[:f])
             if accel_on.any():
-                a = _max_rows(a_norm[accel_on])
+                a = a_norm[accel_on].max(axis=1)
                 fin = np.isfinite(a)
                 if not fin.all():
                     self._finite = False
