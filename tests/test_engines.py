@@ -65,6 +65,7 @@ def test_outputs_hold_every_summary_key_and_the_figure_signals(tuned_run):
     assert ts["min_distance"].min() >= data["min_distance_m"] - 1e-12
 
 
+@pytest.mark.slow
 def test_paper_as_printed_runs_to_the_end_and_counts_its_breaches(tmp_path):
     code, out, s = execute(command="run", scenario="paper", duration=5.0, out=tmp_path / "p")
     assert s["finite"] is True and s["steps"] == 5000

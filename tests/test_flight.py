@@ -887,6 +887,7 @@ def _handed_back_on_exit(run: _FlightRun, name: str) -> None:
     assert v["custom_mode"] == PX4_HOLD and v["events"][-1].endswith("(commanded)"), v
 
 
+@pytest.mark.slow
 def test_three_followers_over_signed_mavlink_contain_and_ride_out_input_faults(tmp_path):
     """Three followers, every link signed; f1 through MAVProxy, f2 through a relay. Faults while the team
     is contained: NaN velocity fields, 1 s of silence (the relay) and a foreign GENERIC heartbeat with the

@@ -42,6 +42,7 @@ def test_the_regular_families_have_their_degrees_and_diameters(n):
     assert sum(map(len, follower_graph("path", n))) == 2 * (n - 1)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("n,degree", [(5, 3), (10, 3), (20, 3), (20, 4), (50, 3), (7, 2), (6, 5), (1000, 3)])
 def test_random_connected_is_connected_of_max_degree_and_nearly_regular(n, degree):
     for seed in (1, 2, 3):
@@ -204,6 +205,7 @@ REFUSED = {
 }
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case", list(REFUSED))
 def test_a_bad_team_is_refused_in_one_line_with_exit_2(tmp_path, case):
     edits, first = REFUSED[case]
@@ -225,6 +227,7 @@ def _run(sc, seed: int = 1) -> dict:
     return apply_verdict(rec.summary(wall_s=wall, counters=counters, status="ok"), sc)
 
 
+@pytest.mark.slow
 def test_a_ring_of_ten_with_derived_gains_meets_the_claims():
     """Point 2's claims on ring-10 (derived rho_inf, k and hull size), 8 s: the tail is t >= 4 s."""
     sc = load_scenario(FAMILIES / "ring-10.toml", duration_s=8.0)
@@ -239,6 +242,7 @@ def test_a_ring_of_ten_with_derived_gains_meets_the_claims():
     assert s["worst_consensus_ratio"] < sc.numerics.funnel_ratio_max
 
 
+@pytest.mark.slow
 def test_the_refused_star_does_breach_and_its_derived_floor_does_not():
     """The refusal's reason is real: star-5 at Table 1's rho_inf and k breaches the consensus funnel
     (the model says 3.5 rho_inf); with the derived floor it does not (5 s)."""
@@ -269,6 +273,7 @@ def test_the_containment_metric_on_more_than_four_leaders_agrees_with_inside_hul
 
 @pytest.mark.parametrize("formation", [{"leaders.formation": "cube"},
                                        {"leaders.formation": "random", "leaders.count": 7, "leaders.seed": 2}])
+@pytest.mark.slow
 def test_a_team_is_contained_by_a_cube_and_a_random_formation(formation):
     sc = load_scenario(FAMILIES / "path-5.toml", duration_s=5.0).replace(**formation)
     s = _run(sc)

@@ -299,6 +299,7 @@ def test_signed_link_drops_unsigned_unknown_ids_and_every_link_drops_unknown_ids
         vehicle.close()
 
 
+@pytest.mark.slow
 def test_udpin_locks_to_the_first_sender_of_the_vehicles_heartbeat_and_ignores_the_rest():
     """A follower on udpin: nothing is sent before the vehicle is heard; then only the vehicle's address
     gets our frames, and a stranger's datagrams (1000 one-byte ones included) are dropped and counted."""

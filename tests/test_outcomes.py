@@ -81,6 +81,7 @@ def _report_covers(out: Path, cwd: Path, t_min: float) -> dict:
 
 
 # ---- the verdict ----------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_the_path_graph_ends_degraded_naming_the_claims_it_fails(tmp_path):
     """Issue 17's case: the estimate error stays above Theorem 1's bound over the tail, funnels are
     breached and |u| passes what eq. (10) gives inside its funnel; the run completes: degraded."""
@@ -149,6 +150,7 @@ def test_the_stream_keeps_every_whole_batch_of_a_writer_killed_mid_write(tmp_pat
 
 @pytest.mark.parametrize("signals", [("SIGTERM",), ("SIGINT", "SIGINT"), ("SIGHUP",), ("SIGKILL",)],
                          ids=lambda s: "+".join(s))
+@pytest.mark.slow
 def test_a_signalled_inprocess_run_keeps_its_data(tmp_path, signals):
     """SIGTERM, SIGHUP and Ctrl-C twice (20 ms apart) at half of a 10 s run: the run stops, saves
     everything, exits 3 with no traceback. SIGKILL: the stream and the last checkpoint remain."""
@@ -179,6 +181,7 @@ def _launch(out: Path, cwd: Path, *, duration: float, extra: tuple = ()) -> subp
                     "--rerun", "off", "--no-figures", "--scheduling", "normal", *extra], cwd)
 
 
+@pytest.mark.slow
 def test_kill_9_of_the_sim_server_halfway_leaves_the_data_readable(tmp_path):
     out = tmp_path / "o"
     proc = _launch(out, tmp_path, duration=10.0)
@@ -195,6 +198,7 @@ def test_kill_9_of_the_sim_server_halfway_leaves_the_data_readable(tmp_path):
     _wait_for(lambda: all(_gone(p) for p in pids.values()), 30, "every process to be gone")
 
 
+@pytest.mark.slow
 def test_sigterm_to_the_launcher_halfway_saves_the_run(tmp_path):
     out = tmp_path / "o"
     proc = _launch(out, tmp_path, duration=10.0)
@@ -210,6 +214,7 @@ def test_sigterm_to_the_launcher_halfway_saves_the_run(tmp_path):
     assert all(_gone(p) for p in pids.values())
 
 
+@pytest.mark.slow
 def test_kill_9_of_the_launcher_leaves_the_run_saved_by_its_server(tmp_path):
     """The kernel sends every child SIGTERM when the launcher dies (PR_SET_PDEATHSIG): the server saves."""
     out = tmp_path / "o"
@@ -225,6 +230,7 @@ def test_kill_9_of_the_launcher_leaves_the_run_saved_by_its_server(tmp_path):
     assert (out / "timeseries.npz").exists()
 
 
+@pytest.mark.slow
 def test_a_stopped_sim_server_is_detected_within_the_stall_timeout(tmp_path):
     out = tmp_path / "o"
     proc = _launch(out, tmp_path, duration=20.0, extra=("--stall-timeout", "2"))
@@ -241,6 +247,7 @@ def test_a_stopped_sim_server_is_detected_within_the_stall_timeout(tmp_path):
     assert all(_gone(p) for p in pids.values())
 
 
+@pytest.mark.slow
 def test_ctrl_c_during_start_up_stops_cleanly(tmp_path):
     """Issue 17's case: Ctrl-C while the launcher starts its processes (KeyError traceback before)."""
     out = tmp_path / "o"
@@ -310,6 +317,7 @@ def _file(d: Path) -> str:
     return str(d / "afile")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case", list(BAD_INPUTS))
 def test_a_bad_input_is_one_line_exit_2_and_writes_nothing(tmp_path, case):
     work = tmp_path / "work" / "a" / "b"

@@ -279,6 +279,7 @@ def _logged(path: Path) -> dict[str, tuple[int, int]]:
     return span
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("engine", ["processes", "inprocess"])
 def test_every_view_shows_logged_entities_and_every_plot_spans_the_run(engine_runs, engine):
     path = engine_runs[engine]
@@ -313,6 +314,7 @@ def test_every_view_shows_logged_entities_and_every_plot_spans_the_run(engine_ru
             assert logged[e] == (0, end_ns), f"{engine}: {e} in {name!r} covers {logged[e]} ns"
 
 
+@pytest.mark.slow
 def test_every_engine_logs_the_same_entity_tree(engine_runs):
     trees = {engine: set(_logged(path)) for engine, path in engine_runs.items()}
     assert trees["processes"] == trees["inprocess"], trees["processes"] ^ trees["inprocess"]

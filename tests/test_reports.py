@@ -63,6 +63,7 @@ def test_the_launcher_counts_a_bad_or_missing_report_and_keeps_the_others(tmp_pa
 
 @pytest.mark.parametrize("module, extra", [("agents", ["--follower", "f1"]),
                                            ("launch.engines.serve", ["--out", "unused"])])
+@pytest.mark.slow
 def test_a_report_path_that_cannot_be_written_is_refused_before_the_run(tmp_path, module, extra):
     import subprocess
     import sys

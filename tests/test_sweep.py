@@ -113,6 +113,7 @@ def test_cells_are_the_grid_times_the_sample_times_the_seeds_and_the_draw_is_see
     assert [c.id for c in make_cells(load_spec(path)[0])] == [c.id for c in cells]  # same SPEC, same cells
 
 
+@pytest.mark.slow
 def test_a_cell_runs_what_it_claims_the_same_trajectory_as_corral_run(tmp_path):
     spec = _spec(tmp_path, f'duration_s = {SHORT_S}\nseeds = [2]\n[grid]\n"physical.k_v" = [10.0, 7.0]\n')
     code, rep = sweep(spec, tmp_path / "out", jobs=1, figures=False)
@@ -131,6 +132,7 @@ def test_a_cell_runs_what_it_claims_the_same_trajectory_as_corral_run(tmp_path):
     assert rows[0]["trajectory_digest"] == plain["trajectory_digest"]
 
 
+@pytest.mark.slow
 def test_the_table_has_every_summary_field_the_verdict_and_the_cell(tmp_path):
     spec = _spec(tmp_path, f'duration_s = {SHORT_S}\nseeds = [1]\n[grid]\n"physical.k_v" = [10.0, -1.0]\n')
     code, rep = sweep(spec, tmp_path / "out", jobs=1, figures=True)
@@ -242,6 +244,7 @@ def _kill_and_resume(tmp_path: Path, *, jobs: int, sig: int) -> None:
     assert _table(out).equals(_table(ref))
 
 
+@pytest.mark.slow
 def test_a_sweep_killed_with_sigkill_resumes_without_rerunning_finished_cells(tmp_path):
     _kill_and_resume(tmp_path, jobs=1, sig=signal.SIGKILL)
 
@@ -286,6 +289,7 @@ def test_a_cell_file_that_is_not_its_cells_is_run_again(tmp_path):
     assert "(2 unreadable cell files)" in (out / "sweep.log").read_text()
 
 
+@pytest.mark.slow
 def test_the_progress_bar_shows_an_eta_on_a_terminal_and_nothing_under_quiet(tmp_path):
     import fcntl
     import pty

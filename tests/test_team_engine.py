@@ -42,10 +42,12 @@ def _assert_same(sc, seed: int = 1) -> None:
     {"sensing.leader_filter.kind": "none"},  # raw leader averages
     {"sensing.leader_filter.kind": "tracking_differentiator", "sensing.leader_velocity": "differentiator"},
 ], ids=["paper-tuned", "gamma0", "raw-leaders", "differentiator"])
+@pytest.mark.slow
 def test_team_engine_gives_the_inprocess_trajectory_bit_for_bit(overrides):
     _assert_same(load_scenario("paper-tuned").replace(**{"run.duration_s": 3.0, **overrides}))
 
 
+@pytest.mark.slow
 def test_team_engine_on_the_paper_as_printed_with_its_breaches():
     """Section 4 as printed breaches its funnels (recoveries, eq. 2's re-sized edges): still bit for bit."""
     sc = load_scenario("paper").replace(**{"run.duration_s": 2.0})
@@ -54,6 +56,7 @@ def test_team_engine_on_the_paper_as_printed_with_its_breaches():
     _assert_same(sc)
 
 
+@pytest.mark.slow
 def test_team_engine_on_twenty_followers():
     """A generated 20-follower team (ring plus chords, 1-2 observed leaders each): G^f neighbours read
     in neighbour order, degrees differing across edges."""
@@ -84,6 +87,7 @@ def test_team_run_writes_the_inprocess_outputs(tmp_path):
         np.testing.assert_array_equal(ts_team[key], ts_in[key], err_msg=key)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", ["prescribed_time", "prescribed_time_repulsive"])
 def test_team_engine_refuses_a_baseline_controller_naming_the_field(tmp_path, kind):
     scenario = write_scenario(load_scenario("paper-tuned").replace(**{"controller.kind": kind}),
@@ -164,6 +168,7 @@ def _with_aot(code: str) -> str:
     return r.stdout.strip().splitlines()[-1]
 
 
+@pytest.mark.slow
 def test_a_follower_process_runs_its_kernels_compiled_ahead_without_numba():
     """agents.aot: what a follower process imports and builds loads no numba, llvmlite nor scipy."""
     from agents.aot import ensure
@@ -172,6 +177,7 @@ def test_a_follower_process_runs_its_kernels_compiled_ahead_without_numba():
     assert json.loads(_with_aot(_AOT_PROBE)) == {"ahead": True, "loaded": []}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["paper-tuned", "paper"])
 def test_the_kernels_compiled_ahead_give_the_jit_trajectory(name):
     """The same source through numba.pycc: the follower's step bit for bit (the processes engine's followers

@@ -87,6 +87,7 @@ def _summary(proc, out: Path) -> tuple[int, dict]:
 
 
 # ---- identities ------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_identities_are_one_per_role_signed_by_the_run_ca_and_private_keys_are_owner_only(tmp_path):
     from cryptography import x509
     from cryptography.x509.oid import NameOID
@@ -113,6 +114,7 @@ def test_identities_are_one_per_role_signed_by_the_run_ca_and_private_keys_are_o
     assert "PRIVATE KEY" not in init.stdout + init.stderr
 
 
+@pytest.mark.slow
 def test_a_second_secure_run_into_the_same_out_gets_fresh_identities(tmp_path, clean_digest):
     """An earlier run left its certificates in OUT/identities (its keys deleted); the next run into the
     same --out issues a fresh set and runs (it raised FileExistsError with a traceback)."""
@@ -146,6 +148,7 @@ def test_each_role_may_put_and_hear_only_what_the_protocol_needs():
 
 
 # ---- attacks from outside the run ----------------------------------------------------------
+@pytest.mark.slow
 def test_a_rogue_without_the_runs_identity_opens_no_link_and_the_run_is_clean(tmp_path, clean_digest):
     proc, out = _start(tmp_path, "rogue")
     eps = _listen_endpoints(out)
@@ -184,6 +187,7 @@ def test_a_rogue_without_the_runs_identity_opens_no_link_and_the_run_is_clean(tm
     assert "PRIVATE KEY" not in log and "--secure" not in log
 
 
+@pytest.mark.slow
 def test_f1s_identity_cannot_put_on_anyone_elses_keys(tmp_path, clean_digest):
     """The ACL drops f2/estimate, f3/setpoint and f1/sensors from f1's identity before any process reads
     them (nothing is counted anywhere), while a put on f1's own key reaches its two subscribers."""
@@ -214,6 +218,7 @@ def test_f1s_identity_cannot_put_on_anyone_elses_keys(tmp_path, clean_digest):
 
 
 # ---- a follower of the run that misbehaves ---------------------------------------------------
+@pytest.mark.slow
 def test_a_follower_sending_a_nan_estimate_is_refused_by_its_neighbours_and_named(tmp_path, clean_digest):
     proc, out = _start(tmp_path, "nan", env={"CORRAL_TEST_FAULT": "f1:nan_estimate@100"})
     code, s = _summary(proc, out)
@@ -231,6 +236,7 @@ def _restep(buf: bytes, step: int) -> bytes:
     return buf[:6] + struct.pack("<I", step) + buf[10:]
 
 
+@pytest.mark.slow
 def test_replayed_and_step_rewritten_messages_are_refused_and_counted(tmp_path, clean_digest):
     """Real messages of f1 (heard with f2's and the server's identities) and of the server (heard with f1's),
     put again with the owners' identities: as they were (old steps) and with their step rewritten
@@ -275,6 +281,7 @@ def test_replayed_and_step_rewritten_messages_are_refused_and_counted(tmp_path, 
     assert s["status"] == "degraded" and code != 0
 
 
+@pytest.mark.slow
 def test_a_flood_on_every_key_of_a_follower_never_blames_an_innocent(tmp_path, clean_digest):
     """10,000 messages on each of f1's keys (estimate, setpoint, sensors) and 10,000 flaps of its token,
     from f1's identity: the run completes with the clean digest, or stops naming a key of f1."""
@@ -311,6 +318,7 @@ def test_a_flood_on_every_key_of_a_follower_never_blames_an_innocent(tmp_path, c
 
 
 # ---- two runs, one id ------------------------------------------------------------------------
+@pytest.mark.slow
 def test_a_second_run_with_the_same_id_on_one_router_is_refused_at_start(tmp_path, clean_digest):
     team = tmp_path / "team"
     subprocess.run([PY, "-m", "launch.cli", "secure", "init", str(team)], cwd=ROOT, env=_env(), check=True,
@@ -336,6 +344,7 @@ def test_a_second_run_with_the_same_id_on_one_router_is_refused_at_start(tmp_pat
     assert _untouched(code_a, a) and a["trajectory_digest"] == clean_digest, a.get("error")
 
 
+@pytest.mark.slow
 def test_flag_combinations_that_cannot_be_secure_are_refused_in_one_line(tmp_path):
     for extra, what in ((("--connect", "tcp/127.0.0.1:9"), "--connect"),
                         (("--auth", "usrpwd"), "--auth usrpwd")):
@@ -358,6 +367,7 @@ def test_the_wire_limits_of_every_bundled_scenario_leave_its_runs_far_inside():
         assert lim.position_m < 1e3 and lim.speed_mps < 1e4  # and they refuse the 3e13 m of issue 15
 
 
+@pytest.mark.slow
 def test_user_password_over_a_router_authenticates_and_confines_too(tmp_path):
     """--auth usrpwd (router topologies): the same trajectory; a wrong password opens no link."""
     out = tmp_path / "run"

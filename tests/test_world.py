@@ -358,6 +358,7 @@ def test_explicit_initial_positions_are_used_and_checked_against_leaders():
         World(sc.replace(**{"followers.initial_positions_m": pts}), 1)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("sensor_rate_hz", [1000.0, 300.0])
 def test_the_leaders_sent_ahead_are_the_next_steps_observation_bit_for_bit(sensor_rate_hz):
     """observe_all(ahead=True) at step k carries what observe_all() gives at k + 1 (leaders only),
@@ -424,6 +425,7 @@ class _SensorModel:
                         ).reshape(-1, 3)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("sensor_rate_hz,velocity", [(1000.0, "measured"), (300.0, "differentiator")])
 def test_every_observation_is_the_documented_sensor_model_bit_for_bit(sensor_rate_hz, velocity):
     """World.observe_team (the sim server's one pass; observe and observe_all unstack it) against the
