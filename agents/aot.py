@@ -1,4 +1,5 @@
-"""The follower's step kernels compiled ahead of time (numba.pycc) into one extension module, for follower processes.
+"""The follower's step kernels compiled ahead of time (numba.pycc) into one extension module, for follower processes
+(with its codecs' kernels, protocol.wire_kernels: plain functions there, compiled here).
 
 A follower process that JIT-loads its kernels holds numba, llvmlite and numba's target context: ~100 of its
 ~175 MiB peak RSS (docs/performance.md). The same kernels (agents.jit's, the same source and numba's same
@@ -26,6 +27,9 @@ EXPORTS = (
     ("agents.leader_filter", "filter_start"),
     ("agents.leader_filter", "differentiated_average"),
     ("agents.leader_filter", "complementary_average"),
+    ("protocol.wire_kernels", "read_sensors"),
+    ("protocol.wire_kernels", "read_estimate"),
+    ("protocol.wire_kernels", "encode_setpoint"),
 )
 """(module, kernel) of every kernel a follower process calls from Python."""
 
@@ -45,6 +49,9 @@ def _signatures() -> dict:
     def recs(dtype):
         return nt.Array(numba.from_dtype(dtype), 1, "A")
 
+    i8, u8 = nt.int64, nt.uint8
+    ai8 = nt.Array(i8, 1, "A")
+    buf = nt.Bytes(u8, 1, "C", readonly=True)  # a Zenoh payload's bytes
     v3 = nt.UniTuple(f8, 3)
     averages = nt.UniTuple(v3, 2)
     return {
@@ -57,6 +64,9 @@ def _signatures() -> dict:
         "filter_start": averages(a2, a2, a1, a1, nt.boolean),
         "differentiated_average": averages(a2, a2, a1, a1, recs(DIFFERENTIATOR)),
         "complementary_average": averages(a2, a2, a1, a1, recs(COMPLEMENTARY)),
+        "read_sensors": nt.Tuple((i8,) * 6 + (f8, f8))(buf, i8, ai8, a1, nt.Array(f8, 2, "C")),
+        "read_estimate": nt.boolean(buf, i8, ai8, f8, a2, a2, a1, i8),
+        "encode_setpoint": i8(a1, i8, i8, i8, i8, i8, ai8, nt.Array(u8, 1, "C")),
     }
 
 
@@ -74,7 +84,7 @@ def build(out: Path) -> Path:
     sigs = _signatures()
     for module, name in EXPORTS:
         fn = getattr(importlib.import_module(module), name)
-        cc.export(export_name(module, name), sigs[name])(fn.py_func)
+        cc.export(export_name(module, name), sigs[name])(getattr(fn, "py_func", fn))  # protocol's are plain functions
     cc.compile()
     return out
 

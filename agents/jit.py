@@ -38,7 +38,11 @@ def kernel_sources_key(folder: Path) -> str:
 # together, editing one equation recompiles every kernel that uses it (an older version's folder is removed).
 _SOURCES = kernel_sources_key(Path(__file__).parent)
 _CACHE = Path(__file__).parent / "__pycache__" / f"kernels-{_SOURCES}"
-_AOT_KEY = hashlib.sha256(_SOURCES.encode() + (Path(__file__).parent / "aot.py").read_bytes()).hexdigest()[:16]
+# the kernels of protocol (protocol.wire_kernels: a follower's codecs, exported by agents.aot too), found without
+# importing them
+_PROTOCOL_KERNELS = Path(importlib.util.find_spec("protocol.wire_kernels").origin)
+_AOT_KEY = hashlib.sha256(_SOURCES.encode() + (Path(__file__).parent / "aot.py").read_bytes()
+                          + _PROTOCOL_KERNELS.read_bytes()).hexdigest()[:16]
 AOT_FOLDER = Path(__file__).parent / "__pycache__" / f"aot-{_AOT_KEY}"
 """Where agents.aot builds the ahead-of-time module of the current kernel sources (and its own exports)."""
 

@@ -31,7 +31,8 @@ import zenoh
 
 from agents.controllers import make_controller
 from agents.driver import advance
-from protocol import wire
+from agents.jit import kernel
+from protocol import wire, wire_kernels
 from protocol.limits import WireLimits
 from protocol.messages import FollowerObservation
 from protocol.keys import SERVER_ROLE, RunKeys, follower_name
@@ -77,6 +78,10 @@ class _NanEstimateAt:
         self._pub.undeclare()
 
 
+_WIRE_KERNELS = {name: kernel(getattr(wire_kernels, name)) for name in wire_kernels.KERNELS}
+"""protocol.wire_kernels compiled as every step kernel is (agents.jit: ahead of time in a follower process)."""
+
+
 class FollowerStopped(RuntimeError):
     """This follower cannot go on (the server vanished or went silent)."""
 
@@ -97,9 +102,10 @@ class FollowerProcess:
         self.controller = make_controller(scenario=scenario, follower=follower)
         self.ep = wire.MavlinkEndpoint(system=wire.vehicle_system_id(follower), component=wire.ONBOARD_COMPONENT)
         self.limits = WireLimits.from_scenario(scenario)
+        self.codec = wire.FollowerCodec(_WIRE_KERNELS, limits=self.limits, follower=follower, endpoint=self.ep)
         self.refused: dict[tuple[str, str, str], int] = {}
         """Refused messages by (sender, kind, reason): the sender is whose key it came on."""
-        self._held: dict[int, tuple[int, tuple]] = {}  # each neighbour's last accepted (degree, numbers)
+        self._accepted: set[int] = set()  # the neighbours that said something valid (their row of received holds it)
         self._next_sensors = 0  # the step whose sensors are due
         self._declared: list = []
         self._heard: set[int] = set()
@@ -170,12 +176,6 @@ class FollowerProcess:
     def _reject(self, reason: str, sender: str = SERVER_ROLE, kind: str = "sensors") -> None:
         key = (sender, kind, reason)
         self.refused[key] = self.refused.get(key, 0) + 1
-
-    def _sensors_due(self, step: int) -> None:
-        """Sensors of ``step`` decoded: WireError unless it is the step the lockstep is at (a replayed
-        or rewritten one is refused, and the follower waits for the real one)."""
-        wire.check_step(step, self._next_sensors, "sensors")
-        self._next_sensors = step + 1
 
     def _recv(self, sub) -> bytes:
         buf = sub.recv().payload.to_bytes()
@@ -249,21 +249,29 @@ class FollowerProcess:
             raise FollowerStopped(f"{self.name}: run id {self.keys.run_id!r} is already in use on this network "
                                   f"(another {self.name} holds {key}): refused at start")
 
-    def _neighbour_fields(self, j: int, step: int, exchange: int) -> tuple[int, tuple]:
-        """Neighbour j's estimate message of this step and exchange: (its degree, its six numbers).
+    def _neighbour_into(self, j: int, r: int, step: int, exchange: int, received: tuple) -> None:
+        """Neighbour j's estimate message of this step and exchange into row ``r`` of ``received`` (the
+        controller's (estimates, drifts, degrees)).
 
         HELLOs still arriving are taken as such; anything else is refused and counted, and the wait
         goes on. One exception: the message of this very step and exchange whose numbers are not
         possible (non-finite, outside the arena, the wrong degree) is j's answer, and a bad one; j's last accepted
-        numbers stand in for it (held, as a lost message would be), so the run goes on, degraded,
-        with j named in its refusals. Before j said anything valid, the follower stops."""
+        numbers stand in for it (held, as a lost message would be: row r keeps them, only this method writes
+        it), so the run goes on, degraded, with j named in its refusals. Before j said anything valid, the
+        follower stops. The compiled reader (wire.FollowerCodec) takes what it accepts; the rest is read again
+        by the Python readers, which accept it or name the refusal."""
         sub = self._sub_nb[j]
         early = self._early[j]
         lim = self.limits
         per = lim.substeps
         due, last = step * per + exchange, lim.steps * per + per - 1
+        accept = self.codec.accept_estimate
         while True:
             buf = early.pop(0) if early else self._recv(sub)
+            if accept(buf, j, due, received, r):
+                self._accepted.add(j)
+                self._mark("decode")
+                return
             if wire.peek_kind(buf) == wire.Kind.HELLO:
                 self._on_hello(j, buf)
                 continue
@@ -277,14 +285,18 @@ class FollowerProcess:
                 name = follower_name(j)
                 self._reject(err.reason, name, "estimate")
                 if err.reason in ("nonfinite", "out_of_bounds", "wrong_degree") and k == step and ex == exchange:
-                    if j not in self._held:
+                    if j not in self._accepted:
                         raise FollowerStopped(f"{self.name}: {name}'s estimate of step {step} refused ({err}); "
                                               f"it said nothing valid before") from None
-                    return self._held[j]
+                    return
                 continue
-            self._held[j] = deg, f
+            estimate, drift, degree = received
+            # element by element: a row's slice assignment from a list costs ~4x as much
+            degree[r] = deg
+            estimate[r, 0], estimate[r, 1], estimate[r, 2], drift[r, 0], drift[r, 1], drift[r, 2] = f
+            self._accepted.add(j)
             self._mark("decode")
-            return deg, f
+            return
 
     # -- the driver's link ------------------------------------------------------------
     def publish_estimate(self, msg) -> None:
@@ -297,18 +309,16 @@ class FollowerProcess:
 
     def gather_estimates(self, step: int, controller) -> None:
         """Each G^f neighbour's estimate of ``step``, from its own FIFO channel, into ``controller.received``
-        (checked and refused by :meth:`_neighbour_fields`)."""
+        (checked and refused by :meth:`_neighbour_into`)."""
         self._mark("control")
-        estimate, drift, degree = controller.received
+        received = controller.received
         for r, j in enumerate(self.neighbors):
-            degree[r], f = self._neighbour_fields(j, step, 0)
-            # element by element: a row's slice assignment from a list costs ~4x as much
-            estimate[r, 0], estimate[r, 1], estimate[r, 2], drift[r, 0], drift[r, 1], drift[r, 2] = f
+            self._neighbour_into(j, r, step, 0, received)
 
     def publish_setpoint(self, step: int, t: float, u, controller) -> None:
         mark = self._mark
         mark("control")
-        sp = wire.encode_setpoint(self.ep, follower=self.i, t=t, accel=u.tolist())
+        sp = self.codec.encode_setpoint(t, u)
         status = wire.encode_status_values(follower=self.i, step=step, values=controller.status_values(),
                                            counters=controller.report())
         mark("encode")
@@ -328,12 +338,13 @@ class FollowerProcess:
         mark = self._mark
         steps = self.sc.steps
         timeout = self.timeout_s
-        ep, me, limits, sub_sensors, read_sensors = self.ep, self.i, self.limits, self._sub_sensors, wire.read_sensors
+        me, sub_sensors, read_sensors = self.i, self._sub_sensors, self.codec.read_sensors
         while True:
             self._deadline = time.monotonic() + timeout
-            try:
-                _, k, t, pos, vel, det, lp, lv, ahead = read_sensors(buf, ep, limits=limits, follower=me)
-                self._sensors_due(k)
+            try:  # the sensors of the step the lockstep is at (a replayed or rewritten one is refused, and
+                # the follower waits for the real one)
+                _, k, t, pos, vel, det, lp, lv, ahead = read_sensors(buf, self._next_sensors)
+                self._next_sensors = k + 1
             except wire.WireError as err:
                 self._reject(err.reason)
                 mark("decode")

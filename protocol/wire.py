@@ -39,7 +39,7 @@ __all__ = [
     "read_sensors", "read_estimate", "estimate_message",
     "encode_setpoint", "decode_setpoint",
     "encode_sensors_team", "read_setpoint", "check_status", "decode_team_status", "check_step",
-    "check_estimate_values", "answer_spec", "answer_bounds",
+    "check_estimate_values", "answer_spec", "answer_bounds", "sensors_spec", "estimate_spec", "FollowerCodec",
 ]
 
 WIRE_VERSION = 3
@@ -539,6 +539,99 @@ def answer_spec() -> np.ndarray:
 def answer_bounds(limits: WireLimits) -> np.ndarray:
     """read_answer's bounds: the arena half-width [m], the squared acceleration limit, the run's last step."""
     return np.array([limits.position_m, limits.accel_mps2 ** 2, limits.steps], dtype=np.float64)
+
+
+def sensors_spec(limits: WireLimits, follower: int) -> tuple[np.ndarray, np.ndarray, int] | None:
+    """What protocol.wire_kernels.read_sensors checks follower ``follower``'s SENSORS against, from this module's
+    layout and pymavlink's LOCAL_POSITION_NED: (its spec, its bounds, the rows of its ``out``); None where it
+    cannot stand for :func:`read_sensors`: bounds so wide that rows within them could sum past the largest
+    float, which :func:`_check_sensors` refuses and the kernel does not look for."""
+    lim = limits
+    max_det, max_leaders = lim.followers + lim.leaders - 1, lim.leaders
+    rows = max(max_det, 0) + 4 * max_leaders
+    if not 3 * rows * max(lim.position_m, lim.speed_mps) < 1e300:
+        return None
+    spec = np.array([follower, WIRE_VERSION, Kind.SENSORS, _LPN_FRAME.size, _LPN.unpacker.size, _LPN.id,
+                     _LPN.crc_extra, max_det, max_leaders, lim.steps, _SENSORS_HEAD.size, _BLOCKS.size],
+                    dtype=np.int64)
+    return spec, np.array([lim.position_m, lim.speed_mps, lim.dt_s], dtype=np.float64), 2 + rows
+
+
+def estimate_spec(limits: WireLimits, sender: int) -> np.ndarray:
+    """What protocol.wire_kernels.read_estimate checks an ESTIMATE on follower ``sender``'s key against: its
+    size, version and kind, the sender and its G^f degree, the exchanges per step, the last exchange of the
+    run, the team's size, the exchanges and the last step (check_step and check_estimate_values)."""
+    lim = limits
+    per = lim.substeps
+    degree = lim.degrees[sender] if 0 <= sender < lim.followers else -1
+    return np.array([_ESTIMATE_MSG.size, WIRE_VERSION, Kind.ESTIMATE, sender, degree, per, lim.steps * per + per - 1,
+                     lim.followers, lim.substeps, lim.steps], dtype=np.int64)
+
+
+class FollowerCodec:
+    """Follower ``follower``'s per-step codecs: its SENSORS and its G^f neighbours' ESTIMATEs read, and its
+    setpoint framed, by the kernels of protocol.wire_kernels (``kernels``: their names -> the caller's compiled
+    functions: agents.jit compiles them, ahead of time in a follower process). What a reader does not accept
+    goes to this module's Python readers, which accept it or name the refusal; a setpoint the kernel does not
+    frame (a signing endpoint, a number it refuses) is :func:`encode_setpoint`'s."""
+
+    def __init__(self, kernels: dict, *, limits: WireLimits, follower: int, endpoint: MavlinkEndpoint):
+        self.limits, self.follower, self.endpoint = limits, follower, endpoint
+        self._read_sensors_k = kernels["read_sensors"]
+        self._read_estimate_k = kernels["read_estimate"]
+        self._encode_setpoint_k = kernels["encode_setpoint"]
+        self._sensors = sensors_spec(limits, follower)
+        self._box = float(limits.position_m)
+        self._estimates: dict[int, np.ndarray] = {}
+        self._target = vehicle_system_id(follower)
+        self._answer = answer_spec()
+        self._frame = np.zeros(int(self._answer[0]) + 16, dtype=np.uint8)
+        # a JIT-compiled kernel compiles at its first call: here, at start-up, not in step 0 (they refuse b"")
+        if self._sensors is not None:
+            self._read_sensors_k(b"", 0, self._sensors[0], self._sensors[1], np.zeros((self._sensors[2], 3)))
+        z = np.zeros((1, 3))
+        self._read_estimate_k(b"", 0, estimate_spec(limits, 0), self._box, z, z, np.zeros(1), 0)
+        self._encode_setpoint_k(np.zeros(3), 0, 0, 0, 0, 0, self._answer, np.zeros(0, dtype=np.uint8))
+
+    def read_sensors(self, buf: bytes, due: int) -> tuple:
+        """:func:`read_sensors` of ``buf`` with the limits and this follower as the addressee, then
+        :func:`check_step` (``due``: the step the lockstep is at): the same fields, or the same WireError."""
+        s = self._sensors
+        if s is not None:
+            out = np.empty((s[2], 3))
+            ahead, n_det, n_lp, n_lv, n_lp1, n_lv1, t, t1 = self._read_sensors_k(buf, due, s[0], s[1], out)
+            if ahead >= 0:
+                b1 = 2 + n_det
+                b2 = b1 + n_lp
+                b3 = b2 + n_lv
+                b4 = b3 + n_lp1
+                nxt = (t1, out[b3:b4], out[b4:b4 + n_lv1]) if ahead else None
+                return self.follower, due, t, out[0], out[1], out[2:b1], out[b1:b2], out[b2:b3], nxt
+        fields = read_sensors(buf, self.endpoint, limits=self.limits, follower=self.follower)
+        check_step(fields[1], due, "sensors")
+        return fields
+
+    def accept_estimate(self, buf: bytes, sender: int, due: int, received: tuple, r: int) -> bool:
+        """Whether the compiled reader accepts ``buf`` on ``sender``'s key as :func:`read_estimate`,
+        check_step(step * exchanges + exchange, ``due``, the run's last) and :func:`check_estimate_values` would;
+        if so its degree, estimate and drift are in row ``r`` of ``received`` (a controller's (estimates,
+        drifts, degrees)). False: nothing was written, and those decide (a HELLO is one such)."""
+        spec = self._estimates.get(sender)
+        if spec is None:
+            spec = self._estimates[sender] = estimate_spec(self.limits, sender)
+        estimate, drift, degree = received
+        return self._read_estimate_k(buf, due, spec, self._box, estimate, drift, degree, r)
+
+    def encode_setpoint(self, t: float, u: np.ndarray) -> bytes:
+        """:func:`encode_setpoint` of acceleration ``u`` (3,) [m/s^2; world] at t, byte for byte."""
+        mav = self.endpoint.mav
+        if not mav.signing.sign_outgoing:
+            frame = self._frame
+            n = self._encode_setpoint_k(u, int(round(t * 1000.0)) & 0xFFFFFFFF, mav.seq, mav.srcSystem,
+                                        mav.srcComponent, self._target, self._answer, frame)
+            if n:
+                return frame[:n].tobytes()
+        return encode_setpoint(self.endpoint, follower=self.follower, t=t, accel=u.tolist())
 
 
 def _read_local_position(frame: bytes) -> tuple | None:

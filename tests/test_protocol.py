@@ -453,3 +453,230 @@ def test_the_servers_compiled_answer_reader_accepts_exactly_what_the_python_read
             accepted += 1
             assert np.array(u).tobytes() == out.tobytes()
     assert 200 < accepted < len(answers) - 200  # both outcomes well represented
+
+
+def _follower_kernels(compiled: bool) -> dict:
+    """protocol.wire_kernels as a follower runs them (compiled by agents.jit), or as the plain functions they are."""
+    from agents.jit import kernel
+    from protocol import wire_kernels
+
+    fns = {name: getattr(wire_kernels, name) for name in wire_kernels.KERNELS}
+    return {name: kernel(fn) for name, fn in fns.items()} if compiled else fns
+
+
+def _verdict(call) -> tuple:
+    """("ok", what ``call`` returns), or (the refusal's reason, None)."""
+    try:
+        return "ok", call()
+    except wire.WireError as err:
+        return err.reason, None
+
+
+def _same_sensors(a: tuple, b: tuple) -> bool:
+    """Two read_sensors results equal bit for bit (the times' signs included, every array's shape and bytes)."""
+    def arrays_equal(x, y):
+        return x.shape == y.shape and x.dtype == y.dtype and x.tobytes() == y.tobytes()
+
+    if a[:2] != b[:2] or struct.pack("<d", a[2]) != struct.pack("<d", b[2]):
+        return False
+    if not all(arrays_equal(x, y) for x, y in zip(a[3:8], b[3:8])):
+        return False
+    if a[8] is None or b[8] is None:
+        return a[8] is None and b[8] is None
+    return struct.pack("<d", a[8][0]) == struct.pack("<d", b[8][0]) and all(
+        arrays_equal(x, y) for x, y in zip(a[8][1:], b[8][1:]))
+
+
+@pytest.mark.parametrize("compiled", [True, False], ids=["compiled", "plain"])
+def test_the_followers_compiled_sensors_reader_accepts_exactly_what_the_python_reader_accepts(compiled):
+    """protocol.wire_kernels.read_sensors (a follower's reader of its SENSORS, in wire.FollowerCodec) against
+    wire.read_sensors with the limits and the addressee, then check_step, on the server's own frames (trimmed
+    payloads included) with numbers at, just past and far past their bounds, NaN, infinities, other steps,
+    times, addressees and row counts, and single-bit corruptions: it never accepts what they refuse, takes
+    every whole frame they accept, and gives the same numbers bit for bit; through the codec (the kernel, then
+    the Python readers) every message gets their verdict, each refusal its reason."""
+    import dataclasses
+
+    from protocol.limits import WireLimits
+
+    sc = load_scenario("paper-tuned")
+    lim = WireLimits.from_scenario(sc)
+    server = wire.MavlinkEndpoint(system=1, component=wire.AUTOPILOT_COMPONENT)
+    reader = wire.MavlinkEndpoint(system=1, component=wire.ONBOARD_COMPONENT)
+    kernels = _follower_kernels(compiled)
+    codecs = [wire.FollowerCodec(kernels, limits=lim, follower=i, endpoint=reader) for i in range(5)]
+    box, speed = lim.position_m, lim.speed_mps
+    odd = [box, -box, float(np.nextafter(box, np.inf)), speed, -float(np.nextafter(speed, np.inf)), 1e30, 1e308,
+           np.nan, np.inf, -np.inf, 0.0, -0.0]
+    world = World(sc, 3)
+    rng = np.random.default_rng(18)
+    cases = []
+    for k in range(120):
+        ahead = k % 7 != 6
+        cases += [(b, i, k) for i, b in enumerate(wire.encode_sensors_team(world.observe_team(ahead=ahead), server))]
+        for obs in world.observe_all(ahead=ahead):
+            for _ in range(3):
+                o, due = obs, k
+                pick = rng.integers(9)
+                if pick == 0:  # the own state: one number odd (float32 on the wire: no 1e308)
+                    which = "position" if rng.random() < 0.5 else "velocity"
+                    v = getattr(o, which).copy()
+                    v[rng.integers(3)] = odd[rng.integers(len(odd))] if rng.random() < 0.8 else 0.0
+                    o = dataclasses.replace(o, **{which: np.where(np.abs(v) > 1e38, 1e38, v)})
+                elif pick == 1:  # a row odd
+                    blocks = ["detections", "leader_positions", "leader_velocities"]
+                    which = blocks[rng.integers(3)]
+                    rows = getattr(o, which).copy()
+                    if len(rows):
+                        rows[rng.integers(len(rows)), rng.integers(3)] = odd[rng.integers(len(odd))]
+                        o = dataclasses.replace(o, **{which: rows})
+                elif pick == 2 and o.ahead is not None:  # a look-ahead row odd, or its time
+                    lp = o.ahead.leader_positions.copy()
+                    lp[rng.integers(len(lp)), rng.integers(3)] = odd[rng.integers(len(odd))]
+                    t1 = o.ahead.t if rng.random() < 0.7 else float(np.nextafter(o.ahead.t, 1.0))
+                    o = dataclasses.replace(o, ahead=LeaderLookahead(t1, lp, o.ahead.leader_velocities))
+                elif pick == 3:  # another step, due or not; the last one, or past it
+                    step = int(rng.choice([k + 1, lim.steps, lim.steps + 1, 2 ** 32 - 1]))
+                    o = dataclasses.replace(o, step=step, t=lim.time_of(step))
+                    due = step if rng.random() < 0.6 else k
+                elif pick == 4:  # the wrong time, or -0.0 for 0.0
+                    o = dataclasses.replace(o, t=-0.0 if o.t == 0.0 else float(np.nextafter(o.t, 0.0)))
+                elif pick == 5:  # too many rows
+                    o = dataclasses.replace(o, detections=np.zeros((lim.followers + lim.leaders, 3)))
+                elif pick == 6:
+                    due = k + int(rng.choice([-1, 1]))
+                buf = wire.encode_sensors(o, server)
+                if rng.random() < 0.3:  # one bit flipped, anywhere
+                    b = bytearray(buf)
+                    b[int(rng.integers(len(b)))] ^= 1 << int(rng.integers(8))
+                    buf = bytes(b)
+                elif rng.random() < 0.05:
+                    buf = buf[:int(rng.integers(len(buf)))] if rng.random() < 0.5 else buf + b"\0" * 24
+                cases.append((buf, o.follower if rng.random() < 0.95 else (o.follower + 1) % 5, due))
+        u = -4.0 * (world.positions - world.leader_positions_true().mean(axis=0)) - 3.0 * world.velocities
+        world.step_plant(u)
+    fast_taken = whole = 0
+    reasons = set()
+    for buf, i, due in cases:
+        def python():
+            fields = wire.read_sensors(buf, reader, limits=lim, follower=i)
+            wire.check_step(fields[1], due, "sensors")
+            return fields
+
+        slow, fields = _verdict(python)
+        spec, bounds, rows = wire.sensors_spec(lim, i)
+        out = np.full((rows, 3), np.nan)
+        fast = kernels["read_sensors"](buf, due, spec, bounds, out)[0] >= 0
+        via, got = _verdict(lambda: codecs[i].read_sensors(buf, due))
+        assert via == slow, (buf, i, due)
+        if fast:
+            assert slow == "ok", (buf, i, due)
+            fast_taken += 1
+        if slow == "ok":
+            assert _same_sensors(got, fields), (buf, i, due)
+            if buf[20] == 40:  # a whole (untrimmed) LOCAL_POSITION_NED frame: the kernel's to take
+                whole += 1
+                assert fast, (buf, i, due)
+        reasons.add(slow)
+    assert fast_taken == whole > 500 and len(cases) - fast_taken > 500  # both outcomes well represented
+    assert {"ok", "out_of_bounds", "nonfinite", "wrong_time", "past_end", "stale_step", "future_step",
+            "wrong_follower", "malformed", "truncated", "undecodable"} <= reasons
+
+
+@pytest.mark.parametrize("compiled", [True, False], ids=["compiled", "plain"])
+def test_the_followers_compiled_estimate_reader_accepts_exactly_what_the_python_readers_accept(compiled):
+    """protocol.wire_kernels.read_estimate (a follower's reader of a G^f neighbour's ESTIMATE, in
+    wire.FollowerCodec) against wire.read_estimate with the key's sender, check_step of the exchange due
+    and check_estimate_values, on estimates of other senders, steps, exchanges, degrees, numbers at and past
+    the arena's bound, NaN and infinities, HELLOs, truncations and single-bit corruptions: it accepts exactly
+    what they accept, writes the same numbers into the row it is given, and nothing where it refuses."""
+    from protocol.limits import WireLimits
+
+    sc = load_scenario("paper-tuned")
+    lim = WireLimits.from_scenario(sc)
+    box = lim.position_m
+    codec = wire.FollowerCodec(_follower_kernels(compiled), limits=lim, follower=0,
+                               endpoint=wire.MavlinkEndpoint(system=1, component=wire.ONBOARD_COMPONENT))
+    rng = np.random.default_rng(19)
+    odd = [box, -box, float(np.nextafter(box, np.inf)), -1e308, np.nan, np.inf, -np.inf, -0.0]
+    per, last = lim.substeps, lim.steps * lim.substeps + lim.substeps - 1
+    accepted = 0
+    reasons = set()
+    for n in range(3000):
+        j = int(rng.integers(5))
+        step = int(rng.choice([rng.integers(lim.steps), lim.steps, lim.steps + 1, 2 ** 32 - 1]))
+        due = step * per if rng.random() < 0.7 else int(rng.integers(last + 2))
+        f = rng.uniform(-1.0, 1.0, size=6) * box
+        if rng.random() < 0.3:
+            f[rng.integers(6)] = odd[rng.integers(len(odd))]
+        sender = j if rng.random() < 0.9 else (j + 1) % 5
+        degree = lim.degrees[sender] if rng.random() < 0.9 else lim.degrees[sender] + 1
+        msg = ConsensusMessage(follower=sender, step=step, estimate=f[:3], drift=f[3:], degree=degree)
+        buf = wire.encode_estimate(msg, 0 if rng.random() < 0.9 else 1)
+        if rng.random() < 0.2:
+            b = bytearray(buf)
+            b[int(rng.integers(len(b)))] ^= 1 << int(rng.integers(8))
+            buf = bytes(b)
+        elif rng.random() < 0.05:
+            buf = wire.encode_hello(j, [0, 1]) if rng.random() < 0.5 else buf[:int(rng.integers(len(buf)))]
+
+        def python():
+            _, k, ex, deg, numbers = wire.read_estimate(buf, sender=j)
+            wire.check_step(k * per + ex, due, "estimate", last)
+            wire.check_estimate_values(lim, j, k, ex, deg, numbers)
+            return deg, numbers
+
+        slow, fields = _verdict(python)
+        received = (np.full((2, 3), 7.0), np.full((2, 3), 7.0), np.full(2, 7.0))
+        r = int(rng.integers(2))
+        fast = codec.accept_estimate(buf, j, due, received, r)
+        assert fast == (slow == "ok"), (buf, j, due)
+        want = [np.full((2, 3), 7.0), np.full((2, 3), 7.0), np.full(2, 7.0)]
+        if fast:
+            accepted += 1
+            deg, numbers = fields
+            want[0][r], want[1][r], want[2][r] = numbers[:3], numbers[3:], deg
+        assert all(a.tobytes() == b.tobytes() for a, b in zip(received, want)), (buf, j, due)
+        reasons.add(slow)
+    assert 500 < accepted < 2500
+    assert {"ok", "out_of_bounds", "nonfinite", "wrong_degree", "past_end", "stale_step", "future_step",
+            "wrong_follower", "wrong_kind", "truncated", "bad_magic", "bad_version"} <= reasons
+
+
+@pytest.mark.parametrize("compiled", [True, False], ids=["compiled", "plain"])
+def test_the_followers_compiled_setpoint_is_encode_setpoint_byte_for_byte(compiled):
+    """protocol.wire_kernels.encode_setpoint (in wire.FollowerCodec) writes wire.encode_setpoint's bytes (which
+    test_every_setpoint_packs_as_a_freshly_built_pymavlink_message holds to pymavlink) for any endpoint,
+    sequence number, time and acceleration, zeros, float32's edges and subnormals included; what encode_setpoint
+    refuses (not finite, beyond float32) it refuses alike; a signing endpoint's frames are pymavlink's."""
+    from protocol.limits import WireLimits
+
+    lim = WireLimits.from_scenario(load_scenario("paper-tuned"))
+    kernels = _follower_kernels(compiled)
+    rng = np.random.default_rng(20)
+    f32max = float(np.finfo(np.float32).max)
+    specials = [np.zeros(3), np.array([0.0, -0.0, 1e-45]), np.array([3.4e38, -3.4e38, 1e-300]),
+                np.array([f32max, -f32max, 5e-324]), np.array([3.4028235677973362e38, 1.0, -1.0])]
+    refused = [np.array([np.nan, 0.0, 0.0]), np.array([0.0, np.inf, 0.0]), np.array([0.0, 0.0, 3.5e38]),
+               np.array([-1e300, 0.0, 0.0]), np.array([3.4028235677973366e38, 0.0, 0.0])]
+    for system, component, seq in ((3, wire.ONBOARD_COMPONENT, 0), (1, 1, 255), (250, 191, 17), (255, 0, 128)):
+        ep = wire.MavlinkEndpoint(system=system, component=component)
+        ep.mav.seq = seq
+        for i in range(5):
+            codec = wire.FollowerCodec(kernels, limits=lim, follower=i, endpoint=ep)
+            for n in range(60):
+                t = float(rng.choice([0.0, rng.uniform(0.0, 5e6), 4294967.2955, 0.0005, 0.0015]))
+                u = specials[n] if n < len(specials) else rng.normal(size=3) * 10.0 ** rng.integers(-3, 4)
+                assert codec.encode_setpoint(t, u) == wire.encode_setpoint(ep, follower=i, t=t, accel=u.tolist())
+            for u in refused:
+                with pytest.raises((ValueError, OverflowError)) as err, np.errstate(over="ignore"):
+                    codec.encode_setpoint(1.0, u)  # (the plain function's float32 cast warns of the overflow)
+                with pytest.raises(type(err.value)):
+                    wire.encode_setpoint(ep, follower=i, t=1.0, accel=u.tolist())
+    signed = wire.MavlinkEndpoint(system=2, component=wire.ONBOARD_COMPONENT)
+    signed.mav.signing.secret_key = bytes(range(32))
+    signed.mav.signing.sign_outgoing = True
+    signed.mav.signing.link_id = 1
+    signed.mav.signing.timestamp = 1000
+    buf = wire.FollowerCodec(kernels, limits=lim, follower=1, endpoint=signed).encode_setpoint(0.25, np.ones(3))
+    assert buf[2] & 0x01 and signed.mav.signing.timestamp > 1000  # pymavlink signed it
