@@ -7,6 +7,7 @@ cycle a reader has to untangle).
 from __future__ import annotations
 
 import ast
+from functools import cache
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -37,6 +38,7 @@ def _imports(path: Path, known: set[str]) -> set[str]:
     return {m for m in out if m in known}
 
 
+@cache  # the tree does not change during a test session: parsed once for every rule
 def _graph() -> dict[str, set[str]]:
     mods = _modules()
     known = set(mods)

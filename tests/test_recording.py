@@ -323,6 +323,7 @@ def test_every_engine_logs_the_same_entity_tree(engine_runs):
     assert edges <= trees["inprocess"]  # the per-edge consensus errors, in-process too
 
 
+@pytest.mark.slow
 def test_the_merged_recording_is_compacted(engine_runs):
     text = recording_stats(engine_runs["processes"])
     bound = int(re.search(r"theoretical lower bound:\s*([\d\s]+?) chunks", text)[1].replace(" ", ""))
