@@ -357,10 +357,9 @@ class FollowerProcess:
                 on_step(k, t, FollowerObservation(follower=me, step=k, t=t, position=pos, velocity=vel,
                                                   detections=det, leader_positions=lp, leader_velocities=lv),
                         ctrl.status(), ctrl.report())
-            if k >= steps:
-                mark("other")
-                return self.answered
             mark("other")
+            if k >= steps:
+                return self.answered
             buf = self._recv(sub_sensors)
 
     def report(self, error: str | None) -> ProcessReport:
