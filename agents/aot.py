@@ -19,10 +19,12 @@ from agents.jit import AOT_FOLDER, MODULE, export_name
 __all__ = ["EXPORTS", "build", "ensure"]
 
 EXPORTS = (
-    ("agents.follower", "all_finite"),
-    ("agents.follower", "all_finite_rows"),
-    ("agents.follower", "physical_step"),
-    ("agents.consensus", "consensus_step"),
+    ("agents.follower", "sense_step"),
+    ("agents.follower", "prepare_step"),
+    ("agents.follower", "command_step"),
+    ("agents.consensus", "exchange_step"),
+    ("agents.consensus", "message_drift"),
+    ("agents.lockstep", "lockstep_period"),
     ("agents.leader_filter", "mean_rows"),
     ("agents.leader_filter", "filter_start"),
     ("agents.leader_filter", "differentiated_average"),
@@ -39,8 +41,8 @@ def _signatures() -> dict:
     import numba
     from numba import types as nt
 
-    from agents.consensus import CONSENSUS, EDGE
-    from agents.follower import PHYSICAL
+    from agents.consensus import CONSENSUS, EDGE, ESTIMATOR
+    from agents.follower import PHYSICAL, TICK
     from agents.leader_filter import COMPLEMENTARY, DIFFERENTIATOR
 
     f8 = nt.float64
@@ -54,19 +56,26 @@ def _signatures() -> dict:
     buf = nt.Bytes(u8, 1, "C", readonly=True)  # a Zenoh payload's bytes
     v3 = nt.UniTuple(f8, 3)
     averages = nt.UniTuple(v3, 2)
+    c2 = nt.Array(f8, 2, "C")
+    tick, est, layer = recs(TICK), recs(ESTIMATOR), recs(PHYSICAL)
+    td, cf, edges, cgains = recs(DIFFERENTIATOR), recs(COMPLEMENTARY), recs(EDGE), recs(CONSENSUS)
+    frame = nt.Array(u8, 1, "C")
     return {
-        "all_finite": nt.boolean(a1, a1, a2),
-        "all_finite_rows": nt.boolean(a2, a2),
-        "physical_step": nt.none(nt.int64, f8, a1, a1, a1, a1, a2, recs(PHYSICAL), a1),
-        "consensus_step": nt.Tuple((f8, f8, f8, nt.int64, f8))(f8, a1, a1, a2, a2, a1, recs(EDGE), nt.boolean,
-                                                               recs(CONSENSUS)),
+        "sense_step": i8(i8, f8, a1, a1, a2, tick, a2),
+        "prepare_step": i8(i8, f8, a2, a2, tick, est, i8, td, cf, a1, a1, f8, f8),
+        "command_step": nt.boolean(tick, est, layer, a2, a1),
+        "exchange_step": nt.none(f8, est, a2, a2, a1, edges, cgains),
+        "message_drift": nt.none(est, a1, a1, f8, f8),
+        "lockstep_period": nt.UniTuple(i8, 4)(buf, i8, ai8, a1, c2, buf, nt.Array(i8, 2, "A"), f8, a2, a2, a1, tick, est,
+                                              edges, cgains, layer, a2, a1, i8, td, cf, a1, a1, f8, f8, ai8, ai8, ai8,
+                                              ai8, frame),
         "mean_rows": v3(a1),
         "filter_start": averages(a2, a2, a1, a1, nt.boolean),
         "differentiated_average": averages(a2, a2, a1, a1, recs(DIFFERENTIATOR)),
         "complementary_average": averages(a2, a2, a1, a1, recs(COMPLEMENTARY)),
-        "read_sensors": nt.Tuple((i8,) * 6 + (f8, f8))(buf, i8, ai8, a1, nt.Array(f8, 2, "C")),
+        "read_sensors": nt.Tuple((i8,) * 6 + (f8, f8))(buf, i8, ai8, a1, c2),
         "read_estimate": nt.boolean(buf, i8, ai8, f8, a2, a2, a1, i8),
-        "encode_setpoint": i8(a1, i8, i8, i8, i8, i8, ai8, nt.Array(u8, 1, "C")),
+        "encode_setpoint": i8(a1, i8, i8, i8, i8, i8, ai8, frame),
     }
 
 

@@ -34,8 +34,8 @@ from agents.funnels import (FUNNEL, barrier_flow, consensus_funnel, exponential_
 from agents.jit import kernel, record, records
 from protocol.messages import ConsensusMessage
 
-__all__ = ["ConsensusEstimator", "CONSENSUS", "EDGE", "consensus_gains", "node_drift", "solve_edge_barrier", "EDGE_TOL",
-           "consensus_step", "edge_flow", "estimate_rate"]
+__all__ = ["ConsensusEstimator", "CONSENSUS", "EDGE", "ESTIMATOR", "consensus_gains", "node_drift", "solve_edge_barrier",
+           "EDGE_TOL", "consensus_step", "edge_flow", "estimate_rate", "exchange_step", "message_drift"]
 
 _NEWTON_ITERATIONS = 40  # worst case; from last step's root Newton takes 3 (sometimes 4) iterations
 _START_LIMIT = 0.999  # the warm start is clipped to [-0.999, 0.999]: atanh and 1/(1 - xi^2) stay finite there
@@ -61,6 +61,16 @@ EDGE = np.dtype([
     ("ratio", "f8"),  # |p_i^d - p_j^d| / rho_ij at the last sample
 ], align=True)
 """One element (edge, axis) of a follower's consensus funnels."""
+
+ESTIMATOR = np.dtype([
+    ("p", "f8", (3,)),  # p_i^d [m; world], advanced in place by each exchange
+    ("drift", "f8", (3,)),  # D_i of the last message [m]
+    ("last_ratio_max", "f8"),  # max |p_i^d - p_j^d| / rho_ij at the last sample (0 before the first)
+    ("worst_ratio", "f8"),  # the largest of those so far (after the first sample)
+    ("breaches", "i8"),  # consensus funnel breaches (each re-sized from the current error)
+    ("initialised", "?"),  # the funnels are sized (at the first exchange)
+], align=True)
+"""A follower's estimator state between exchanges."""
 
 
 def consensus_gains(cyber, numerics, h: float) -> np.ndarray:
@@ -202,6 +212,36 @@ def consensus_step(t, p, drift, nb_estimate, nb_drift, nb_degree, edges, initial
     return p[0] + drift[0] - s0, p[1] + drift[1] - s1, p[2] + drift[2] - s2, breaches, rmax
 
 
+_node_drift = kernel(node_drift)  # the equation as written above, compiled for the kernels below
+
+
+@kernel
+def message_drift(state, z, zdot, h: float, decay: float) -> None:
+    """D_i of this step's message (:func:`node_drift` from p_i^d and z_i, z_dot_i (3,)) into ``state``
+    (an :data:`ESTIMATOR` record)."""
+    s = state[0]
+    d = _node_drift(s.p, z, zdot, h, decay)
+    s.drift[0], s.drift[1], s.drift[2] = d
+
+
+@kernel
+def exchange_step(t, state, nb_estimate, nb_drift, nb_degree, edges, gains) -> None:
+    """Eq. (2) over one exchange on the :data:`ESTIMATOR` record ``state``, in place (:func:`consensus_step`
+    from its p_i^d and D_i): p_i^d advanced, the breaches and ratios counted. With no edge there are no
+    funnels to size: never initialised."""
+    s = state[0]
+    p0, p1, p2, breaches, rmax = consensus_step(t, s.p, s.drift, nb_estimate, nb_drift, nb_degree, edges,
+                                                s.initialised, gains)
+    if nb_degree.shape[0] > 0:
+        if s.initialised:
+            s.breaches += breaches
+            w = s.worst_ratio
+            s.worst_ratio = rmax if rmax > w else w  # Python's max(w, rmax): NaN never replaces w
+            s.last_ratio_max = rmax
+        s.initialised = True
+    s.p[0], s.p[1], s.p[2] = p0, p1, p2
+
+
 class ConsensusEstimator:
     """Follower i's estimator (2) with its consensus funnels rho_ij.
 
@@ -220,16 +260,11 @@ class ConsensusEstimator:
         self.gains = consensus_gains(cyber, numerics, dt)
         self._h, self._drift_decay = dt, math.expm1(-cyber.k_r * dt)  # node_drift's, as Python floats
         d = len(self.neighbors)
-        self._p = np.zeros(3)  # replaced on update, never written in place (the follower keeps p(t_k))
-        self._drift = np.zeros(3)
+        self.state = records(ESTIMATOR)
+        """p_i^d, D_i and the counters (:data:`ESTIMATOR`), advanced in place by the compiled kernels."""
+        self._s = self.state.view(np.ndarray)[0]  # a plain record: reading a recarray's costs ~5 us
         self._edges = records(EDGE, 3 * d)
         self._edges["sign"] = [1.0 if follower < j else -1.0 for j in self.neighbors for _ in range(3)]
-        self.last_ratio_max = 0.0
-        """max of ``last_ratio`` (0 before the first sample, or with no edges)."""
-        self.initialised = False
-        self.breaches = 0
-        self.worst_ratio = 0.0
-        """max |xi_ij| seen at a sample so far (after the first)."""
         self._nb_estimate = np.zeros((d, 3))
         self._nb_drift = np.zeros((d, 3))
         self._nb_degree = np.zeros(d)
@@ -240,7 +275,27 @@ class ConsensusEstimator:
     @property
     def estimate(self) -> np.ndarray:
         """p_i^d, (3,) [m; world]."""
-        return self._p.copy()
+        return self._s["p"].copy()
+
+    @property
+    def initialised(self) -> bool:
+        """Whether the funnels are sized (at the first exchange)."""
+        return bool(self._s["initialised"])
+
+    @property
+    def breaches(self) -> int:
+        """Consensus funnel breaches so far."""
+        return int(self._s["breaches"])
+
+    @property
+    def worst_ratio(self) -> float:
+        """max |xi_ij| seen at a sample so far (after the first)."""
+        return float(self._s["worst_ratio"])
+
+    @property
+    def last_ratio_max(self) -> float:
+        """max of ``last_ratio`` (0 before the first sample, or with no edges)."""
+        return float(self._s["last_ratio_max"])
 
     @property
     def last_ratio(self) -> np.ndarray:
@@ -250,8 +305,8 @@ class ConsensusEstimator:
     # -- estimator -------------------------------------------------------------------
     def reset(self, estimate) -> None:
         """p_i^d(0); the funnels are sized at the first exchange, from the neighbours' p_j^d(0)."""
-        self._p = np.array(estimate, dtype=np.float64).reshape(3)
-        self.initialised = False
+        self._s["p"] = np.asarray(estimate, dtype=np.float64).reshape(3)
+        self._s["initialised"] = False
 
     def funnel(self, t):
         """rho_ij(t), shape (deg, 3)."""
@@ -266,10 +321,11 @@ class ConsensusEstimator:
         return self._message(step, z, zdot)
 
     def _message(self, step: int, z, zdot) -> ConsensusMessage:
-        """:meth:`message` with z, zdot as 3-sequences of floats."""
-        self._drift = drift = np.array(node_drift(self._p.tolist(), z, zdot, self._h, self._drift_decay),
-                                       dtype=np.float64)
-        return ConsensusMessage(follower=self.follower, step=step, estimate=self._p, drift=drift,
+        """:meth:`message` with z, zdot as (3,) arrays or 3-sequences of floats."""
+        message_drift(self.state, np.asarray(z, dtype=np.float64), np.asarray(zdot, dtype=np.float64), self._h,
+                      self._drift_decay)
+        s = self._s
+        return ConsensusMessage(follower=self.follower, step=step, estimate=s["p"].copy(), drift=s["drift"].copy(),
                                 degree=len(self.neighbors))
 
     def update(self, t: float, received: list[ConsensusMessage]) -> np.ndarray:
@@ -284,13 +340,4 @@ class ConsensusEstimator:
 
     def _update_arrays(self, t: float) -> None:
         """:meth:`update` from the neighbours' messages already in ``_nb_estimate``, ``_nb_drift``, ``_nb_degree``."""
-        p0, p1, p2, breaches, rmax = consensus_step(t, self._p, self._drift, self._nb_estimate, self._nb_drift,
-                                                    self._nb_degree, self._edges, self.initialised, self.gains)
-        if self.neighbors:  # with no edge there are no funnels to size: never initialised
-            if self.initialised:
-                self.breaches += breaches
-                w = self.worst_ratio
-                self.worst_ratio = rmax if rmax > w else w  # Python's max(w, rmax): NaN never replaces w
-                self.last_ratio_max = rmax
-            self.initialised = True
-        self._p = np.array((p0, p1, p2), dtype=np.float64)
+        exchange_step(t, self.state, self._nb_estimate, self._nb_drift, self._nb_degree, self._edges, self.gains)

@@ -11,21 +11,23 @@ same source as plain Python (tests/test_engines.py compares the two).
 
 from __future__ import annotations
 
-import copy
 import math
 
 import numpy as np
 
-from agents.consensus import ConsensusEstimator, consensus_step
+from agents.consensus import ESTIMATOR, ConsensusEstimator, exchange_step, node_drift
 from agents.funnels import exponential_funnel, funnel_decay, initial_funnel, recovered_funnel, transformed_distance
 from agents.jit import kernel, records
-from agents.leader_filter import leader_average, make_leader_filter
+from agents.leader_filter import (ComplementaryFilter, TrackingDifferentiator, complementary_average,
+                                  differentiated_average, filter_start, make_leader_filter, mean_rows)
+from agents.leader_filter import COMPLEMENTARY as COMPLEMENTARY_RECORD, DIFFERENTIATOR as DIFFERENTIATOR_RECORD
 from agents.tracking import (TRACKING, distance_funnel_step, end_of_hold_command, reference_velocity,
                              repulsive_velocity, tracking_gains, unit)
 from protocol.messages import ConsensusMessage, FollowerStatus
 
-__all__ = ["Follower", "FollowerStatus", "PHYSICAL", "PHYSICAL_STATE", "N_OUT", "physical_step", "all_finite",
-           "all_finite_rows"]
+__all__ = ["Follower", "FollowerStatus", "PHYSICAL", "PHYSICAL_STATE", "TICK", "N_OUT", "physical_step", "all_finite",
+           "all_finite_rows", "sense_step", "prepare_step", "command_step", "RAW", "DIFFERENTIATOR", "COMPLEMENTARY",
+           "SENSED", "REJECTED", "FIRST_REJECTED"]
 
 PHYSICAL_STATE = np.dtype([
     ("rho_d", "f8"),  # rho_i^d over the coming step [m] (eq. 9)
@@ -47,7 +49,7 @@ PHYSICAL = np.dtype([("gains", TRACKING), ("state", PHYSICAL_STATE)], align=True
 call from Python pays ~0.2 us per record it is given)."""
 
 # what a sample reports (physical_step's ``out``, (10,)): u (3), e_d, rho_d, e_v, rho_v, v_col (3)
-_O_U, _O_E_D, _O_RHO_D, _O_E_V, _O_RHO_V, _O_VCOL = 0, 3, 4, 5, 6, 7
+O_U, O_E_D, O_RHO_D, O_E_V, O_RHO_V, O_VCOL = 0, 3, 4, 5, 6, 7
 N_OUT = 10
 
 
@@ -140,16 +142,120 @@ def physical_step(step, t, pd, pn, pos, vel, det, layer, out) -> None:
     out[0] = u[0]
     out[1] = u[1]
     out[2] = u[2]
-    out[_O_E_D] = e_d
-    out[_O_RHO_D] = rho_d
-    out[_O_E_V] = e_v
-    out[_O_RHO_V] = rho_v
-    out[_O_VCOL] = v_col[0]
-    out[_O_VCOL + 1] = v_col[1]
-    out[_O_VCOL + 2] = v_col[2]
+    out[O_E_D] = e_d
+    out[O_RHO_D] = rho_d
+    out[O_E_V] = e_v
+    out[O_RHO_V] = rho_v
+    out[O_VCOL] = v_col[0]
+    out[O_VCOL + 1] = v_col[1]
+    out[O_VCOL + 2] = v_col[2]
     # (e_d^T v_col summed left to right: numpy's BLAS dot may fuse or reorder, so this differs by rounding)
     s.rho_d = distance_funnel_step(rho_d, eps_d, unit_d, v_col, g)
 
+
+TICK = np.dtype([
+    ("pd_k", "f8", (3,)),  # p_i^d(t_k) of the prepared step: its message's estimate, eq. (7)'s p_i^d [m]
+    ("z", "f8", (3,)),  # z_i(t_k) of the prepared step [m] ...
+    ("zdot", "f8", (3,)),  # ... and z_dot_i [m/s]
+    ("status_pd", "f8", (3,)),  # p_i^d(t_k) and z_i(t_k) of the last command, for its status
+    ("status_z", "f8", (3,)),
+    ("t_cyber", "f8"),  # t_k of the prepared step [s]
+    ("sensed_t", "f8"),  # t_k of the last sample [s]
+    ("sensed_step", "i8"),  # the last sample's step (-1: none)
+    ("prepared", "i8"),  # the step of the last prepare (-1: none)
+    ("n_det", "i8"),  # detections in the last good sample (rows 2.. of the follower's ``sensed``)
+    ("rejected", "i8"),  # rejected observations (own state or leaders not finite)
+    ("leaders_seen", "?"),  # a finite leader observation came
+], align=True)
+"""A follower's tick between the driver's calls (agents/driver.py): what sense and prepare left for command."""
+
+RAW, DIFFERENTIATOR, COMPLEMENTARY = 0, 1, 2
+"""The leader filter (Remark 2): none (the raw average), the tracking differentiator, the complementary filter."""
+
+SENSED, REJECTED, FIRST_REJECTED = 0, 1, 2
+"""What :func:`sense_step` and :func:`prepare_step` return: taken; not finite (counted, the last good sample
+kept); not finite and nothing good before (the follower cannot go on)."""
+
+
+@kernel
+def sense_step(step, t, pos, vel, det, tick, sensed) -> int:
+    """Follower.sense: own position, velocity (3,) and detections (K, 3) into rows 0, 1, 2.. of ``sensed``
+    if they are finite (and fit), else counted in ``tick`` (:data:`TICK`) and the last good sample kept."""
+    s = tick[0]
+    code = SENSED
+    n = det.shape[0]
+    if all_finite(pos, vel, det) and n + 2 <= sensed.shape[0]:
+        for m in range(3):
+            sensed[0, m] = pos[m]
+            sensed[1, m] = vel[m]
+        for r in range(n):
+            for m in range(3):
+                sensed[2 + r, m] = det[r, m]
+        s.n_det = n
+    else:
+        s.rejected += 1
+        code = FIRST_REJECTED if s.sensed_step < 0 else REJECTED
+    s.sensed_step = step
+    s.sensed_t = t
+    return code
+
+
+@kernel
+def prepare_step(step, t, lp, lv, tick, estimator, kind, td_gains, cf_gains, x1, x2, h, drift_decay) -> int:
+    """Follower.prepare: z_i, z_dot_i of step k from the observed leaders ``lp``, ``lv`` (L, 3) (their mean, or
+    the ``kind`` of leader filter's step on its flat state ``x1``, ``x2`` (3 L,), started at step 0), and the
+    message's D_i (:func:`agents.consensus.node_drift`) into ``estimator`` (:data:`ESTIMATOR`; p_i^d(0) = z_i at
+    step 0). Leaders not finite (or not the filter's count) are counted in ``tick`` and the last z_i kept."""
+    s = tick[0]
+    code = SENSED
+    if all_finite_rows(lp, lv) and (kind == RAW or 3 * lp.shape[0] == x1.shape[0] == x2.shape[0]):
+        if kind == RAW:
+            zi, zdi = mean_rows(lp.ravel()), mean_rows(lv.ravel())
+        elif step == 0:
+            zi, zdi = filter_start(lp, lv, x1, x2, td_gains[0].measured if kind == DIFFERENTIATOR
+                                   else cf_gains[0].measured)
+        elif kind == DIFFERENTIATOR:
+            zi, zdi = differentiated_average(lp, lv, x1, x2, td_gains)
+        else:
+            zi, zdi = complementary_average(lp, lv, x1, x2, cf_gains)
+        s.z[0], s.z[1], s.z[2] = zi
+        s.zdot[0], s.zdot[1], s.zdot[2] = zdi
+        s.leaders_seen = True
+    else:
+        s.rejected += 1
+        if not s.leaders_seen:
+            return FIRST_REJECTED
+        code = REJECTED
+    s.prepared = step
+    s.t_cyber = t
+    e = estimator[0]
+    if step == 0:  # p_i^d(0) = z_i(0); the funnels are sized at the first exchange
+        for m in range(3):
+            e.p[m] = s.z[m]
+        e.initialised = False
+    for m in range(3):
+        s.pd_k[m] = e.p[m]
+    d = _node_drift(e.p, s.z, s.zdot, h, drift_decay)
+    e.drift[0], e.drift[1], e.drift[2] = d
+    return code
+
+
+@kernel
+def command_step(tick, estimator, layer, sensed, out) -> bool:
+    """Follower.command: :func:`physical_step` at the last sample (``sensed``'s rows) from p_i^d(t_k) and the
+    exchange's p_i^d(t_k + h) (``estimator``'s); False (nothing done) unless sense and prepare were of one step."""
+    s = tick[0]
+    if s.sensed_step != s.prepared:
+        return False
+    physical_step(s.sensed_step, s.sensed_t, s.pd_k, estimator[0].p, sensed[0], sensed[1], sensed[2:2 + s.n_det],
+                  layer, out)
+    for m in range(3):
+        s.status_pd[m] = s.pd_k[m]
+        s.status_z[m] = s.z[m]
+    return True
+
+
+_node_drift = kernel(node_drift)  # the equation as written in agents/consensus.py, compiled for prepare_step
 
 _kernels_loaded = False
 
@@ -163,18 +269,15 @@ def _load_kernels(f) -> None:
     global _kernels_loaded
     if _kernels_loaded:
         return
-    z3 = np.zeros(3)
-    all_finite(z3, z3, np.zeros((0, 3)))
-    physical_step(0, 0.0, np.ones(3), z3, z3, z3, np.ones((1, 3)), f._layer.copy(), np.zeros(N_OUT))
-    est = f.estimator
-    d = len(est.neighbors)
-    consensus_step(0.0, z3, z3, np.zeros((d, 3)), np.zeros((d, 3)), np.ones(d), est._edges.copy(), False, est.gains)
-    rows = np.zeros((1, 3))
-    all_finite_rows(rows, rows)
-    if f.filter is not None:
-        scratch = copy.copy(f.filter)
-        scratch.reset(rows, rows)
-        scratch.average(rows, rows)
+    z3, rows = np.zeros(3), np.zeros((1, 3))
+    tick, est, sensed = f._tick.copy(), f.estimator.state.copy(), f._sensed.copy()
+    sense_step(0, 0.0, z3, z3, np.zeros((0, 3)), tick, sensed)
+    prepare_step(0, 0.0, rows, rows, tick, est, f._kind, f._td_gains, f._cf_gains, f._x1.copy(), f._x2.copy(),
+                 1.0, 0.0)
+    e = f.estimator
+    d = len(e.neighbors)
+    exchange_step(0.0, est, np.zeros((d, 3)), np.zeros((d, 3)), np.ones(d), e._edges.copy(), e.gains)
+    command_step(tick, est, f._layer.copy(), sensed, np.zeros(N_OUT))
     _kernels_loaded = True
 
 
@@ -182,10 +285,11 @@ class Follower:
     """Follower ``follower`` of ``scenario``: the whole per-agent controller.
 
     The step surface of agents/driver.py (``sense``, ``prepare``, ``exchange``, ``command``,
-    ``status``, ``status_values``, ``report``). The step's arithmetic runs in compiled kernels
-    (agents.jit) over the record ``_layer`` (:data:`PHYSICAL`: the gains, built once from the
-    scenario, and the state) and the estimator's; the methods
-    only move numbers in and out.
+    ``status``, ``status_values``, ``report``): each method one compiled kernel (agents.jit) over the
+    follower's records, which hold all of its state: ``_tick`` (:data:`TICK`), the estimator's
+    (:data:`agents.consensus.ESTIMATOR` and its edges), ``_layer`` (:data:`PHYSICAL`: the gains, built once
+    from the scenario, and the state), the leader filter's ``_x1``, ``_x2`` and the last good sample
+    ``_sensed``; the methods only move numbers in and out. agents/lockstep.py runs the same kernels in one call.
     """
 
     def __init__(self, *, scenario, follower: int):
@@ -199,37 +303,44 @@ class Follower:
             dt=self.h,
             numerics=sc.numerics,
         )
-        self.filter = make_leader_filter(sc.sensing, self.h)
+        self.filter = filt = make_leader_filter(sc.sensing, self.h)
+        self._kind = {TrackingDifferentiator: DIFFERENTIATOR, ComplementaryFilter: COMPLEMENTARY}.get(type(filt), RAW)
+        self._td_gains = filt.gains if self._kind == DIFFERENTIATOR else records(DIFFERENTIATOR_RECORD)
+        self._cf_gains = filt.gains if self._kind == COMPLEMENTARY else records(COMPLEMENTARY_RECORD)
+        observed = 3 * len(sc.leader_sets[follower])
+        self._x1, self._x2 = np.zeros(observed), np.zeros(observed)  # the filter's state, leader-major
+        if filt is not None:
+            filt.x1, filt.x2 = self._x1, self._x2
         self.received = self.estimator.received
-        self.prepared = -1
-        """The step of the last :meth:`prepare` (-1: none)."""
-        self._sensed_step = -1
-        self._sensed_t = 0.0
-        self._t_cyber = 0.0
-        self._leaders_seen = False
-        self.estimate_k = np.zeros(3)
-        self._status_pd = self.estimate_k  # p_i^d(t_k) and z_i(t_k) of the last command, for its status
-        self._status_z = [0.0, 0.0, 0.0]
-        self._pd_k = np.zeros(3)
-        self._z = [0.0, 0.0, 0.0]
-        self._zdot = [0.0, 0.0, 0.0]
-        self._pos = self._vel = np.zeros(3)
-        self._det = np.zeros((0, 3))
-        self.counters = {"rejected_observations": 0}
+        self._tick = records(TICK)
+        self._t = self._tick.view(np.ndarray)[0]  # a plain record: reading a recarray's costs ~5 us
+        self._t["sensed_step"] = self._t["prepared"] = -1
+        self._sensed = np.zeros((2 + max(sc.team.followers + sc.team.leaders - 1, 0), 3))
         self._layer = records(PHYSICAL)
         self._layer["gains"] = tracking_gains(sc)
         self._state = self._layer.view(np.ndarray)["state"]  # a view: reading a recarray's record costs ~5 us
         self._out = np.zeros(N_OUT)
         _load_kernels(self)
 
+    @property
+    def prepared(self) -> int:
+        """The step of the last :meth:`prepare` (-1: none)."""
+        return int(self._t["prepared"])
+
+    @property
+    def estimate_k(self) -> np.ndarray:
+        """p_i^d(t_k) of the prepared step (3,) [m]."""
+        return self._t["pd_k"].copy()
+
     # -- counters, with the estimator's -----------------------------------------------
     def report(self) -> dict:
         s = dict(zip(PHYSICAL_STATE.names, self._state.item()))  # Python numbers, one call
-        est = self.estimator
+        e = dict(zip(ESTIMATOR.names, self.estimator.state.view(np.ndarray).item()))
         return {"distance_breaches": s["distance_breaches"], "velocity_breaches": s["velocity_breaches"],
-                "contacts": s["contacts"], "nonfinite_commands": s["nonfinite_commands"], **self.counters,
-                "consensus_breaches": est.breaches, "worst_consensus_ratio": est.worst_ratio,
-                "worst_distance_ratio": s["peak_d"], "worst_velocity_ratio": s["peak_v"]}
+                "contacts": s["contacts"], "nonfinite_commands": s["nonfinite_commands"],
+                "rejected_observations": int(self._t["rejected"]), "consensus_breaches": e["breaches"],
+                "worst_consensus_ratio": e["worst_ratio"], "worst_distance_ratio": s["peak_d"],
+                "worst_velocity_ratio": s["peak_v"]}
 
     # -- tick ------------------------------------------------------------------------
     def sense(self, step: int, t: float, position: np.ndarray, velocity: np.ndarray,
@@ -239,14 +350,10 @@ class Follower:
         A sample that is not finite must not reach the controller: the last good one is kept
         and the rejection counted.
         """
-        if all_finite(position, velocity, detections):
-            self._pos, self._vel, self._det = position, velocity, detections
-        else:
-            self.counters["rejected_observations"] += 1
-            if self._sensed_step < 0:
-                raise ValueError(f"follower {self.i}: first observation is not finite")
-        self._sensed_step = step
-        self._sensed_t = t
+        if detections.shape[0] + 2 > self._sensed.shape[0]:
+            self._sensed = np.concatenate((self._sensed, np.zeros((detections.shape[0] + 2 - len(self._sensed), 3))))
+        if sense_step(step, t, position, velocity, detections, self._tick, self._sensed) == FIRST_REJECTED:
+            raise ValueError(f"follower {self.i}: first observation is not finite")
 
     cyber_ahead = True
     """The message of step k depends on the observed leaders and this follower's estimate only
@@ -257,27 +364,25 @@ class Follower:
                 leader_velocities: np.ndarray) -> ConsensusMessage:
         """The cyber layer's inputs of step k (the observed leaders, (L, 3) each); its message (eq. 2)."""
         lp, lv = leader_positions, leader_velocities
-        if all_finite_rows(lp, lv):
-            self._z, self._zdot = leader_average(self.filter, step, lp, lv)
-            self._leaders_seen = True
-        else:
-            self.counters["rejected_observations"] += 1
-            if not self._leaders_seen:
-                raise ValueError(f"follower {self.i}: first leader observation is not finite")
-        self.prepared = step
-        self._t_cyber = t
+        if step == 0 and self._kind != RAW and 3 * lp.shape[0] != self._x1.shape[0]:
+            self._x1, self._x2 = np.zeros(lp.size), np.zeros(lp.size)  # the filter starts from what it sees
+            self.filter.x1, self.filter.x2 = self._x1, self._x2
         est = self.estimator
-        if step == 0:
-            est.reset(self._z)
-        self._pd_k = est._p  # the estimator replaces its list on update, never mutates it
-        msg = est._message(step, self._z, self._zdot)
-        self.estimate_k = msg.estimate  # p_i^d(t_k): the array the message carries
-        return msg
+        if prepare_step(step, t, lp, lv, self._tick, est.state, self._kind, self._td_gains, self._cf_gains,
+                        self._x1, self._x2, est._h, est._drift_decay) == FIRST_REJECTED:
+            raise ValueError(f"follower {self.i}: first leader observation is not finite")
+        return self.message()
+
+    def message(self) -> ConsensusMessage:
+        """The message of the prepared step (new arrays)."""
+        est = self.estimator
+        return ConsensusMessage(follower=self.i, step=int(self._t["prepared"]), estimate=self._t["pd_k"].copy(),
+                                drift=est._s["drift"].copy(), degree=len(est.neighbors))
 
     def exchange(self) -> None:
         """Eq. (2) over the step, from the neighbours' messages of step k in :attr:`received`
         (written by the link, ``estimator.neighbors`` order; the link checked who sent them)."""
-        self.estimator._update_arrays(self._t_cyber)
+        self.estimator._update_arrays(float(self._t["t_cyber"]))
 
     def command(self) -> np.ndarray:
         """u_k from eqs. (7)-(10), and the funnel update (9) over the coming step; (3,), overwritten
@@ -288,13 +393,9 @@ class Follower:
         barrier of rho_v(t_k + h), so a sampled step can never carry the predicted error past the
         funnel, however stiff the barrier is there. As h -> 0 this is eq. (10) at t_k.
         """
-        if self._sensed_step != self.prepared:
+        if not command_step(self._tick, self.estimator.state, self._layer, self._sensed, self._out):
             raise RuntimeError(f"follower {self.i}: command() needs sense() and prepare() of the same step")
-        out = self._out
-        physical_step(self._sensed_step, self._sensed_t, self._pd_k, self.estimator._p, self._pos, self._vel,
-                      self._det, self._layer, out)
-        self._status_pd, self._status_z = self.estimate_k, self._z
-        return out[0:3]
+        return self._out[0:3]
 
     def status(self) -> FollowerStatus:
         """The FollowerStatus of the last :meth:`command` (new arrays, not views of its buffer)."""
@@ -303,5 +404,6 @@ class Follower:
     def status_values(self) -> list:
         """The numbers of ``status().values()`` without the object (the wire's STATUS order)."""
         o = self._out.tolist()
-        return [*self._status_pd.tolist(), *self._status_z, o[_O_E_D], o[_O_RHO_D], o[_O_E_V], o[_O_RHO_V],
-                *o[0:3], *o[_O_VCOL:_O_VCOL + 3], float(self.estimator.last_ratio_max)]
+        t = self._t
+        return [*t["status_pd"].tolist(), *t["status_z"].tolist(), o[O_E_D], o[O_RHO_D], o[O_E_V], o[O_RHO_V],
+                *o[0:3], *o[O_VCOL:O_VCOL + 3], self.estimator.last_ratio_max]

@@ -19,6 +19,7 @@ import hashlib
 import importlib.util
 import os
 import shutil
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -91,7 +92,11 @@ def kernel(fn):
     (the exported kernels have it compiled in; called from Python it runs on recarray records)."""
     if _AOT is not None:
         return getattr(_AOT, export_name(fn.__module__, fn.__name__), fn)
-    return numba.njit(cache=True, nogil=True, error_model="python")(fn)
+    njit = numba.njit(cache=True, nogil=True, error_model="python")
+    helpers = getattr(sys.modules[fn.__module__], "compile_helpers", None)
+    if helpers is not None:  # a module of plain kernels (protocol.wire_kernels): its helpers compiled first
+        helpers(njit)
+    return njit(fn)
 
 
 def records(dtype: np.dtype, n: int = 1) -> np.ndarray:

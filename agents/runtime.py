@@ -29,8 +29,10 @@ import time
 
 import zenoh
 
+from agents import lockstep
 from agents.controllers import make_controller
 from agents.driver import advance
+from agents.follower import Follower
 from agents.jit import kernel
 from protocol import wire, wire_kernels
 from protocol.limits import WireLimits
@@ -121,6 +123,14 @@ class FollowerProcess:
         self.answered = 0
         self.stages = StageClock(STAGES)
         self._mark = self.stages.mark
+        self._lockstep = None
+        """The period as one compiled call (agents/lockstep.py), where it can stand for the driver's: the proposed
+        controller, an unsigned endpoint, the wire's layouts known."""
+        if isinstance(self.controller, Follower) and wire.sensors_spec(self.limits, follower) is not None \
+                and not self.ep.mav.signing.sign_outgoing:
+            self._lockstep = lockstep.LockstepPeriod(self.controller, self.limits, follower, self.ep)
+            if not self._lockstep.sensed_capacity:
+                self._lockstep = None
 
     # -- transport ----------------------------------------------------------------
     def open(self) -> None:
@@ -338,12 +348,21 @@ class FollowerProcess:
         mark = self._mark
         steps = self.sc.steps
         timeout = self.timeout_s
-        me, sub_sensors, read_sensors = self.i, self._sub_sensors, self.codec.read_sensors
+        sub_sensors, read_sensors = self._sub_sensors, self.codec.read_sensors
+        fast = self._lockstep
         while True:
             self._deadline = time.monotonic() + timeout
+            k = self._next_sensors
+            if fast is not None:
+                outcome = self._lockstep_period(fast, buf, k, on_step)
+                if outcome is not None:
+                    if outcome >= steps:
+                        return self.answered
+                    buf = self._recv(sub_sensors)
+                    continue
             try:  # the sensors of the step the lockstep is at (a replayed or rewritten one is refused, and
                 # the follower waits for the real one)
-                _, k, t, pos, vel, det, lp, lv, ahead = read_sensors(buf, self._next_sensors)
+                _, k, t, pos, vel, det, lp, lv, ahead = read_sensors(buf, k)
                 self._next_sensors = k + 1
             except wire.WireError as err:
                 self._reject(err.reason)
@@ -352,15 +371,68 @@ class FollowerProcess:
                 continue
             mark("decode")
             advance(ctrl, self, k, t, pos, vel, det, lp, lv, ahead if k < steps else None)
-            self.answered += 1
-            if on_step is not None:
-                on_step(k, t, FollowerObservation(follower=me, step=k, t=t, position=pos, velocity=vel,
-                                                  detections=det, leader_positions=lp, leader_velocities=lv),
-                        ctrl.status(), ctrl.report())
-            mark("other")
+            self._answered(k, t, pos, vel, det, lp, lv, on_step)
             if k >= steps:
                 return self.answered
             buf = self._recv(sub_sensors)
+
+    def _answered(self, k, t, pos, vel, det, lp, lv, on_step) -> None:
+        self.answered += 1
+        if on_step is not None:
+            ctrl = self.controller
+            on_step(k, t, FollowerObservation(follower=self.i, step=k, t=t, position=pos, velocity=vel,
+                                              detections=det, leader_positions=lp, leader_velocities=lv),
+                    ctrl.status(), ctrl.report())
+        self._mark("other")
+
+    def _lockstep_period(self, fast: lockstep.LockstepPeriod, buf: bytes, k: int, on_step) -> int | None:
+        """Period k by agents.lockstep: the neighbours' estimates received, one compiled call, the answer put;
+        returns k, or None where the kernel did not take the period (its messages are then where the Python
+        path finds them: the sensors in ``buf``, the estimates back in front of their queues)."""
+        if fast.tick["prepared"] != k:  # step k's message did not go out ahead: the driver sends it first
+            return None
+        mark = self._mark
+        early = self._early
+        nbufs = [early[j].pop(0) if early[j] else self._recv(self._sub_nb[j]) for j in self.neighbors]
+        outcome, sp_end, status_end, est_end = fast.period(buf, k, b"".join(nbufs))
+        mark("control")
+        if outcome == lockstep.DONE or outcome == lockstep.FIRST_LEADERS:
+            frame = fast.frame
+            sp, status = frame[:sp_end].tobytes(), frame[sp_end:status_end].tobytes()
+            estimate = frame[status_end:est_end].tobytes() if est_end > status_end else None
+            if est_end < 0:  # the kernel would not frame the next message: the wire's writer decides
+                estimate = wire.encode_estimate(self.controller.message(), 0)
+            mark("encode")
+            self._pub_sp.put(sp, attachment=status)
+            if outcome == lockstep.FIRST_LEADERS:
+                raise ValueError(f"follower {self.i}: first leader observation is not finite")
+            if estimate is not None:
+                self._pub_est.put(estimate)
+            mark("send")
+            self._next_sensors = k + 1
+            if len(self._accepted) < len(self.neighbors):
+                self._accepted.update(self.neighbors)
+            if on_step is None:
+                self.answered += 1
+                mark("other")
+            else:
+                _, _, t, pos, vel, det, lp, lv, _ = self.codec.read_sensors(buf, k)
+                self._answered(k, t, pos, vel, det, lp, lv, on_step)
+            return k
+        if outcome == lockstep.FIRST_SENSE:
+            raise ValueError(f"follower {self.i}: first observation is not finite")
+        if outcome == lockstep.UNFRAMED:  # the command is made: the rest of the driver's tick in Python
+            _, _, t, pos, vel, det, lp, lv, ahead = self.codec.read_sensors(buf, k)
+            self._next_sensors = k + 1
+            ctrl = self.controller
+            self.publish_setpoint(k, t, ctrl._out[0:3], ctrl)
+            if ahead is not None and k < self.sc.steps:
+                self.publish_estimate(ctrl.prepare(k + 1, *ahead))
+            self._answered(k, t, pos, vel, det, lp, lv, on_step)
+            return k
+        for j, nb in zip(self.neighbors, nbufs):
+            early[j].insert(0, nb)
+        return None
 
     def report(self, error: str | None) -> ProcessReport:
         """The end-of-run report (protocol/reports.py); the controller's refused observations as kind observation."""

@@ -39,7 +39,8 @@ __all__ = [
     "read_sensors", "read_estimate", "estimate_message",
     "encode_setpoint", "decode_setpoint", "encode_state", "decode_state", "format_refusals", "parse_refusals",
     "encode_sensors_team", "read_setpoint", "check_status", "decode_team_status", "check_step",
-    "check_estimate_values", "answer_spec", "answer_bounds", "sensors_spec", "estimate_spec", "FollowerCodec",
+    "check_estimate_values", "answer_spec", "answer_bounds", "sensors_spec", "estimate_spec", "status_spec",
+    "FollowerCodec",
 ]
 
 WIRE_VERSION = 3
@@ -555,6 +556,11 @@ def sensors_spec(limits: WireLimits, follower: int) -> tuple[np.ndarray, np.ndar
                      _LPN.crc_extra, max_det, max_leaders, lim.steps, _SENSORS_HEAD.size, _BLOCKS.size],
                     dtype=np.int64)
     return spec, np.array([lim.position_m, lim.speed_mps, lim.dt_s], dtype=np.float64), 2 + rows
+
+
+def status_spec() -> np.ndarray:
+    """What protocol.wire_kernels.encode_status frames against: the STATUS's size, version and kind."""
+    return np.array([_STATUS_SIZE, WIRE_VERSION, Kind.STATUS], dtype=np.int64)
 
 
 def estimate_spec(limits: WireLimits, sender: int) -> np.ndarray:

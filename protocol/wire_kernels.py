@@ -10,9 +10,11 @@ Python readers, which accept it or name the refusal (so every refusal keeps its 
 reader here accepts only what those readers accept, with the same numbers (tests/test_protocol.py holds them
 to it on random and corrupted messages).
 
-Each kernel is whole in itself (its helpers are inner functions): a compiled function cannot call a Python
-one, and this module cannot mark helpers for numba without importing it. Numba checks no index: every read
-is behind a length check.
+The byte-level helpers (:data:`HELPERS`: the little-endian integers, MAVLink's CRC, the corral header) are
+written once here and called by every kernel, this module's and protocol.wire_team's: a compiled function can
+call only compiled ones, so whoever compiles the kernels compiles the helpers first (:func:`compile_helpers`,
+with its own numba decorator; this module never imports numba). Numba checks no index: every read is behind a
+length check.
 """
 
 from __future__ import annotations
@@ -21,10 +23,62 @@ import math
 
 import numpy as np
 
-__all__ = ["KERNELS", "read_sensors", "read_estimate", "encode_setpoint"]
+__all__ = ["KERNELS", "HELPERS", "compile_helpers", "uint_le", "put_le", "crc_x25", "crc_x25_byte", "read_sensors",
+           "read_estimate", "encode_setpoint", "encode_estimate", "encode_status"]
 
 KERNELS = ("read_sensors", "read_estimate", "encode_setpoint")
-"""The kernels a follower process calls (agents/aot.py exports them)."""
+"""The kernels a follower process calls from Python (agents/aot.py exports them)."""
+
+HELPERS = ("uint_le", "put_le", "crc_x25_byte", "crc_x25", "put_header")
+"""The helpers the kernels call, compiled by :func:`compile_helpers` before any kernel is."""
+
+
+def compile_helpers(njit) -> None:
+    """Replace each of :data:`HELPERS` by ``njit(helper)`` (numba's decorator, with the caller's options), once:
+    the kernels here and in protocol.wire_team call them as compiled functions. A follower process running its
+    kernels compiled ahead of time never calls this (the helpers are compiled into them)."""
+    g = globals()
+    if g.get("_compiled_by") is None:
+        for name in HELPERS:
+            g[name] = njit(g[name])
+        g["_compiled_by"] = njit
+
+
+def uint_le(buf, at, width):
+    """The unsigned little-endian integer of ``width`` bytes at ``buf[at:]``."""
+    value = 0
+    for b in range(width):
+        value |= np.int64(buf[at + b]) << (8 * b)
+    return value
+
+
+def put_le(buf, at, value, width):
+    """``value``'s ``width`` low bytes at ``buf[at:]``, little-endian; returns the next offset."""
+    for b in range(width):
+        buf[at + b] = (value >> (8 * b)) & 0xFF
+    return at + width
+
+
+def crc_x25_byte(byte, crc):
+    """CRC-16/MCRF4XX (MAVLink's X.25) state ``crc`` after one more ``byte``."""
+    tmp = (byte ^ (crc & 0xFF)) & 0xFF
+    tmp = (tmp ^ (tmp << 4)) & 0xFF
+    return ((crc >> 8) ^ (tmp << 8) ^ (tmp << 3) ^ (tmp >> 4)) & 0xFFFF
+
+
+def crc_x25(buf, start, stop, crc):
+    """CRC-16/MCRF4XX of ``buf[start:stop]`` from state ``crc``."""
+    for r in range(start, stop):
+        crc = crc_x25_byte(np.int64(buf[r]), crc)
+    return crc
+
+
+def put_header(out, at, version, kind, follower, step, exchange):
+    """protocol.wire's 12-byte header (magic, version, kind, follower, step, exchange) at ``out[at:]``."""
+    out[at], out[at + 1], out[at + 2], out[at + 3] = 67, 90, version, kind
+    put_le(out, at + 4, follower, 2)
+    put_le(out, at + 6, step, 4)
+    put_le(out, at + 10, exchange, 2)
 
 
 def read_sensors(buf, due, spec, bounds, out):
@@ -43,35 +97,24 @@ def read_sensors(buf, due, spec, bounds, out):
                 spec[10], spec[11])
     box, speed, dt = bounds[0], bounds[1], bounds[2]
 
-    def uint(at, width):  # little-endian
-        value = 0
-        for b in range(width):
-            value |= np.int64(buf[at + b]) << (8 * b)
-        return value
-
     no = (-1, 0, 0, 0, 0, 0, 0.0, 0.0)
     n = len(buf)
     rows_at = head + frame_size + blocks
     if n < rows_at or buf[0] != 67 or buf[1] != 90 or buf[2] != version or buf[3] != kind:
         return no
-    step = uint(6, 4)
-    if uint(4, 2) != follower or step != due or step > steps or uint(head - 2, 2) != frame_size:
+    step = uint_le(buf, 6, 4)
+    if uint_le(buf, 4, 2) != follower or step != due or step > steps or uint_le(buf, head - 2, 2) != frame_size:
         return no
     # LOCAL_POSITION_NED, a whole unsigned MAVLink 2 frame whose CRC checks (protocol.wire._whole_frame)
     fr = head
-    if (buf[fr] != 0xFD or buf[fr + 1] != payload or buf[fr + 2] != 0 or uint(fr + 7, 3) != msg_id):
+    if (buf[fr] != 0xFD or buf[fr + 1] != payload or buf[fr + 2] != 0 or uint_le(buf, fr + 7, 3) != msg_id):
         return no
-    crc = 0xFFFF
-    for r in range(fr + 1, fr + frame_size - 2 + 1):  # all but the magic and the CRC, then the CRC extra
-        byte = np.int64(buf[r]) if r < fr + frame_size - 2 else np.int64(crc_extra)
-        tmp = (byte ^ (crc & 0xFF)) & 0xFF
-        tmp = (tmp ^ (tmp << 4)) & 0xFF
-        crc = ((crc >> 8) ^ (tmp << 8) ^ (tmp << 3) ^ (tmp >> 4)) & 0xFFFF
-    if crc != uint(fr + frame_size - 2, 2):
+    crc = crc_x25_byte(np.int64(crc_extra), crc_x25(buf, fr + 1, fr + frame_size - 2, 0xFFFF))  # not the magic
+    if crc != uint_le(buf, fr + frame_size - 2, 2):
         return no
     bl = head + frame_size
-    n_det, n_lp, n_lv = uint(bl, 2), uint(bl + 2, 2), uint(bl + 4, 2)
-    ahead, n_lp1, n_lv1 = np.int64(buf[bl + 6]), uint(bl + 15, 2), uint(bl + 17, 2)
+    n_det, n_lp, n_lv = uint_le(buf, bl, 2), uint_le(buf, bl + 2, 2), uint_le(buf, bl + 4, 2)
+    ahead, n_lp1, n_lv1 = np.int64(buf[bl + 6]), uint_le(buf, bl + 15, 2), uint_le(buf, bl + 17, 2)
     total = n_det + n_lp + n_lv + n_lp1 + n_lv1
     if (ahead > 1 or (ahead == 0 and (n_lp1 != 0 or n_lv1 != 0)) or n - rows_at != 24 * total
             or n_det > max_det or n_lp > max_leaders or n_lv > max_leaders or n_lp1 > max_leaders
@@ -123,17 +166,11 @@ def read_estimate(buf, due, spec, box, estimate, drift, degree, r):
     size, version, kind, sender, degree_due, per, last, followers, substeps, steps = (
         spec[0], spec[1], spec[2], spec[3], spec[4], spec[5], spec[6], spec[7], spec[8], spec[9])
 
-    def uint(at, width):  # little-endian
-        value = 0
-        for b in range(width):
-            value |= np.int64(buf[at + b]) << (8 * b)
-        return value
-
     if len(buf) != size or buf[0] != 67 or buf[1] != 90 or buf[2] != version or buf[3] != kind:
         return False
-    step, exchange, deg = uint(6, 4), uint(10, 2), uint(12, 2)
+    step, exchange, deg = uint_le(buf, 6, 4), uint_le(buf, 10, 2), uint_le(buf, 12, 2)
     k = step * per + exchange
-    if (uint(4, 2) != sender or k > last or k != due or sender >= followers or deg != degree_due
+    if (uint_le(buf, 4, 2) != sender or k > last or k != due or sender >= followers or deg != degree_due
             or exchange >= substeps or step > steps):
         return False
     f = np.empty(6, dtype=np.float64)
@@ -172,8 +209,7 @@ def encode_setpoint(u, boot_ms, seq, system, component, target, spec, out):
     head = 10
     for b in range(size):
         out[b] = 0
-    for b in range(4):
-        out[head + b] = (boot_ms >> (8 * b)) & 0xFF
+    put_le(out, head, boot_ms, 4)
     ab = a.view(np.uint8)
     for b in range(12):
         out[off_af + b] = ab[b]
@@ -184,11 +220,57 @@ def encode_setpoint(u, boot_ms, seq, system, component, target, spec, out):
         n -= 1
     out[0], out[1], out[2], out[3], out[4], out[5], out[6] = 0xFD, n, 0, 0, seq, system, component
     out[7], out[8], out[9] = msg_id & 0xFF, (msg_id >> 8) & 0xFF, (msg_id >> 16) & 0xFF
-    crc = 0xFFFF
-    for r in range(1, head + n + 1):  # all but the magic, then the CRC extra
-        byte = np.int64(out[r]) if r < head + n else np.int64(crc_extra)
-        tmp = (byte ^ (crc & 0xFF)) & 0xFF
-        tmp = (tmp ^ (tmp << 4)) & 0xFF
-        crc = ((crc >> 8) ^ (tmp << 8) ^ (tmp << 3) ^ (tmp >> 4)) & 0xFFFF
+    crc = crc_x25_byte(np.int64(crc_extra), crc_x25(out, 1, head + n, 0xFFFF))  # all but the magic
     out[head + n], out[head + n + 1] = crc & 0xFF, crc >> 8
     return head + n + 2
+
+
+def encode_estimate(follower, step, degree, estimate, drift, spec, out, at):
+    """protocol.wire.encode_estimate's message (exchange 0) of p_i^d ``estimate`` and D_i ``drift`` (3,) at
+    ``out[at:]`` (uint8), byte for byte; returns where it ends, or -1 where it does not fit or a field is beyond
+    its bytes (protocol.wire decides). ``spec``: protocol.wire.estimate_spec (its size, version, kind)."""
+    size, version, kind = spec[0], spec[1], spec[2]
+    if at < 0 or out.shape[0] < at + size or not (0 <= follower < 2 ** 16 and 0 <= step < 2 ** 32
+                                                    and 0 <= degree < 2 ** 16):
+        return -1
+    put_header(out, at, version, kind, follower, step, 0)
+    put_le(out, at + 12, degree, 2)
+    f = np.empty(6, dtype=np.float64)
+    for m in range(3):
+        f[m] = estimate[m]
+        f[3 + m] = drift[m]
+    fb = f.view(np.uint8)
+    for b in range(48):
+        out[at + 14 + b] = fb[b]
+    return at + size
+
+
+def encode_status(follower, step, floats, counters, ratios, spec, out, at):
+    """protocol.wire.encode_status_values's STATUS of ``floats`` (its 17 numbers in the wire's order),
+    ``counters`` (int64, protocol.wire.COUNTER_FIELDS' order) and ``ratios`` (RATIO_FIELDS') at ``out[at:]``,
+    byte for byte; returns where it ends, or -1 where it does not fit or a field is beyond its bytes (a
+    negative counter: protocol.wire decides). ``spec``: protocol.wire.status_spec (size, version, kind)."""
+    size, version, kind = spec[0], spec[1], spec[2]
+    nf, nc, nr = floats.shape[0], counters.shape[0], ratios.shape[0]
+    if at < 0 or out.shape[0] < at + size or 12 + 8 * (nf + nc + nr) != size or not (
+            0 <= follower < 2 ** 16 and 0 <= step < 2 ** 32):
+        return -1
+    for c in range(nc):
+        if counters[c] < 0:
+            return -1
+    put_header(out, at, version, kind, follower, step, 0)
+    f = np.empty(nf + nr, dtype=np.float64)
+    for m in range(nf):
+        f[m] = floats[m]
+    for m in range(nr):
+        f[nf + m] = ratios[m]
+    fb = f.view(np.uint8)
+    for b in range(8 * nf):
+        out[at + 12 + b] = fb[b]
+    c0 = at + 12 + 8 * nf
+    for c in range(nc):
+        put_le(out, c0 + 8 * c, counters[c], 8)
+    r0 = c0 + 8 * nc
+    for b in range(8 * nr):
+        out[r0 + b] = fb[8 * nf + b]
+    return at + size

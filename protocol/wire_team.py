@@ -14,25 +14,12 @@ import math
 import numba
 import numpy as np
 
+from protocol import wire_kernels
+
 __all__ = ["frame_team", "read_answer"]
 
-
-@numba.njit(cache=True, nogil=True)
-def _put(buf, at, value, width):
-    """``value``'s ``width`` low bytes at ``buf[at:]``, little-endian; returns the next offset."""
-    for b in range(width):
-        buf[at + b] = (value >> (8 * b)) & 0xFF
-    return at + width
-
-
-@numba.njit(cache=True, nogil=True)
-def _crc(buf, start, stop, crc):
-    """CRC-16/MCRF4XX (MAVLink's X.25) of ``buf[start:stop]`` from state ``crc``."""
-    for r in range(start, stop):
-        tmp = (buf[r] ^ (crc & 0xFF)) & 0xFF
-        tmp = (tmp ^ (tmp << 4)) & 0xFF
-        crc = ((crc >> 8) ^ (tmp << 8) ^ (tmp << 3) ^ (tmp >> 4)) & 0xFFFF
-    return crc
+wire_kernels.compile_helpers(numba.njit(cache=True, nogil=True))  # the byte helpers, written once there
+_put, _crc, _uint, _crc_byte = wire_kernels.put_le, wire_kernels.crc_x25, wire_kernels.uint_le, wire_kernels.crc_x25_byte
 
 
 @numba.njit(cache=True, nogil=True)
@@ -106,14 +93,6 @@ def frame_team(version, step, t, ahead, t1, boot_ms, seq, system, component, msg
     return buf[:at], ends
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
-def _uint(buf, at, width):
-    value = 0
-    for b in range(width):
-        value |= np.int64(buf[at + b]) << (8 * b)
-    return value
-
-
 @numba.njit(cache=True, nogil=True)
 def _floats(buf, at, count, width):
     """``count`` little-endian IEEE floats of ``width`` bytes (4 or 8) from ``buf[at:]``, as float64."""
@@ -140,10 +119,7 @@ def read_answer(setpoint, status, follower, step, spec, bounds, out):
     if (len(setpoint) != size or setpoint[0] != 0xFD or setpoint[1] != length or setpoint[2] != 0
             or _uint(setpoint, 7, 3) != msg_id):
         return False
-    crc = _crc(setpoint, 1, size - 2, 0xFFFF)
-    tmp = (crc_extra ^ (crc & 0xFF)) & 0xFF
-    tmp = (tmp ^ (tmp << 4)) & 0xFF
-    crc = ((crc >> 8) ^ (tmp << 8) ^ (tmp << 3) ^ (tmp >> 4)) & 0xFFFF
+    crc = _crc_byte(crc_extra, _crc(setpoint, 1, size - 2, 0xFFFF))
     if (crc != _uint(setpoint, size - 2, 2) or setpoint[off_frame] != ned_frame
             or _uint(setpoint, off_mask, 2) != type_mask or setpoint[off_target] != follower + 1
             or setpoint[off_target + 1] != autopilot):

@@ -680,3 +680,42 @@ def test_the_followers_compiled_setpoint_is_encode_setpoint_byte_for_byte(compil
     signed.mav.signing.timestamp = 1000
     buf = wire.FollowerCodec(kernels, limits=lim, follower=1, endpoint=signed).encode_setpoint(0.25, np.ones(3))
     assert buf[2] & 0x01 and signed.mav.signing.timestamp > 1000  # pymavlink signed it
+
+
+@pytest.mark.parametrize("compiled", [True, False], ids=["compiled", "plain"])
+def test_the_followers_compiled_estimate_and_status_are_the_wires_byte_for_byte(compiled):
+    """protocol.wire_kernels.encode_estimate and encode_status (agents.lockstep's writers) write
+    wire.encode_estimate's and wire.encode_status_values' bytes for any numbers (NaN, infinities, signed zeros,
+    subnormals) and counters up to 2^63 - 1, at any offset; what does not fit, or a negative counter, they leave
+    to the wire (-1) and write nothing past the buffer."""
+    from agents.jit import kernel
+    from protocol import wire_kernels
+    from protocol.limits import WireLimits
+    from protocol.messages import ConsensusMessage
+
+    est_k, status_k = ((kernel(wire_kernels.encode_estimate), kernel(wire_kernels.encode_status)) if compiled
+                       else (wire_kernels.encode_estimate, wire_kernels.encode_status))
+    lim = WireLimits.from_scenario(load_scenario("paper-tuned"))
+    rng = np.random.default_rng(21)
+    specials = np.array([np.nan, np.inf, -np.inf, -0.0, 0.0, 5e-324, -1e308, 1.0])
+    out = np.zeros(600, dtype=np.uint8)
+    for n in range(300):
+        f, step, deg = int(rng.integers(0, 2 ** 16)), int(rng.integers(0, 2 ** 32)), int(rng.integers(0, 2 ** 16))
+        numbers = rng.normal(size=26) * 10.0 ** rng.integers(-300, 300, size=26)
+        numbers[rng.integers(0, 26, size=3)] = rng.choice(specials, size=3)
+        counters = rng.integers(0, 2 ** 63 - 1, size=6, dtype=np.int64, endpoint=True)
+        at = int(rng.integers(0, 300))
+        e = est_k(f, step, deg, numbers[0:3], numbers[3:6], wire.estimate_spec(lim, 0), out, at)
+        msg = ConsensusMessage(follower=f, step=step, estimate=numbers[0:3], drift=numbers[3:6], degree=deg)
+        assert out[at:e].tobytes() == wire.encode_estimate(msg, 0)
+        e = status_k(f, step, numbers[6:23], counters, numbers[23:26], wire.status_spec(), out, at)
+        want = wire.encode_status_values(follower=f, step=step, values=numbers[6:23].tolist(),
+                                         counters={**dict(zip(wire.COUNTER_FIELDS, counters.tolist())),
+                                                   **dict(zip(wire.RATIO_FIELDS, numbers[23:26].tolist()))})
+        assert out[at:e].tobytes() == want
+    small = np.zeros(100, dtype=np.uint8)
+    z3, ok = np.zeros(3), np.zeros(6, dtype=np.int64)
+    assert status_k(0, 0, np.zeros(17), ok, z3, wire.status_spec(), small, 0) == -1  # 220 bytes do not fit
+    assert est_k(0, 0, 1, z3, z3, wire.estimate_spec(lim, 0), small, 50) == -1
+    assert status_k(0, 0, np.zeros(17), np.array([0, 0, -1, 0, 0, 0]), z3, wire.status_spec(), out, 0) == -1
+    assert est_k(0, 2 ** 32, 1, z3, z3, wire.estimate_spec(lim, 0), out, 0) == -1  # the step beyond its 4 bytes

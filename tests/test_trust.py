@@ -29,7 +29,9 @@ from protocol.transport import zenoh_config
 from protocol.trust import Identity, Trust, identity_roles, role_permissions
 from tests.test_runtime import PY, ROOT, _env, _finish, _joined, _launch, _log, _pids, _wait_for
 
-DURATION = 2.0
+DURATION = 6.0
+"""Simulated seconds of an attacked run: long enough (a few seconds of wall time at the lockstep's speed on a fast
+machine) for an attacker to link to every process and to hear the run's messages before it ends."""
 SC = load_scenario("paper-tuned").replace(**{"run.duration_s": DURATION})
 
 
