@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import threading
 import time
-from collections import Counter
+from collections import Counter, deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -44,6 +44,12 @@ DUPLICATE_QUERY_S = 1.0
 FLOOD_REFUSALS = 1000
 """Refused messages within one step's wait past which a stall is a flood's doing: the stall is then
 reported against the flooded key, never against the follower that was merely late behind it."""
+
+
+HAND_OUT_S = 0.05
+"""Simulated seconds of samples handed to the caller at once [s]: the recorder's per-sample Python then runs
+warm, several samples in a row, rather than cold after every step's wait (~4x cheaper per sample here,
+docs/performance.md); a killed server loses at most this much on top of the recorder's own checkpoint."""
 
 
 STAGES = ("receive", "decode", "world", "sensors", "encode", "send", "record", "other")
@@ -293,7 +299,8 @@ class LockstepServer:
                           follower=_follower_index(late[0]), step=k)
 
     def run(self, on_sample) -> None:
-        """Serve every step; ``on_sample(k, t, positions, leaders, statuses, u)`` before each plant step.
+        """Serve every step; ``on_sample(k, t, positions, leaders, statuses, u)`` for each step's sample, in step
+        order, HAND_OUT_S of them at a time (and the rest when the run ends, however it ends).
 
         ``statuses`` is the step's TeamStatus (row i: follower i's), ``u`` the (N, 3) setpoints.
 
@@ -316,26 +323,39 @@ class LockstepServer:
             mark("send")
 
         # The sample of step k is handed out after the sensors of step k + 1 are sent: recording is
-        # then done while the followers compute, off the lockstep's critical path.
+        # then done while the followers compute, off the lockstep's critical path, HAND_OUT_S of samples at a time.
+        held: deque[tuple] = deque()
+        batch = max(1, int(round(HAND_OUT_S / self.sc.dt)))
+
+        def hand_out() -> None:  # the statuses are read only now: the plant needs only u
+            while held:  # one at a time: a sample whose caller raised is not handed out again
+                k, t, positions, leaders, answers, u = held.popleft()
+                on_sample(k, t, positions, leaders, wire.decode_team_status(answers), u)
+                self.served += 1
+
         self.stages.restart()
         t0 = time.perf_counter()
-        send_sensors(0)
-        for k in range(steps + 1):
-            t, positions, leaders = world.t, world.positions, world.leader_positions_true()
-            mark("other")
-            u, answers = self._collect(k)
-            t1 = time.perf_counter()
-            walls.append(t1 - t0)
-            t0 = t1
-            mark("other")
-            if k < steps:
-                world.step_plant(u)
-                mark("world")
-                send_sensors(k + 1)
-            # the statuses are read only now: the plant needs only u, the followers wait for their sensors
-            on_sample(k, t, positions, leaders, wire.decode_team_status(answers), u)
-            self.served += 1
-            mark("record")
+        try:
+            send_sensors(0)
+            for k in range(steps + 1):
+                t, positions, leaders = world.t, world.positions, world.leader_positions_true()
+                mark("other")
+                u, answers = self._collect(k)
+                t1 = time.perf_counter()
+                walls.append(t1 - t0)
+                t0 = t1
+                mark("other")
+                if k < steps:
+                    world.step_plant(u)
+                    mark("world")
+                    send_sensors(k + 1)
+                # the world's positions are replaced by each plant step, never written: holding them is a copy
+                held.append((k, t, positions, leaders, answers, u))
+                if len(held) >= batch:
+                    hand_out()
+                mark("record")
+        finally:
+            hand_out()
 
     @property
     def counters(self) -> list[dict]:

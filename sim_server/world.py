@@ -294,8 +294,9 @@ def hull_inradius(edge: float) -> float:
 
 
 def hull_centre(vertices: np.ndarray) -> np.ndarray:
-    """Centroid of the hull's vertices, (3,) [m; world] (the formation centre)."""
-    return np.asarray(vertices, dtype=np.float64).mean(axis=0)
+    """Centroid of the hull's vertices (M, 3), (3,) [m; world] (the formation centre); of each of a stack
+    (..., M, 3) alike."""
+    return np.asarray(vertices, dtype=np.float64).mean(axis=-2)
 
 
 class World:

@@ -276,12 +276,9 @@ class Recorder:
             self._accel[b] = accel
         if k % self.record_every == 0:
             s = self.series
-            c = hull_centre(leaders)
             s["t"].append(t)
             s["positions"].append(np.array(positions))
             s["leaders"].append(np.array(leaders))
-            s["centre"].append(c)
-            s["max_centre_distance"].append(float(np.linalg.norm(positions - c, axis=1).max()))
             nan = np.full(self.n, np.nan)
             s["estimates"].append(np.array(estimates) if estimates is not None else np.full((self.n, 3), np.nan))
             s["target"].append(None if due else np.array(target) if target is not None else np.full(3, np.nan))
@@ -292,7 +289,7 @@ class Recorder:
                     s[key].append(getattr(statuses, key))
                 else:
                     s[key].append([getattr(st, key) for st in statuses])
-            for key in ("min_distance", "inside", "accel_norm"):
+            for key in ("centre", "max_centre_distance", "min_distance", "inside", "accel_norm"):
                 s[key].append(None)  # filled in by the flush
             self._deferred.append((b, len(s["t"]) - 1))
         if b + 1 == self._batch:
@@ -353,7 +350,12 @@ class Recorder:
                     self.peak_accel = max(self.peak_accel, float(a[fin].max()))
         s = self.series
         nan = np.full(self.n, np.nan)
-        for b, i in self._deferred:
+        rows = [b for b, _ in self._deferred]
+        centre = hull_centre(L[rows])
+        spread = np.linalg.norm(P[rows] - centre[:, None, :], axis=2).max(axis=1)
+        for j, (b, i) in enumerate(self._deferred):
+            s["centre"][i] = centre[j]
+            s["max_centre_distance"][i] = float(spread[j])
             if self._target_due[b]:
                 s["target"][i] = self._target[b].copy()
             s["min_distance"][i] = float(mind[b])
