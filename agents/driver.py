@@ -22,6 +22,12 @@ link (``publish_estimate(msg)``, ``gather_estimates(step, controller)``, ``publi
 controller)``): Zenoh in a follower process (agents/runtime.py), a
 MAVLink vehicle on the wall clock (agents/flight.py), a list in one process
 (launch/engines/inprocess.py: its followers share a thread, so it runs 1-2 of all before 3-5 of any).
+
+Each step of the proposed controller is one compiled kernel over its records (agents/follower.py), so the tick
+written here can also run as one compiled call: a lockstep follower process runs steps 1.. of the proposed
+controller so (agents/lockstep.py: the wire's readers, these calls in this order, the answer framed), and
+tests/test_lockstep.py holds it to this driver byte for byte; the team engine's pass is the same calls
+follower after follower (agents/team.py).
 """
 
 from __future__ import annotations
