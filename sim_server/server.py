@@ -54,8 +54,9 @@ docs/performance.md); a killed server loses at most this much on top of the reco
 
 STAGES = ("receive", "decode", "world", "sensors", "encode", "send", "record", "other")
 """The server tick's stages, in tick order: the CPU of receiving the setpoints (waiting excluded), reading
-and checking them, integrating the plant, building the sensors (leader samples and noise, detections,
-float32 rounding), encoding them, putting them, recording the sample (recorder, progress), the rest."""
+and checking them, integrating the plant and building the next step's sensors (leader samples and noise,
+detections, float32 rounding: one compiled pass, World.step_and_observe), step 0's sensors (before the loop),
+encoding them, putting them, recording the sample (recorder, progress), the rest."""
 
 
 class RunStopped(RuntimeError):
@@ -313,9 +314,7 @@ class LockstepServer:
         walls = self.stats.step_wall_s
         mark = self.stages.mark
 
-        def send_sensors(k: int) -> None:  # step k's, with the leaders of k + 1 if it is served
-            team = world.observe_team(ahead=k < steps)
-            mark("sensors")
+        def send_sensors(team) -> None:  # step k's, with the leaders of k + 1 if it is served
             bufs = enc(team, ep)
             mark("encode")
             for pub, buf in zip(pubs, bufs):
@@ -336,7 +335,8 @@ class LockstepServer:
         self.stages.restart()
         t0 = time.perf_counter()
         try:
-            send_sensors(0)
+            send_sensors(world.observe_team(ahead=steps > 0))
+            mark("sensors")
             for k in range(steps + 1):
                 t, positions, leaders = world.t, world.positions, world.leader_positions_true()
                 mark("other")
@@ -345,10 +345,10 @@ class LockstepServer:
                 walls.append(t1 - t0)
                 t0 = t1
                 mark("other")
-                if k < steps:
-                    world.step_plant(u)
+                if k < steps:  # the plant step and the sensors of step k + 1 (the leaders of k + 2 if served)
+                    team = world.step_and_observe(u, ahead=k + 1 < steps)
                     mark("world")
-                    send_sensors(k + 1)
+                    send_sensors(team)
                 # the world's positions are replaced by each plant step, never written: holding them is a copy
                 held.append((k, t, positions, leaders, answers, u))
                 if len(held) >= batch:

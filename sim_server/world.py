@@ -221,6 +221,17 @@ def _integrate(pos, vel, u, h, dv, dp):
     return finite, p1, v1
 
 
+@numba.njit(cache=True, nogil=True)
+def _advance_and_observe(pos, vel, u, h, dv, dp, c, cv, offsets, d_r, columns, team_offsets, noise, c1, noise1, cv1,
+                         pick):
+    """:func:`_integrate`, then :func:`_sensed` of the new state and :func:`_leader_rows`: World.step_plant and
+    observe_team in one pass (World.step_and_observe); their results, in that order."""
+    finite, p1, v1 = _integrate(pos, vel, u, h, dv, dp)
+    pos32, vel32, det, counts, lp, lv = _sensed(p1, v1, c, cv, offsets, d_r, columns)
+    rows = _leader_rows(c, team_offsets, noise, c1, noise1, cv, cv1, pick)
+    return finite, p1, v1, pos32, vel32, det, counts, lp, lv, rows
+
+
 def initial_follower_positions(
     scenario: Scenario, rng: np.random.Generator, leader_positions_t0: np.ndarray
 ) -> np.ndarray:
@@ -439,6 +450,11 @@ class World:
         lockstep's clock starts; the state does not change (the step's disturbance block is the one it uses)."""
         dv, dp = self._disturbance_sample(self._step)
         _integrate(self._pos, self._vel, np.zeros((self.n, 3)), self.dt, dv, dp)
+        c, cv = self._leader_sample(self._step)
+        rows = self._team_offsets
+        _advance_and_observe(self._pos, self._vel, np.zeros((self.n, 3)), self.dt, dv, dp, c, cv, self.leaders.offsets,
+                             self._d_r, self._detected.copy(), rows, np.zeros_like(rows), c, np.zeros_like(rows), cv,
+                             self._team_pick)
 
     def _disturbance_sample(self, step: int) -> tuple[np.ndarray, np.ndarray]:
         """Disturbance.increments over [step dt, (step + 1) dt], (N, 3) each, from a block of steps evaluated
@@ -551,20 +567,59 @@ class World:
             self._refresh()
         return self._lv.copy()
 
+    def step_and_observe(self, u: np.ndarray, *, ahead: bool = False) -> TeamObservation:
+        """:meth:`step_plant` then :meth:`observe_team` (``ahead`` as there), in one compiled pass: the sim
+        server's step, the same numbers (the same kernels, the noise and leader samples drawn in the same order)."""
+        u = self._checked_u(u)
+        dv, dp = self._disturbance_sample(self._step)
+        step = self._step + 1
+        t = step * self.dt  # = self.t once stepped
+        c, cv = self._leader_sample(step)
+        s = self._sensor_sample(t)
+        noise = self._team_noise(s)
+        t1 = None
+        if ahead:
+            t1 = (step + 1) * self.dt
+            c1, cv1 = self._leader_sample(step + 1)
+            noise1, pick, counts = self._team_noise(self._sensor_sample(t1)), self._team_pick_ahead, self._team_counts_ahead
+        else:
+            c1, cv1, noise1, pick, counts = c, cv, noise, self._team_pick, self._team_counts
+        finite, pos, vel, pos32, vel32, det, det_counts, lp, lv, rows = _advance_and_observe(
+            self._pos, self._vel, u, self.dt, dv, dp, c, cv, self.leaders.offsets, self._d_r, self._detected,
+            self._team_offsets, noise, c1, noise1, cv1, pick)
+        if not finite:
+            self._refuse_u(u)
+        for a in (pos, vel, lp, lv):  # fresh arrays owned here, handed out as copies or read only
+            a.flags.writeable = False
+        self._step = step
+        self._pos, self._vel = pos, vel
+        # what _refresh would find for this step
+        self._t, self._pos32, self._vel32, self._detections, self._detection_counts = t, pos32, vel32, det, det_counts
+        self._lp, self._lv, self._sensor_s, self._cache_step = lp, lv, s, step
+        return TeamObservation(step=step, t=t, position=pos32, velocity=vel32, detections=det,
+                               detection_counts=det_counts, leader_rows=rows, leader_counts=counts, ahead_t=t1)
+
     # ---- plant ------------------------------------------------------------
+    def _checked_u(self, u) -> np.ndarray:
+        u = np.ascontiguousarray(u, dtype=np.float64)
+        if u.shape != (self.n, 3):
+            raise ValueError(f"step_plant: u must be ({self.n}, 3), got {u.shape}")
+        return u
+
+    def _refuse_u(self, u: np.ndarray):
+        bad = sorted({int(r) for r in np.argwhere(~np.isfinite(u))[:, 0]})
+        raise ValueError(f"step_plant: non-finite control for follower(s) {bad} at step {self._step}")
+
     def step_plant(self, u: np.ndarray) -> None:
         """Advance one dt with u held: p' = v, v' = u + d(t), integrated exactly.
 
         u: (N, 3) [m/s^2; world]. Non-finite u is refused (ValueError).
         """
-        u = np.ascontiguousarray(u, dtype=np.float64)
-        if u.shape != (self.n, 3):
-            raise ValueError(f"step_plant: u must be ({self.n}, 3), got {u.shape}")
+        u = self._checked_u(u)
         dv, dp = self._disturbance_sample(self._step)
         finite, pos, vel = _integrate(self._pos, self._vel, u, self.dt, dv, dp)
         if not finite:
-            bad = sorted({int(r) for r in np.argwhere(~np.isfinite(u))[:, 0]})
-            raise ValueError(f"step_plant: non-finite control for follower(s) {bad} at step {self._step}")
+            self._refuse_u(u)
         self._step += 1
         # pos and vel are fresh (N, 3) float64 arrays owned here: no copy or check needed
         pos.flags.writeable = False

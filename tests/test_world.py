@@ -461,3 +461,28 @@ def test_every_observation_is_the_documented_sensor_model_bit_for_bit(sensor_rat
         detected += len(team.detections)
         world.step_plant(_gathering_u(world))
     assert detected > 300  # the detections were exercised, not only empty blocks
+
+
+def test_step_and_observe_is_step_plant_then_observe_team_bit_for_bit():
+    """The sim server's one-pass step (World.step_and_observe) gives step_plant's state and observe_team's
+    observation, every array bit for bit, with and without the look-ahead, across the leader and noise blocks;
+    a non-finite u is refused alike, naming the follower."""
+    sc = load_scenario("paper-tuned", duration_s=2.2)
+    a, b = World(sc, 7), World(sc, 7)
+    rng = np.random.default_rng(7)
+    for k in range(sc.steps):
+        u = rng.normal(size=(sc.team.followers, 3))
+        ahead = k % 3 != 0 and k + 1 < sc.steps
+        a.step_plant(u)
+        want = a.observe_team(ahead=ahead)
+        got = b.step_and_observe(u, ahead=ahead)
+        assert (got.step, got.t, got.ahead_t) == (want.step, want.t, want.ahead_t)
+        for name in ("position", "velocity", "detections", "detection_counts", "leader_rows", "leader_counts"):
+            x, y = np.asarray(getattr(got, name)), np.asarray(getattr(want, name))
+            assert x.shape == y.shape and x.tobytes() == y.tobytes(), (k, name)
+        assert a.positions.tobytes() == b.positions.tobytes() and a.velocities.tobytes() == b.velocities.tobytes()
+        assert a.leader_positions_true().tobytes() == b.leader_positions_true().tobytes()
+    bad = np.zeros((sc.team.followers, 3))
+    bad[2, 1] = np.nan
+    with pytest.raises(ValueError, match=r"follower\(s\) \[2\]"):
+        b.step_and_observe(bad)
