@@ -224,7 +224,7 @@ def message_drift(state, z, zdot, h: float, decay: float) -> None:
     s.drift[0], s.drift[1], s.drift[2] = d
 
 
-@kernel
+@kernel(inline=True)
 def exchange_step(t, state, nb_estimate, nb_drift, nb_degree, edges, gains) -> None:
     """Eq. (2) over one exchange on the :data:`ESTIMATOR` record ``state``, in place (:func:`consensus_step`
     from its p_i^d and D_i): p_i^d advanced, the breaches and ratios counted. With no edge there are no
@@ -263,6 +263,8 @@ class ConsensusEstimator:
         self.state = records(ESTIMATOR)
         """p_i^d, D_i and the counters (:data:`ESTIMATOR`), advanced in place by the compiled kernels."""
         self._s = self.state.view(np.ndarray)[0]  # a plain record: reading a recarray's costs ~5 us
+        fields = self.state.view(np.ndarray)  # views of the fields read every step (a record's field: ~0.4 us)
+        self._p, self._drift, self._last_ratio_max = fields["p"][0], fields["drift"][0], fields["last_ratio_max"]
         self._edges = records(EDGE, 3 * d)
         self._edges["sign"] = [1.0 if follower < j else -1.0 for j in self.neighbors for _ in range(3)]
         self._nb_estimate = np.zeros((d, 3))
@@ -275,7 +277,7 @@ class ConsensusEstimator:
     @property
     def estimate(self) -> np.ndarray:
         """p_i^d, (3,) [m; world]."""
-        return self._s["p"].copy()
+        return self._p.copy()
 
     @property
     def initialised(self) -> bool:
@@ -295,7 +297,7 @@ class ConsensusEstimator:
     @property
     def last_ratio_max(self) -> float:
         """max of ``last_ratio`` (0 before the first sample, or with no edges)."""
-        return float(self._s["last_ratio_max"])
+        return float(self._last_ratio_max[0])
 
     @property
     def last_ratio(self) -> np.ndarray:
@@ -324,8 +326,7 @@ class ConsensusEstimator:
         """:meth:`message` with z, zdot as (3,) arrays or 3-sequences of floats."""
         message_drift(self.state, np.asarray(z, dtype=np.float64), np.asarray(zdot, dtype=np.float64), self._h,
                       self._drift_decay)
-        s = self._s
-        return ConsensusMessage(follower=self.follower, step=step, estimate=s["p"].copy(), drift=s["drift"].copy(),
+        return ConsensusMessage(follower=self.follower, step=step, estimate=self._p.copy(), drift=self._drift.copy(),
                                 degree=len(self.neighbors))
 
     def update(self, t: float, received: list[ConsensusMessage]) -> np.ndarray:

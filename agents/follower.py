@@ -177,7 +177,7 @@ SENSED, REJECTED, FIRST_REJECTED = 0, 1, 2
 kept); not finite and nothing good before (the follower cannot go on)."""
 
 
-@kernel
+@kernel(inline=True)
 def sense_step(step, t, pos, vel, det, tick, sensed) -> int:
     """Follower.sense: own position, velocity (3,) and detections (K, 3) into rows 0, 1, 2.. of ``sensed``
     if they are finite (and fit), else counted in ``tick`` (:data:`TICK`) and the last good sample kept."""
@@ -200,7 +200,7 @@ def sense_step(step, t, pos, vel, det, tick, sensed) -> int:
     return code
 
 
-@kernel
+@kernel(inline=True)
 def prepare_step(step, t, lp, lv, tick, estimator, kind, td_gains, cf_gains, x1, x2, h, drift_decay) -> int:
     """Follower.prepare: z_i, z_dot_i of step k from the observed leaders ``lp``, ``lv`` (L, 3) (their mean, or
     the ``kind`` of leader filter's step on its flat state ``x1``, ``x2`` (3 L,), started at step 0), and the
@@ -240,7 +240,7 @@ def prepare_step(step, t, lp, lv, tick, estimator, kind, td_gains, cf_gains, x1,
     return code
 
 
-@kernel
+@kernel(inline=True)
 def command_step(tick, estimator, layer, sensed, out) -> bool:
     """Follower.command: :func:`physical_step` at the last sample (``sensed``'s rows) from p_i^d(t_k) and the
     exchange's p_i^d(t_k + h) (``estimator``'s); False (nothing done) unless sense and prepare were of one step."""
@@ -313,8 +313,10 @@ class Follower:
             filt.x1, filt.x2 = self._x1, self._x2
         self.received = self.estimator.received
         self._tick = records(TICK)
-        self._t = self._tick.view(np.ndarray)[0]  # a plain record: reading a recarray's costs ~5 us
-        self._t["sensed_step"] = self._t["prepared"] = -1
+        tick = self._tick.view(np.ndarray)  # views of its fields: a record's field costs ~0.4 us a read
+        tick["sensed_step"] = tick["prepared"] = -1
+        self._pd_k, self._status_pd, self._status_z = tick["pd_k"][0], tick["status_pd"][0], tick["status_z"][0]
+        self._prepared, self._t_cyber, self._rejected = tick["prepared"], tick["t_cyber"], tick["rejected"]
         self._sensed = np.zeros((2 + max(sc.team.followers + sc.team.leaders - 1, 0), 3))
         self._layer = records(PHYSICAL)
         self._layer["gains"] = tracking_gains(sc)
@@ -325,12 +327,12 @@ class Follower:
     @property
     def prepared(self) -> int:
         """The step of the last :meth:`prepare` (-1: none)."""
-        return int(self._t["prepared"])
+        return int(self._prepared[0])
 
     @property
     def estimate_k(self) -> np.ndarray:
         """p_i^d(t_k) of the prepared step (3,) [m]."""
-        return self._t["pd_k"].copy()
+        return self._pd_k.copy()
 
     # -- counters, with the estimator's -----------------------------------------------
     def report(self) -> dict:
@@ -338,7 +340,7 @@ class Follower:
         e = dict(zip(ESTIMATOR.names, self.estimator.state.view(np.ndarray).item()))
         return {"distance_breaches": s["distance_breaches"], "velocity_breaches": s["velocity_breaches"],
                 "contacts": s["contacts"], "nonfinite_commands": s["nonfinite_commands"],
-                "rejected_observations": int(self._t["rejected"]), "consensus_breaches": e["breaches"],
+                "rejected_observations": int(self._rejected[0]), "consensus_breaches": e["breaches"],
                 "worst_consensus_ratio": e["worst_ratio"], "worst_distance_ratio": s["peak_d"],
                 "worst_velocity_ratio": s["peak_v"]}
 
@@ -376,13 +378,13 @@ class Follower:
     def message(self) -> ConsensusMessage:
         """The message of the prepared step (new arrays)."""
         est = self.estimator
-        return ConsensusMessage(follower=self.i, step=int(self._t["prepared"]), estimate=self._t["pd_k"].copy(),
-                                drift=est._s["drift"].copy(), degree=len(est.neighbors))
+        return ConsensusMessage(follower=self.i, step=int(self._prepared[0]), estimate=self._pd_k.copy(),
+                                drift=est._drift.copy(), degree=len(est.neighbors))
 
     def exchange(self) -> None:
         """Eq. (2) over the step, from the neighbours' messages of step k in :attr:`received`
         (written by the link, ``estimator.neighbors`` order; the link checked who sent them)."""
-        self.estimator._update_arrays(float(self._t["t_cyber"]))
+        self.estimator._update_arrays(self._t_cyber[0])
 
     def command(self) -> np.ndarray:
         """u_k from eqs. (7)-(10), and the funnel update (9) over the coming step; (3,), overwritten
@@ -404,6 +406,5 @@ class Follower:
     def status_values(self) -> list:
         """The numbers of ``status().values()`` without the object (the wire's STATUS order)."""
         o = self._out.tolist()
-        t = self._t
-        return [*t["status_pd"].tolist(), *t["status_z"].tolist(), o[O_E_D], o[O_RHO_D], o[O_E_V], o[O_RHO_V],
-                *o[0:3], *o[O_VCOL:O_VCOL + 3], self.estimator.last_ratio_max]
+        return [*self._status_pd.tolist(), *self._status_z.tolist(), o[O_E_D], o[O_RHO_D], o[O_E_V], o[O_RHO_V],
+                *o[0:3], *o[O_VCOL:O_VCOL + 3], float(self.estimator._last_ratio_max[0])]

@@ -85,17 +85,24 @@ def compiled_ahead() -> bool:
     return _AOT is not None
 
 
-def kernel(fn):
+def kernel(fn=None, *, inline: bool = False):
     """``fn`` compiled to machine code on first call (and cached in __pycache__ for the next process).
 
-    Under the ahead-of-time module, a kernel it exports is its compiled function; any other stays Python
-    (the exported kernels have it compiled in; called from Python it runs on recarray records)."""
+    ``inline``: the kernel's body is compiled into every kernel that calls it (numba's ``inline="always"``):
+    for the driver's steps, which the team engine's pass calls once per follower (a call's arguments, a
+    few arrays of records, cost more than the little work each does). Under the ahead-of-time module, a
+    kernel it exports is its compiled function; any other stays Python (the exported kernels have it
+    compiled in; called from Python it runs on recarray records)."""
+    if fn is None:
+        return lambda f: kernel(f, inline=inline)
     if _AOT is not None:
         return getattr(_AOT, export_name(fn.__module__, fn.__name__), fn)
     njit = numba.njit(cache=True, nogil=True, error_model="python")
     helpers = getattr(sys.modules[fn.__module__], "compile_helpers", None)
     if helpers is not None:  # a module of plain kernels (protocol.wire_kernels): its helpers compiled first
         helpers(njit)
+    if inline:
+        return numba.njit(cache=True, nogil=True, error_model="python", inline="always")(fn)
     return njit(fn)
 
 

@@ -126,7 +126,8 @@ class LockstepPeriod:
         est = ctrl.estimator
         nb_est, nb_drift, nb_deg = ctrl.received
         mav = ep.mav
-        self.tick = ctrl._t
+        self.prepared = ctrl._prepared
+        """The step the controller prepared last ((1,): a view of its record)."""
         self.fields = answer_fields(seq=mav.seq, system=mav.srcSystem, component=mav.srcComponent,
                                     target=wire.vehicle_system_id(i), follower=i, degree=len(est.neighbors))
         self.frame = np.zeros(512, dtype=np.uint8)

@@ -389,7 +389,7 @@ class FollowerProcess:
         """Period k by agents.lockstep: the neighbours' estimates received, one compiled call, the answer put;
         returns k, or None where the kernel did not take the period (its messages are then where the Python
         path finds them: the sensors in ``buf``, the estimates back in front of their queues)."""
-        if fast.tick["prepared"] != k:  # step k's message did not go out ahead: the driver sends it first
+        if fast.prepared[0] != k:  # step k's message did not go out ahead: the driver sends it first
             return None
         mark = self._mark
         early = self._early
