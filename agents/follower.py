@@ -18,16 +18,16 @@ import numpy as np
 from agents.consensus import ESTIMATOR, ConsensusEstimator, exchange_step, node_drift
 from agents.funnels import exponential_funnel, funnel_decay, initial_funnel, recovered_funnel, transformed_distance
 from agents.jit import kernel, records
-from agents.leader_filter import (ComplementaryFilter, TrackingDifferentiator, complementary_average,
-                                  differentiated_average, filter_start, make_leader_filter, mean_rows)
-from agents.leader_filter import COMPLEMENTARY as COMPLEMENTARY_RECORD, DIFFERENTIATOR as DIFFERENTIATOR_RECORD
+from agents.leader_filter import (COMPLEMENTARY, DIFFERENTIATOR, ComplementaryFilter, TrackingDifferentiator,
+                                  complementary_average, differentiated_average, filter_start, make_leader_filter,
+                                  mean_rows)
 from agents.tracking import (TRACKING, distance_funnel_step, end_of_hold_command, reference_velocity,
                              repulsive_velocity, tracking_gains, unit)
 from protocol.messages import ConsensusMessage, FollowerStatus
 
 __all__ = ["Follower", "FollowerStatus", "PHYSICAL", "PHYSICAL_STATE", "TICK", "N_OUT", "physical_step", "all_finite",
-           "all_finite_rows", "sense_step", "prepare_step", "command_step", "RAW", "DIFFERENTIATOR", "COMPLEMENTARY",
-           "SENSED", "REJECTED", "FIRST_REJECTED"]
+           "all_finite_rows", "sense_step", "prepare_step", "command_step", "FILTER_NONE", "FILTER_DIFFERENTIATOR",
+           "FILTER_COMPLEMENTARY", "SENSED", "REJECTED", "FIRST_REJECTED"]
 
 PHYSICAL_STATE = np.dtype([
     ("rho_d", "f8"),  # rho_i^d over the coming step [m] (eq. 9)
@@ -169,7 +169,7 @@ TICK = np.dtype([
 ], align=True)
 """A follower's tick between the driver's calls (agents/driver.py): what sense and prepare left for command."""
 
-RAW, DIFFERENTIATOR, COMPLEMENTARY = 0, 1, 2
+FILTER_NONE, FILTER_DIFFERENTIATOR, FILTER_COMPLEMENTARY = 0, 1, 2
 """The leader filter (Remark 2): none (the raw average), the tracking differentiator, the complementary filter."""
 
 SENSED, REJECTED, FIRST_REJECTED = 0, 1, 2
@@ -208,13 +208,13 @@ def prepare_step(step, t, lp, lv, tick, estimator, kind, td_gains, cf_gains, x1,
     step 0). Leaders not finite (or not the filter's count) are counted in ``tick`` and the last z_i kept."""
     s = tick[0]
     code = SENSED
-    if all_finite_rows(lp, lv) and (kind == RAW or 3 * lp.shape[0] == x1.shape[0] == x2.shape[0]):
-        if kind == RAW:
+    if all_finite_rows(lp, lv) and (kind == FILTER_NONE or 3 * lp.shape[0] == x1.shape[0] == x2.shape[0]):
+        if kind == FILTER_NONE:
             zi, zdi = mean_rows(lp.ravel()), mean_rows(lv.ravel())
         elif step == 0:
-            zi, zdi = filter_start(lp, lv, x1, x2, td_gains[0].measured if kind == DIFFERENTIATOR
+            zi, zdi = filter_start(lp, lv, x1, x2, td_gains[0].measured if kind == FILTER_DIFFERENTIATOR
                                    else cf_gains[0].measured)
-        elif kind == DIFFERENTIATOR:
+        elif kind == FILTER_DIFFERENTIATOR:
             zi, zdi = differentiated_average(lp, lv, x1, x2, td_gains)
         else:
             zi, zdi = complementary_average(lp, lv, x1, x2, cf_gains)
@@ -304,9 +304,10 @@ class Follower:
             numerics=sc.numerics,
         )
         self.filter = filt = make_leader_filter(sc.sensing, self.h)
-        self._kind = {TrackingDifferentiator: DIFFERENTIATOR, ComplementaryFilter: COMPLEMENTARY}.get(type(filt), RAW)
-        self._td_gains = filt.gains if self._kind == DIFFERENTIATOR else records(DIFFERENTIATOR_RECORD)
-        self._cf_gains = filt.gains if self._kind == COMPLEMENTARY else records(COMPLEMENTARY_RECORD)
+        self._kind = {TrackingDifferentiator: FILTER_DIFFERENTIATOR, ComplementaryFilter: FILTER_COMPLEMENTARY}.get(
+            type(filt), FILTER_NONE)
+        self._td_gains = filt.gains if self._kind == FILTER_DIFFERENTIATOR else records(DIFFERENTIATOR)
+        self._cf_gains = filt.gains if self._kind == FILTER_COMPLEMENTARY else records(COMPLEMENTARY)
         observed = 3 * len(sc.leader_sets[follower])
         self._x1, self._x2 = np.zeros(observed), np.zeros(observed)  # the filter's state, leader-major
         if filt is not None:
@@ -366,7 +367,7 @@ class Follower:
                 leader_velocities: np.ndarray) -> ConsensusMessage:
         """The cyber layer's inputs of step k (the observed leaders, (L, 3) each); its message (eq. 2)."""
         lp, lv = leader_positions, leader_velocities
-        if step == 0 and self._kind != RAW and 3 * lp.shape[0] != self._x1.shape[0]:
+        if step == 0 and self._kind != FILTER_NONE and 3 * lp.shape[0] != self._x1.shape[0]:
             self._x1, self._x2 = np.zeros(lp.size), np.zeros(lp.size)  # the filter starts from what it sees
             self.filter.x1, self.filter.x2 = self._x1, self._x2
         est = self.estimator

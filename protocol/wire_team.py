@@ -19,7 +19,8 @@ from protocol import wire_kernels
 __all__ = ["frame_team", "read_answer"]
 
 wire_kernels.compile_helpers(numba.njit(cache=True, nogil=True))  # the byte helpers, written once there
-_put, _crc, _uint, _crc_byte = wire_kernels.put_le, wire_kernels.crc_x25, wire_kernels.uint_le, wire_kernels.crc_x25_byte
+_put, _crc, _uint = wire_kernels.put_le, wire_kernels.crc_x25, wire_kernels.uint_le
+_crc_byte = wire_kernels.crc_x25_byte
 
 
 @numba.njit(cache=True, nogil=True)

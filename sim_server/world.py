@@ -581,7 +581,8 @@ class World:
         if ahead:
             t1 = (step + 1) * self.dt
             c1, cv1 = self._leader_sample(step + 1)
-            noise1, pick, counts = self._team_noise(self._sensor_sample(t1)), self._team_pick_ahead, self._team_counts_ahead
+            noise1 = self._team_noise(self._sensor_sample(t1))
+            pick, counts = self._team_pick_ahead, self._team_counts_ahead
         else:
             c1, cv1, noise1, pick, counts = c, cv, noise, self._team_pick, self._team_counts
         finite, pos, vel, pos32, vel32, det, det_counts, lp, lv, rows = _advance_and_observe(

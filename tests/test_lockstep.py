@@ -53,7 +53,8 @@ def test_the_lockstep_period_is_the_drivers_tick_byte_for_byte(name):
     n, lim = sc.team.followers, WireLimits.from_scenario(sc)
     world = World(sc, sc.seed)
     server = wire.MavlinkEndpoint(system=wire.vehicle_system_id(0), component=wire.AUTOPILOT_COMPONENT)
-    ref, fast = [Follower(scenario=sc, follower=i) for i in range(n)], [Follower(scenario=sc, follower=i) for i in range(n)]
+    ref = [Follower(scenario=sc, follower=i) for i in range(n)]
+    fast = [Follower(scenario=sc, follower=i) for i in range(n)]
     eps = [wire.MavlinkEndpoint(system=wire.vehicle_system_id(i), component=wire.ONBOARD_COMPONENT) for i in range(n)]
     kernels = {name: kernel(getattr(wire_kernels, name)) for name in wire_kernels.KERNELS}
     codecs = [wire.FollowerCodec(kernels, limits=lim, follower=i, endpoint=eps[i]) for i in range(n)]
