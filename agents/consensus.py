@@ -317,15 +317,9 @@ class ConsensusEstimator:
                         dtype=np.float64).reshape(-1, 3)
 
     def message(self, step: int, z, zdot) -> ConsensusMessage:
-        """Compute this step's drift D_i and the message for the G^f neighbours."""
-        z = np.asarray(z, dtype=np.float64).reshape(3).tolist()
-        zdot = np.asarray(zdot, dtype=np.float64).reshape(3).tolist()
-        return self._message(step, z, zdot)
-
-    def _message(self, step: int, z, zdot) -> ConsensusMessage:
-        """:meth:`message` with z, zdot as (3,) arrays or 3-sequences of floats."""
-        message_drift(self.state, np.asarray(z, dtype=np.float64), np.asarray(zdot, dtype=np.float64), self._h,
-                      self._drift_decay)
+        """Compute this step's drift D_i from z_i, z_dot_i (3 numbers each) and the message for the G^f neighbours."""
+        message_drift(self.state, np.asarray(z, dtype=np.float64).reshape(3),
+                      np.asarray(zdot, dtype=np.float64).reshape(3), self._h, self._drift_decay)
         return ConsensusMessage(follower=self.follower, step=step, estimate=self._p.copy(), drift=self._drift.copy(),
                                 degree=len(self.neighbors))
 

@@ -15,7 +15,7 @@ import math
 
 import numpy as np
 
-from agents.consensus import ESTIMATOR, ConsensusEstimator, exchange_step, node_drift
+from agents.consensus import ESTIMATOR, ConsensusEstimator, exchange_step, message_drift
 from agents.funnels import exponential_funnel, funnel_decay, initial_funnel, recovered_funnel, transformed_distance
 from agents.jit import kernel, records
 from agents.leader_filter import (COMPLEMENTARY, DIFFERENTIATOR, ComplementaryFilter, TrackingDifferentiator,
@@ -204,7 +204,7 @@ def sense_step(step, t, pos, vel, det, tick, sensed) -> int:
 def prepare_step(step, t, lp, lv, tick, estimator, kind, td_gains, cf_gains, x1, x2, h, drift_decay) -> int:
     """Follower.prepare: z_i, z_dot_i of step k from the observed leaders ``lp``, ``lv`` (L, 3) (their mean, or
     the ``kind`` of leader filter's step on its flat state ``x1``, ``x2`` (3 L,), started at step 0), and the
-    message's D_i (:func:`agents.consensus.node_drift`) into ``estimator`` (:data:`ESTIMATOR`; p_i^d(0) = z_i at
+    message's D_i (:func:`agents.consensus.message_drift`) into ``estimator`` (:data:`ESTIMATOR`; p_i^d(0) = z_i at
     step 0). Leaders not finite (or not the filter's count) are counted in ``tick`` and the last z_i kept."""
     s = tick[0]
     code = SENSED
@@ -235,8 +235,7 @@ def prepare_step(step, t, lp, lv, tick, estimator, kind, td_gains, cf_gains, x1,
         e.initialised = False
     for m in range(3):
         s.pd_k[m] = e.p[m]
-    d = _node_drift(e.p, s.z, s.zdot, h, drift_decay)
-    e.drift[0], e.drift[1], e.drift[2] = d
+    message_drift(estimator, s.z, s.zdot, h, drift_decay)
     return code
 
 
@@ -253,9 +252,6 @@ def command_step(tick, estimator, layer, sensed, out) -> bool:
         s.status_pd[m] = s.pd_k[m]
         s.status_z[m] = s.z[m]
     return True
-
-
-_node_drift = kernel(node_drift)  # the equation as written in agents/consensus.py, compiled for prepare_step
 
 _kernels_loaded = False
 

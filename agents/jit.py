@@ -97,13 +97,11 @@ def kernel(fn=None, *, inline: bool = False):
         return lambda f: kernel(f, inline=inline)
     if _AOT is not None:
         return getattr(_AOT, export_name(fn.__module__, fn.__name__), fn)
-    njit = numba.njit(cache=True, nogil=True, error_model="python")
+    options = dict(cache=True, nogil=True, error_model="python")
     helpers = getattr(sys.modules[fn.__module__], "compile_helpers", None)
     if helpers is not None:  # a module of plain kernels (protocol.wire_kernels): its helpers compiled first
-        helpers(njit)
-    if inline:
-        return numba.njit(cache=True, nogil=True, error_model="python", inline="always")(fn)
-    return njit(fn)
+        helpers(numba.njit(**options))
+    return numba.njit(**options, inline="always" if inline else "never")(fn)
 
 
 def records(dtype: np.dtype, n: int = 1) -> np.ndarray:

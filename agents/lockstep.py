@@ -84,8 +84,8 @@ def lockstep_period(sensors, due, sensors_spec, sensors_bounds, rows, estimates,
         return (FIRST_SENSE, 0, 0, 0)
     exchange_step(tick[0].t_cyber, estimator, nb_estimate, nb_drift, nb_degree, edges, cgains)
     command_step(tick, estimator, layer, sensed, out)
-    end = _encode_setpoint(out[0:3], np.int64(round(t * 1000.0)) & 0xFFFFFFFF, fields[0], fields[1], fields[2],
-                           fields[3], answer_spec, frame)
+    end = _encode_setpoint(out[0:3], wire_kernels.boot_ms(t), fields[0], fields[1], fields[2], fields[3], answer_spec,
+                           frame)
     if end == 0:
         return (UNFRAMED, 0, 0, 0)
     s, e, st = tick[0], estimator[0], layer[0].state
@@ -132,12 +132,15 @@ class LockstepPeriod:
                                     target=wire.vehicle_system_id(i), follower=i, degree=len(est.neighbors))
         self.frame = np.zeros(512, dtype=np.uint8)
         especs = np.array([wire.estimate_spec(limits, j) for j in est.neighbors], dtype=np.int64).reshape(-1, 10)
-        # the arguments before the estimates, and after
+        # the arguments around the estimates and the arrays the Follower may replace (its last good sample's, when
+        # detections outgrow it; its filter's, sized at step 0 by the leaders it saw): those are read at each call
+        self._ctrl = ctrl
         self.head = (spec, bounds, np.empty((rows, 3)))
-        self.tail = (especs, float(limits.position_m), nb_est, nb_drift, nb_deg, ctrl._tick, est.state, est._edges,
-                     est.gains, ctrl._layer, ctrl._sensed, ctrl._out, ctrl._kind, ctrl._td_gains, ctrl._cf_gains,
-                     ctrl._x1, ctrl._x2, est._h, est._drift_decay, self.fields, wire.answer_spec(), wire.status_spec(),
-                     wire.estimate_spec(limits, i), self.frame)
+        self.records = (especs, float(limits.position_m), nb_est, nb_drift, nb_deg, ctrl._tick, est.state, est._edges,
+                        est.gains, ctrl._layer)
+        self.filter = (ctrl._kind, ctrl._td_gains, ctrl._cf_gains)
+        self.tail = (est._h, est._drift_decay, self.fields, wire.answer_spec(), wire.status_spec(),
+                       wire.estimate_spec(limits, i), self.frame)
         self.sensed_capacity = len(ctrl._sensed) >= 2 + limits.followers + limits.leaders - 1  # every detection fits
         # JIT-compiled (no module built ahead of time), the kernel compiles at its first call: here, at start-up,
         # not in step 1 (it refuses b"" untouched)
@@ -146,4 +149,6 @@ class LockstepPeriod:
     def period(self, sensors: bytes, due: int, estimates: bytes) -> tuple:
         """:func:`lockstep_period` of step ``due``'s SENSORS and its neighbours' ESTIMATEs joined (neighbour order);
         its answer is in :attr:`frame`."""
-        return lockstep_period(sensors, due, *self.head, estimates, *self.tail)
+        c = self._ctrl
+        return lockstep_period(sensors, due, *self.head, estimates, *self.records, c._sensed, c._out, *self.filter,
+                               c._x1, c._x2, *self.tail)

@@ -25,6 +25,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as _mav2
 
 from protocol.limits import WireLimits
+from protocol.wire_kernels import boot_ms as _time_boot_ms
 from protocol.messages import (ConsensusMessage, FollowerObservation, FollowerStatus, LeaderLookahead, TeamObservation,
                                TeamStatus)
 
@@ -167,7 +168,7 @@ def encode_sensors(obs: FollowerObservation, endpoint: MavlinkEndpoint) -> bytes
     """
     n, e, d = world_to_ned(obs.position)
     vn, ve, vd = world_to_ned(obs.velocity)
-    boot_ms = int(round(obs.t * 1000.0)) & 0xFFFFFFFF
+    boot_ms = _time_boot_ms(obs.t)
     frame = endpoint.mav.local_position_ned_encode(boot_ms, n, e, d, vn, ve, vd).pack(endpoint.mav)
     det, lp, lv = _rows(obs.detections), _rows(obs.leader_positions), _rows(obs.leader_velocities)
     a = obs.ahead
@@ -219,7 +220,7 @@ def encode_sensors_team(team: TeamObservation, endpoint: MavlinkEndpoint) -> lis
     if mav.signing.sign_outgoing:  # a signed frame: pymavlink signs it
         return [encode_sensors(team.observation(i), endpoint) for i in range(n)]
     ahead, t1 = (0, 0.0) if team.ahead_t is None else (1, team.ahead_t)
-    buf, ends = frame_team(WIRE_VERSION, team.step, team.t, ahead, t1, int(round(team.t * 1000.0)) & 0xFFFFFFFF,
+    buf, ends = frame_team(WIRE_VERSION, team.step, team.t, ahead, t1, _time_boot_ms(team.t),
                            mav.seq, mav.srcSystem, mav.srcComponent, _LPN.id, _LPN.crc_extra,
                            _rows(team.position), _rows(team.velocity), _rows(team.detections),
                            np.asarray(team.detection_counts, dtype=np.int64), _rows(team.leader_rows),
@@ -439,7 +440,7 @@ def encode_setpoint(endpoint: MavlinkEndpoint, *, follower: int, t: float, accel
     an, ae, ad = world_to_ned(accel)
     if not (math.isfinite(an) and math.isfinite(ae) and math.isfinite(ad)):
         raise ValueError(f"follower {follower}: refusing to send a non-finite setpoint {accel!r}")
-    boot_ms = int(round(t * 1000.0)) & 0xFFFFFFFF
+    boot_ms = _time_boot_ms(t)
     mav = endpoint.mav
     if mav.signing.sign_outgoing:  # a signed frame: pymavlink signs it
         return mav.set_position_target_local_ned_encode(
@@ -633,7 +634,7 @@ class FollowerCodec:
         mav = self.endpoint.mav
         if not mav.signing.sign_outgoing:
             frame = self._frame
-            n = self._encode_setpoint_k(u, int(round(t * 1000.0)) & 0xFFFFFFFF, mav.seq, mav.srcSystem,
+            n = self._encode_setpoint_k(u, _time_boot_ms(t), mav.seq, mav.srcSystem,
                                         mav.srcComponent, self._target, self._answer, frame)
             if n:
                 return frame[:n].tobytes()

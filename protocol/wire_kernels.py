@@ -23,13 +23,14 @@ import math
 
 import numpy as np
 
-__all__ = ["KERNELS", "HELPERS", "compile_helpers", "uint_le", "put_le", "crc_x25", "crc_x25_byte", "read_sensors",
+__all__ = ["KERNELS", "HELPERS", "compile_helpers", "uint_le", "put_le", "crc_x25", "crc_x25_byte", "boot_ms",
+           "read_sensors",
            "read_estimate", "encode_setpoint", "encode_estimate", "encode_status"]
 
 KERNELS = ("read_sensors", "read_estimate", "encode_setpoint")
 """The kernels a follower process calls from Python (agents/aot.py exports them)."""
 
-HELPERS = ("uint_le", "put_le", "crc_x25_byte", "crc_x25", "put_header")
+HELPERS = ("uint_le", "put_le", "crc_x25_byte", "crc_x25", "put_header", "boot_ms")
 """The helpers the kernels call, compiled by :func:`compile_helpers` before any kernel is."""
 
 
@@ -42,6 +43,11 @@ def compile_helpers(njit) -> None:
         for name in HELPERS:
             g[name] = njit(g[name])
         g["_compiled_by"] = njit
+
+
+def boot_ms(t):
+    """MAVLink's time_boot_ms of sample time ``t`` [s]: whole milliseconds (rounded half to even), modulo 2^32."""
+    return int(round(t * 1000.0)) & 0xFFFFFFFF
 
 
 def uint_le(buf, at, width):

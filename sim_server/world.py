@@ -446,10 +446,10 @@ class World:
         return self._leader_c[r], self._leader_v[r]
 
     def warm(self) -> None:
-        """Load the plant step's compiled kernel (numba's cache: tenths of a second at its first call) before a
-        lockstep's clock starts; the state does not change (the step's disturbance block is the one it uses)."""
+        """Load :meth:`step_and_observe`'s compiled kernel (numba's cache: tenths of a second at its first call)
+        before a lockstep's clock starts; the state does not change (the step's disturbance block is the one it
+        uses)."""
         dv, dp = self._disturbance_sample(self._step)
-        _integrate(self._pos, self._vel, np.zeros((self.n, 3)), self.dt, dv, dp)
         c, cv = self._leader_sample(self._step)
         rows = self._team_offsets
         _advance_and_observe(self._pos, self._vel, np.zeros((self.n, 3)), self.dt, dv, dp, c, cv, self.leaders.offsets,
@@ -470,14 +470,17 @@ class World:
 
     def _refresh(self) -> None:
         """Evaluate everything shared by the step's observations once."""
-        self._t = t = self.t
+        t = self.t
         c, cv = self._leader_sample(self._step)
-        self._pos32, self._vel32, self._detections, self._detection_counts, self._lp, self._lv = _sensed(
-            self._pos, self._vel, c, cv, self.leaders.offsets, self._d_r, self._detected)
+        self._hold(t, self._sensor_sample(t), _sensed(self._pos, self._vel, c, cv, self.leaders.offsets, self._d_r,
+                                                     self._detected))
+
+    def _hold(self, t: float, s: int, sensed: tuple) -> None:
+        """The current step's shared sensor numbers (:func:`_sensed`'s), at t, with its leader-sensor sample s."""
+        self._pos32, self._vel32, self._detections, self._detection_counts, self._lp, self._lv = sensed
         self._lp.flags.writeable = False  # handed out as copies only
         self._lv.flags.writeable = False
-        self._sensor_s = self._sensor_sample(t)
-        self._cache_step = self._step
+        self._t, self._sensor_s, self._cache_step = t, s, self._step
 
     def _sensor_sample(self, t: float) -> int:
         """Index of the leader-sensor sample held at time t."""
@@ -585,20 +588,19 @@ class World:
             pick, counts = self._team_pick_ahead, self._team_counts_ahead
         else:
             c1, cv1, noise1, pick, counts = c, cv, noise, self._team_pick, self._team_counts
-        finite, pos, vel, pos32, vel32, det, det_counts, lp, lv, rows = _advance_and_observe(
+        finite, pos, vel, *sensed, rows = _advance_and_observe(
             self._pos, self._vel, u, self.dt, dv, dp, c, cv, self.leaders.offsets, self._d_r, self._detected,
             self._team_offsets, noise, c1, noise1, cv1, pick)
         if not finite:
             self._refuse_u(u)
-        for a in (pos, vel, lp, lv):  # fresh arrays owned here, handed out as copies or read only
-            a.flags.writeable = False
+        pos.flags.writeable = False  # fresh arrays owned here: no copy or check needed
+        vel.flags.writeable = False
         self._step = step
         self._pos, self._vel = pos, vel
-        # what _refresh would find for this step
-        self._t, self._pos32, self._vel32, self._detections, self._detection_counts = t, pos32, vel32, det, det_counts
-        self._lp, self._lv, self._sensor_s, self._cache_step = lp, lv, s, step
-        return TeamObservation(step=step, t=t, position=pos32, velocity=vel32, detections=det,
-                               detection_counts=det_counts, leader_rows=rows, leader_counts=counts, ahead_t=t1)
+        self._hold(t, s, sensed)
+        return TeamObservation(step=step, t=t, position=self._pos32, velocity=self._vel32, detections=self._detections,
+                               detection_counts=self._detection_counts, leader_rows=rows, leader_counts=counts,
+                               ahead_t=t1)
 
     # ---- plant ------------------------------------------------------------
     def _checked_u(self, u) -> np.ndarray:
